@@ -219,6 +219,26 @@ def test_refinement_uses_covisible_points(scene):
     assert pose_error(ref.R, ref.t, R, t)[0] <= pose_error(base.R, base.t, R, t)[0] + 1e-3
 
 
+def test_wide_first_refinement_round_recovers_a_pose_many_pixels_off(scene):
+    from pram.localization.pose import PoseEstimate
+    from pram.localization.refine import refine_with_covisible
+    m, R, t, feats, labels = scene
+    a = np.radians(4.5)  # about the camera's y axis: every projection moves ~40 px sideways
+    Ry = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+    off = PoseEstimate(Ry @ R, Ry @ t, np.ones(1, bool))
+    desc = np.asarray(m.descriptors, np.float32)
+
+    def refined(radius):
+        return refine_with_covisible(feats.keypoints, feats.descriptors, m.xyz, desc, off, CAM, radius,
+                                     0.5, 12.0, 8).pose
+
+    narrow, schedule = refined(25.0), refined((60.0, 30.0, 15.0))
+    assert narrow is None or pose_error(narrow.R, narrow.t, R, t)[1] > 2.0
+    assert schedule is not None
+    dt, dr = pose_error(schedule.R, schedule.t, R, t)
+    assert dt < 0.05 and dr < 0.5
+
+
 def test_match_by_projection_finds_true_pairs(scene):
     m, R, t, feats, labels = scene
     kp, pt = match_by_projection(feats.keypoints, feats.descriptors, m.xyz, np.asarray(m.descriptors, np.float32),

@@ -157,3 +157,28 @@ def test_query_labels_and_precision():
     r = recognition_precision(None, pts, feats, K, np.eye(3), np.zeros(3), probabilities=probs)
     assert r["precision_at_1"] == pytest.approx(0.75)
     assert r["precision_at_1_labelled"] == pytest.approx(2 / 3)
+
+
+def test_visible_points_come_from_the_nearest_reference_views():
+    from pram.recognition.precision import ReferenceViews
+    xyz = np.array([[0, 0, 2.0], [0.1, 0, 2.0], [0, 0.1, 2.0], [5, 5, 5.0]])
+    labels = np.array([1, 2, 3, 4])
+    z = np.array([0, 0, 1.0])
+    views = ReferenceViews(centers=np.array([[0.1, 0, 0], [3.0, 0, 0], [0, 0.2, 0], [0, 0, 0.05]]),
+                           directions=np.array([z, z, z, -z]), scene=np.zeros(4, np.int64),
+                           points=[np.array([0]), np.array([1]), np.array([2]), np.array([3])])
+    pts = LabelledPoints(xyz, labels, np.zeros(4, np.int64), ["s"], views)
+    # the nearest view looks the other way, so the two nearest usable ones are views 0 and 2
+    _, lab = pts.visible_from(None, np.eye(3), np.zeros(3), neighbors=2)
+    assert sorted(lab.tolist()) == [1, 3]
+    _, lab = pts.visible_from(None, np.eye(3), np.zeros(3), neighbors=0)
+    assert sorted(lab.tolist()) == [1, 2, 3, 4]
+    # keypoint on the projection of point 2 (seen only by the far view): label 0 with visibility, 2 without
+    K = np.array([[100, 0, 50], [0, 100, 40], [0, 0, 1.0]])
+    feats = Features(np.array([[55.0, 40.0]], np.float32), np.ones(1, np.float32), np.zeros((1, 8), np.float32),
+                     (100, 80))
+    probs = np.eye(5)[[2]]
+    assert recognition_precision(None, pts, feats, K, np.eye(3), np.zeros(3), probabilities=probs,
+                                 visibility_neighbors=2)["correct"] == 0
+    assert recognition_precision(None, pts, feats, K, np.eye(3), np.zeros(3), probabilities=probs,
+                                 visibility_neighbors=0)["correct"] == 1

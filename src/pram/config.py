@@ -131,6 +131,12 @@ class LocalizerConfig:
     # Also match the keypoints predicted as landmarks co-visible with the candidate (helps a weak
     # recognizer; the paper matches only the candidate's own keypoints).
     match_covisible_keypoints: bool = False
+    # Match confidence the learned matcher needs in landmark-wise matching (MatcherConfig.min_score,
+    # 0.1, is for mapping). Query-to-VRF matching sees far larger viewpoint changes than neighbouring
+    # reference images, and its low-confidence matches are what lets a compact landmark give a wrong
+    # pose with many inliers: 7Scenes recall at (5 cm, 5 deg) 0.66 -> 0.72 (docs/benchmarks.md).
+    # None: the matcher's own setting.
+    match_min_score: float | None = 0.3
     ransac_threshold_px: float = 12.0
     ransac_max_iterations: int = 10000
     ransac_seed: int = 0  # -1: random
@@ -139,12 +145,15 @@ class LocalizerConfig:
     # Nearest-neighbour fallback when the map's descriptors are truncated (ablation), on the kept dims
     nn_ratio_test: float = 0.9
     refine: bool = True
-    refine_radius_px: float = 25.0  # co-visible points are matched to keypoints this close
+    # Match-by-projection rounds, each with the pose of the last: co-visible points are matched to
+    # keypoints within this many pixels. Wide first: a pose from one compact landmark can be off by
+    # tens of pixels elsewhere in the image. 7Scenes (100 frames) recall at (25 cm, 2 deg) 0.81 with
+    # (25, 25), 0.87 with (60, 30, 15) (docs/benchmarks.md).
+    refine_radius_px: tuple[float, ...] = (60.0, 30.0, 15.0)
     refine_descriptor_min_sim: float = 0.5
     # All query keypoints take part in the refinement, not only those kept by the outlier removal: a
     # keypoint the recognizer missed can still match a co-visible point (7Scenes: recall 0.46 -> 0.52).
     refine_all_keypoints: bool = True
-    refine_iterations: int = 2  # match-by-projection rounds, each with the pose of the last
     # True: the co-visible points projected with the initial pose are matched by the learned matcher
     # (positions + descriptors); False: mutual best descriptor inside refine_radius_px.
     refine_with_matcher: bool = False
@@ -171,6 +180,8 @@ class BaselineConfig:
 class EvalConfig:
     thresholds: tuple[tuple[float, float], ...] = ((0.05, 5.0), (0.25, 2.0), (0.5, 5.0), (5.0, 10.0))
     recognition_radius_px: float = 3.0  # a query keypoint takes the label of a map point this close
+    # ... among the points seen by this many reference images nearest to the query (0: all points)
+    recognition_visibility_neighbors: int = 10
 
 
 @dataclass

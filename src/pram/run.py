@@ -35,7 +35,8 @@ def recognition_precision_on_queries(loc, datasets: Sequence[PosedDataset], cfg:
             pose = ds.poses[q]
             r = recognition_precision(loc.recognizer, points, feats, ds.cameras[q].K, pose.R, pose.t,
                                       scene=ds.name if len(datasets) > 1 else None,
-                                      radius_px=cfg.evaluation.recognition_radius_px)
+                                      radius_px=cfg.evaluation.recognition_radius_px,
+                                      visibility_neighbors=cfg.evaluation.recognition_visibility_neighbors)
             correct += r["correct"]
             total += r["keypoints"]
     return correct / total if total else None

@@ -184,13 +184,21 @@ def build_scene(scene: str, rec: pycolmap.Reconstruction, ff: h5py.File, cfg: La
     cov_f = counts[rows, vrf] / np.maximum(n_f, 1)
     cov_k = kept_counts[rows, vrf] / np.maximum(n_k, 1)
     support_k = image_support(labels[kept], k_obs_point, k_obs_image, I)
+    # in view: share of the kept points that project into the VRF (in front, inside the image), i.e.
+    # what landmark-wise matching can use, whether or not the VRF image itself detected them
+    in_view_k = np.zeros(K)
+    for lab in range(K):
+        pts = kidx[labels[kept] == lab]
+        if len(pts) and vrf[lab] >= 0:
+            v = vrf[lab]
+            in_view_k[lab] = make_projector(sd.cameras[v], sd.R[v], sd.t[v])(sd.xyz[pts])[1].mean()
 
     vrf_f = [_vrf_fields(sd.cameras[v], sd.R[v], sd.t[v]) for v in vrf]
     n_obs = len(sd.obs_point)
     return dict(
         scene=scene, sd=sd, up=up, up_method=up_method, labels=labels, fidx=fidx, kept=kept, kidx=kidx,
         desc=desc, vrf=vrf, vrf_fields=vrf_f, counts=counts, num_landmarks=K, requested=n_req, trials=trials,
-        cov_f=cov_f, cov_k=cov_k, support_k=support_k, n_obs=n_obs, xy=xy)
+        cov_f=cov_f, cov_k=cov_k, in_view_k=in_view_k, support_k=support_k, n_obs=n_obs, xy=xy)
 
 
 def build_landmark_map(models: dict[str, pycolmap.Reconstruction], features_path: Path, work: Path,
@@ -296,6 +304,8 @@ def _stats(m: LandmarkMap, results: list[dict], map_path: Path, full_dim: int) -
             "up": r["up"].tolist(), "up_method": r["up_method"],
             "vrf_coverage_filtered_min": float(r["cov_f"].min()), "vrf_coverage_kept_min": float(r["cov_k"].min()),
             "vrf_coverage_kept_median": float(np.median(r["cov_k"])),
+            "vrf_in_view_kept_min": float(r["in_view_k"].min()),
+            "vrf_in_view_kept_median": float(np.median(r["in_view_k"])),
             "images_with_support_64": float(np.mean(r["support_k"] >= 64)),
             "auto_trials": r["trials"],
         }

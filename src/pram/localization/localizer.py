@@ -154,7 +154,10 @@ class Localizer:
         fcfg = dataclasses.replace(cfg.features, name=m.feature_name)
         recognizer = load_recognizer(work / "recognizer.pt", m.recognizer_key, device=device)
         extractor = get_extractor(fcfg, device=device)
-        matcher = get_matcher(m.feature_name, cfg.matcher, device=device)
+        mcfg = cfg.matcher
+        if cfg.localizer.match_min_score is not None:
+            mcfg = dataclasses.replace(mcfg, min_score=cfg.localizer.match_min_score)
+        matcher = get_matcher(m.feature_name, mcfg, device=device)
         return cls(m, recognizer, extractor, matcher, cfg.localizer)
 
     def _landmark_matcher(self, query_dim: int) -> LandmarkMatcher:
@@ -265,8 +268,8 @@ class Localizer:
                 ref = refine_with_covisible(query.keypoints[ref_kp], query.descriptors[ref_kp], self.xyz[pts],
                                             self.point_descriptors[pts], est, camera, cfg.refine_radius_px,
                                             cfg.refine_descriptor_min_sim, cfg.ransac_threshold_px,
-                                            cfg.min_matches, cfg.refine_iterations, cfg.ransac_max_iterations,
-                                            cfg.ransac_seed, cfg.pose_backend)
+                                            cfg.min_matches, cfg.ransac_max_iterations, cfg.ransac_seed,
+                                            cfg.pose_backend)
             tm["refinement"] = (time.perf_counter() - t0) * 1000
             if ref.pose is not None and ref.pose.num_inliers >= est.num_inliers:
                 final, final_matches, res.refined = ref.pose, ref.num_matches, True

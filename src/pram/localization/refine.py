@@ -10,6 +10,7 @@ all these 2D-3D matches.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Sequence
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -78,17 +79,20 @@ class Refinement:
 
 
 def refine_with_covisible(keypoints: np.ndarray, descriptors: np.ndarray, xyz: np.ndarray,
-                          point_descriptors: np.ndarray, initial: PoseEstimate, camera, radius: float,
-                          min_sim: float, threshold_px: float, min_matches: int, iterations: int = 1,
-                          max_iterations: int = 10000, seed: int = 0, backend: str = "pycolmap") -> Refinement:
-    """Match the points to keypoints by projection with the current pose and re-estimate the pose,
-    `iterations` times. Returns the last successful re-estimate (or pose None if the first fails)."""
+                          point_descriptors: np.ndarray, initial: PoseEstimate, camera,
+                          radius: float | Sequence[float], min_sim: float, threshold_px: float,
+                          min_matches: int, max_iterations: int = 10000, seed: int = 0,
+                          backend: str = "pycolmap") -> Refinement:
+    """Match the points to keypoints by projection with the current pose and re-estimate the pose, one
+    round per radius of `radius` (a number: one round): a wide first round can pull in a pose that is
+    off by many pixels, the narrower ones then drop the wrong matches the wide one let in. Returns the
+    last successful re-estimate (or pose None if the first fails)."""
     pose: PoseEstimate | None = None
     current = initial
     kp = pt = np.zeros(0, np.int64)
-    for _ in range(max(1, iterations)):
+    for radius_i in [float(r) for r in np.atleast_1d(radius)]:
         kp_i, pt_i = match_by_projection(keypoints, descriptors, xyz, point_descriptors, current.R, current.t,
-                                         camera, radius, min_sim)
+                                         camera, radius_i, min_sim)
         est = estimate_pose(np.asarray(keypoints)[kp_i], xyz[pt_i], camera, threshold_px, min_matches,
                             max_iterations, seed, backend)
         if est is None:

@@ -2,7 +2,12 @@
 
 Ground truth of a query keypoint, from the query's GT pose: the landmark of the nearest labelled map
 3D point projecting within `radius_px` (EvalConfig.recognition_radius_px = 3) and in front of the
-camera, else 0. The paper reports #correct keypoints / #all keypoints, so `precision_at_1` counts every
+camera, else 0. Only points the query can see take part: without depth, a point counts as visible when
+one of the `visibility_neighbors` (EvalConfig, 10) reference images nearest to the query (viewing
+directions within 60 degrees) observes it; 0 uses every point, occluded ones included. Checked against
+the known labels of the reference images themselves (each labelled from its neighbours, itself left
+out): on 7Scenes the labelling agrees with them on 77.0 % of keypoints with every point and 85.4 %
+with the visible ones (docs/benchmarks.md). The paper reports #correct keypoints / #all keypoints, so `precision_at_1` counts every
 keypoint (label-0 ones included); `precision_at_1_labelled` counts only keypoints with a GT landmark.
 
 The labelled points should be all points that label training keypoints (WORK/sfm + point_labels.h5,
@@ -10,7 +15,7 @@ pruned ones included, see `labelled_points`): the pruned map alone would leave m
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -21,20 +26,61 @@ from ..features.base import Features
 
 
 @dataclass
+class ReferenceViews:
+    """Where the reference images are and which labelled points each observes (visibility test)."""
+    centers: np.ndarray  # (V, 3)
+    directions: np.ndarray  # (V, 3) unit viewing directions (camera z axis in the world)
+    scene: np.ndarray  # (V,) int, index into scene_names
+    points: list[np.ndarray]  # per view: indices into LabelledPoints.xyz
+    names: list[str] = field(default_factory=list)  # image names in their scene's reconstruction
+
+
+@dataclass
 class LabelledPoints:
     xyz: np.ndarray  # (P, 3) in the scene's world frame
     labels: np.ndarray  # (P,) int, 1..L
     scene: np.ndarray  # (P,) int, index into scene_names
     scene_names: list[str]
+    views: ReferenceViews | None = None
 
-    def of_scene(self, scene: str | int | None) -> tuple[np.ndarray, np.ndarray]:
+    def _scene_index(self, scene: str | int | None) -> int | None:
         if scene is None:
             if len(self.scene_names) > 1:
                 raise PramError("a multi-scene map needs the query's scene for recognition precision")
+            return None
+        return self.scene_names.index(scene) if isinstance(scene, str) else int(scene)
+
+    def of_scene(self, scene: str | int | None) -> tuple[np.ndarray, np.ndarray]:
+        i = self._scene_index(scene)
+        if i is None:
             return self.xyz, self.labels
-        i = self.scene_names.index(scene) if isinstance(scene, str) else int(scene)
         keep = self.scene == i
         return self.xyz[keep], self.labels[keep]
+
+    def visible_from(self, scene: str | int | None, R: np.ndarray, t: np.ndarray, neighbors: int = 10,
+                     max_angle_deg: float = 60.0, exclude_view: int | None = None
+                     ) -> tuple[np.ndarray, np.ndarray]:
+        """Points observed by the `neighbors` reference images nearest to the camera (R, t) whose
+        viewing directions are within max_angle_deg of its own (exclude_view: a view not to use, for
+        a leave-one-out check); every point of the scene when neighbors is 0 or no views are known."""
+        if neighbors <= 0 or self.views is None:
+            return self.of_scene(scene)
+        i = self._scene_index(scene)
+        v = self.views
+        R = np.asarray(R, np.float64)
+        center, direction = -R.T @ np.asarray(t, np.float64), R[2]
+        dist = np.linalg.norm(v.centers - center, axis=1)
+        far = (v.directions @ direction) < np.cos(np.radians(max_angle_deg))
+        if i is not None:
+            far |= v.scene != i
+        dist[far] = np.inf
+        if exclude_view is not None:
+            dist[exclude_view] = np.inf
+        near = [j for j in np.argsort(dist, kind="stable")[:neighbors] if np.isfinite(dist[j])]
+        if not near:
+            return np.zeros((0, 3)), np.zeros(0, np.int64)
+        idx = np.unique(np.concatenate([v.points[j] for j in near]))
+        return self.xyz[idx], self.labels[idx]
 
     @classmethod
     def from_map(cls, m: Any) -> "LabelledPoints":
@@ -52,16 +98,30 @@ def labelled_points(work: Path | str) -> LabelledPoints:
     models = scene_models(work)
     labels_of = read_point_labels(work / "point_labels.h5", list(models))
     xyz, lab, sc = [], [], []
+    centers, directions, view_scene, view_points, view_names = [], [], [], [], []
     for i, (scene, d) in enumerate(models.items()):
         rec = pycolmap.Reconstruction(str(d))
+        index: dict[int, int] = {}
         for pid, lbl in labels_of[scene].items():
             if rec.exists_point3D(pid):
+                index[pid] = len(xyz)
                 xyz.append(np.asarray(rec.points3D[pid].xyz))
                 lab.append(lbl)
                 sc.append(i)
+        for img in sorted(rec.images.values(), key=lambda im: im.name):
+            view_names.append(img.name)
+            m = np.asarray(img.cam_from_world().matrix())
+            centers.append(-m[:, :3].T @ m[:, 3])
+            directions.append(m[2, :3])
+            view_scene.append(i)
+            view_points.append(np.asarray([index[p.point3D_id] for p in img.points2D
+                                           if p.has_point3D() and p.point3D_id in index], np.int64))
     names = list(models)
+    views = ReferenceViews(np.asarray(centers, np.float64).reshape(-1, 3),
+                           np.asarray(directions, np.float64).reshape(-1, 3), np.asarray(view_scene, np.int64),
+                           view_points, view_names)
     return LabelledPoints(np.asarray(xyz, np.float64).reshape(-1, 3), np.asarray(lab, np.int64),
-                          np.asarray(sc, np.int64), names)
+                          np.asarray(sc, np.int64), names, views)
 
 
 def query_labels(keypoints: np.ndarray, xyz: np.ndarray, labels: np.ndarray, K: np.ndarray, R: np.ndarray,
@@ -89,12 +149,13 @@ def query_labels(keypoints: np.ndarray, xyz: np.ndarray, labels: np.ndarray, K: 
 
 def recognition_precision(model: Any, points: LabelledPoints | Any, query_features: Features, K: np.ndarray,
                           R: np.ndarray, t: np.ndarray, scene: str | int | None = None,
-                          radius_px: float = 3.0, probabilities: np.ndarray | None = None) -> dict[str, Any]:
+                          radius_px: float = 3.0, probabilities: np.ndarray | None = None,
+                          visibility_neighbors: int = 10) -> dict[str, Any]:
     """Precision@1 of one query. points: LabelledPoints or a LandmarkMap; K, R, t: the query's GT
     intrinsics and world->camera pose; probabilities: the model's output if already computed."""
     if not isinstance(points, LabelledPoints):
         points = LabelledPoints.from_map(points)
-    xyz, lab = points.of_scene(scene)
+    xyz, lab = points.visible_from(scene, R, t, visibility_neighbors)
     f = query_features
     gt = query_labels(f.keypoints, xyz, lab, K, R, t, f.image_size, radius_px)
     if probabilities is None:
