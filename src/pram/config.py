@@ -111,7 +111,9 @@ class TrainConfig:
     max_keypoints: int = 512
     jitter_px: float = 1.0  # std of the keypoint jitter
     scale_range: float = 0.15  # keypoint coordinates scaled by 1 +- this around a random centre
-    num_augmented: int = 2  # photometric + homography copies per reference image, extracted once
+    # photometric + homography copies per reference image, extracted once (7Scenes, 15 min: 2 copies
+    # precision@1 0.548, recall 0.70; 4 copies 0.566-0.569, 0.72 in two runs; 17 s more extraction)
+    num_augmented: int = 4
     num_validation_views: int = 40  # held-out augmented views (never trained on) for model selection
     max_minutes: float = 15.0
     max_steps: int = 200_000
