@@ -18,7 +18,8 @@ from pathlib import Path
 import numpy as np
 
 
-def agreement(work: Path, neighbors: int, radius: float) -> dict[str, float]:
+def agreement(work: Path, neighbors: list[int], radius: float) -> dict[int, dict[str, float]]:
+    """Agreement with the true labels for each visibility neighbour count (the WORK is read once)."""
     import pycolmap
     from pram.datasets.layout import Camera
     from pram.recognition.precision import labelled_points, query_labels
@@ -28,7 +29,7 @@ def agreement(work: Path, neighbors: int, radius: float) -> dict[str, float]:
     models = scene_models(work)
     recs = {i: pycolmap.Reconstruction(str(d)) for i, d in enumerate(models.values())}
     views = points.views
-    agree = total = labelled = 0
+    counts = {n: {"agree": 0, "labelled": 0, "total": 0} for n in neighbors}
     for j, name in enumerate(views.names):
         scene = int(views.scene[j])
         s = samples.get(name) or samples.get(f"{points.scene_names[scene]}/{name}")
@@ -38,13 +39,16 @@ def agreement(work: Path, neighbors: int, radius: float) -> dict[str, float]:
         img = rec.find_image_with_name(name)
         m = np.asarray(img.cam_from_world().matrix())
         K = Camera.from_pycolmap(rec.cameras[img.camera_id]).K
-        xyz, lab = points.visible_from(scene if len(models) > 1 else None, m[:, :3], m[:, 3], neighbors,
-                                       exclude_view=j)
-        gt = query_labels(s.keypoints, xyz, lab, K, m[:, :3], m[:, 3], s.image_size, radius)
-        agree += int((gt == s.labels).sum())
-        labelled += int((gt > 0).sum())
-        total += len(gt)
-    return {"agreement": agree / max(total, 1), "labelled_share": labelled / max(total, 1), "keypoints": total}
+        for n in neighbors:
+            xyz, lab = points.visible_from(scene if len(models) > 1 else None, m[:, :3], m[:, 3], n,
+                                           exclude_view=j)
+            gt = query_labels(s.keypoints, xyz, lab, K, m[:, :3], m[:, 3], s.image_size, radius)
+            c = counts[n]
+            c["agree"] += int((gt == s.labels).sum())
+            c["labelled"] += int((gt > 0).sum())
+            c["total"] += len(gt)
+    return {n: {"agreement": c["agree"] / max(c["total"], 1), "labelled_share": c["labelled"] / max(c["total"], 1),
+                "keypoints": c["total"]} for n, c in counts.items()}
 
 
 def main() -> None:
@@ -55,7 +59,7 @@ def main() -> None:
     args = ap.parse_args()
     from pram import PramError
     try:
-        rows = [(n, agreement(args.work, n, args.radius)) for n in args.neighbors]
+        rows = list(agreement(args.work, args.neighbors, args.radius).items())
     except PramError as e:
         sys.exit(f"error: {e}")
     print("| visibility neighbours | agreement with the true labels | labelled share | keypoints |")

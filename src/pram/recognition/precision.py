@@ -7,8 +7,9 @@ one of the `visibility_neighbors` (EvalConfig, 10) reference images nearest to t
 directions within 60 degrees) observes it; 0 uses every point, occluded ones included. Checked against
 the known labels of the reference images themselves (each labelled from its neighbours, itself left
 out): on 7Scenes the labelling agrees with them on 77.0 % of keypoints with every point and 85.4 %
-with the visible ones (docs/benchmarks.md). The paper reports #correct keypoints / #all keypoints, so `precision_at_1` counts every
-keypoint (label-0 ones included); `precision_at_1_labelled` counts only keypoints with a GT landmark.
+with the visible ones (docs/benchmarks.md). The paper reports #correct keypoints / #all keypoints, so
+`precision_at_1` counts every keypoint (label-0 ones included); `precision_at_1_labelled` counts only
+keypoints with a GT landmark.
 
 The labelled points should be all points that label training keypoints (WORK/sfm + point_labels.h5,
 pruned ones included, see `labelled_points`): the pruned map alone would leave most keypoints at 0.
@@ -23,6 +24,7 @@ import numpy as np
 
 from .. import PramError
 from ..features.base import Features
+from ..geometry import camera_center
 
 
 @dataclass
@@ -68,7 +70,7 @@ class LabelledPoints:
         i = self._scene_index(scene)
         v = self.views
         R = np.asarray(R, np.float64)
-        center, direction = -R.T @ np.asarray(t, np.float64), R[2]
+        center, direction = camera_center(R, np.asarray(t, np.float64)), R[2]
         dist = np.linalg.norm(v.centers - center, axis=1)
         far = (v.directions @ direction) < np.cos(np.radians(max_angle_deg))
         if i is not None:
@@ -111,7 +113,7 @@ def labelled_points(work: Path | str) -> LabelledPoints:
         for img in sorted(rec.images.values(), key=lambda im: im.name):
             view_names.append(img.name)
             m = np.asarray(img.cam_from_world().matrix())
-            centers.append(-m[:, :3].T @ m[:, 3])
+            centers.append(camera_center(m[:, :3], m[:, 3]))
             directions.append(m[2, :3])
             view_scene.append(i)
             view_points.append(np.asarray([index[p.point3D_id] for p in img.points2D
