@@ -1,6 +1,7 @@
 """How faithful the ground-truth labels of recognition precision are, measured where the truth is known.
 
-    python benchmarks/labelling.py WORK [--neighbors 0 5 10] [--radius 3]
+    python benchmarks/labelling.py WORK [--neighbors 0 5 10] [--radius 3] [--queries DATASET ...]
+        [--match-truth] [--radii 3 4 5 6 8]
 
 Recognition precision labels a query keypoint from the query's GT pose: the landmark of a map point
 projecting within `radius` pixels, among the points seen by the `neighbors` reference images nearest to
@@ -8,6 +9,19 @@ the query (0: every point, occluded ones too). On a reference image the true lab
 known (its triangulated 3D point's landmark, else 0), so the same rule is applied to every reference
 image, leaving the image itself out of the visibility test, and compared with the true labels. The
 agreement is the precision a recognizer that reproduced the training labels exactly would score.
+
+The reference keypoints are the very detections the points were triangulated from, so that check is
+optimistic for queries. `--queries` measures what a query adds: each query is matched to the reference
+image nearest to its GT pose (the map's matcher, confidence >= 0.5, no geometric filter), and for each
+match to a keypoint with a 3D point it reports how far that point projects, under the query's GT pose,
+from the query keypoint, beside the same distance for the reference keypoint under its own pose. The
+share within `radius` is the share of true correspondences the projection rule can label.
+
+`--match-truth` labels each query as a reference keypoint is labelled: the query is matched to its 10
+nearest reference images with the mapping matcher (confidence >= 0.1), matches are verified with the
+epipolar constraint under the GT poses (4 px, as in mapping), and a query keypoint takes the landmark
+its matched reference keypoints' 3D points vote for, else 0. It then reports how well the projection
+rule agrees with these labels for each visibility neighbour count and radius.
 """
 from __future__ import annotations
 
@@ -51,11 +65,118 @@ def agreement(work: Path, neighbors: list[int], radius: float) -> dict[int, dict
                 "keypoints": c["total"]} for n, c in counts.items()}
 
 
+def query_consistency(work: Path, dataset_paths: list[Path], min_score: float = 0.5) -> dict[str, np.ndarray]:
+    """Distances (px) between matched keypoints and the projection of their 3D point: 'query' under
+    the queries' GT poses, 'reference' under the reference images' own poses."""
+    import pycolmap
+    from pram.datasets.layout import load_datasets
+    from pram.features.io import read_features
+    from pram.geometry import camera_center
+    from pram.localization.localizer import Localizer
+    from pram.recognition.samples import scene_models
+    loc = Localizer.from_work(work)
+    loc.matcher.min_score = min_score
+    datasets = load_datasets(dataset_paths)
+    models = scene_models(work)
+    out: dict[str, list[float]] = {"query": [], "reference": []}
+    for ds in datasets:
+        rec = pycolmap.Reconstruction(str(models[ds.name] if ds.name in models else next(iter(models.values()))))
+        images = {im.name: im for im in rec.images.values()}
+        names = [n for n in images if n in ds.poses]
+        centers = np.array([camera_center(ds.poses[n].R, ds.poses[n].t) for n in names])
+        feat_name = (lambda n: n) if len(datasets) == 1 else (lambda n: f"{ds.name}/{n}")
+        for q in ds.queries:
+            if q not in ds.poses:
+                continue
+            pq = ds.poses[q]
+            ref = names[int(np.argmin(np.linalg.norm(centers - camera_center(pq.R, pq.t), axis=1)))]
+            fq = loc.extractor.extract(ds.read_image(q))
+            fr = read_features(work / "features.h5", feat_name(ref))
+            idx = np.asarray(loc.matcher.match(fq, fr).indices).reshape(-1, 2)
+            img, pr = images[ref], ds.poses[ref]
+            for a, b in idx:
+                p2d = img.points2D[int(b)]
+                if not p2d.has_point3D():
+                    continue
+                X = rec.points3D[p2d.point3D_id].xyz
+                for key, pose, K, kp in (("query", pq, ds.cameras[q].K, fq.keypoints[a]),
+                                         ("reference", pr, ds.cameras[ref].K, fr.keypoints[b])):
+                    x = K @ (pose.R @ X + pose.t)
+                    out[key].append(float(np.linalg.norm(x[:2] / x[2] - kp)))
+    return {k: np.asarray(v) for k, v in out.items()}
+
+
+def matched_labels(work: Path, dataset_paths: list[Path], num_views: int = 10) -> list[dict]:
+    """Per query: its features and the labels it would get as a reference image (see the module doc)."""
+    from pram.config import MatcherConfig, ReconstructionConfig
+    from pram.datasets.layout import load_datasets
+    from pram.localization.localizer import Localizer
+    from pram.recognition.precision import labelled_points
+    from pram.recognition.samples import load_reference_samples, sample_features
+    from pram.reconstruction import fundamental_from_poses, sampson_distance
+    loc = Localizer.from_work(work)
+    loc.matcher.min_score = MatcherConfig().min_score
+    epipolar_px = ReconstructionConfig().epipolar_threshold_px
+    datasets = load_datasets(dataset_paths)
+    points = labelled_points(work)
+    samples = {s.name: s for s in load_reference_samples(work)}
+    views = points.views
+    out = []
+    for ds in datasets:
+        scene = ds.name if len(datasets) > 1 else None
+        for q in ds.queries:
+            if q not in ds.poses:
+                continue
+            pq = ds.poses[q]
+            fq = loc.extractor.extract(ds.read_image(q))
+            votes: list[dict[int, int]] = [{} for _ in range(len(fq))]
+            for j in points.nearest_views(scene, pq.R, pq.t, num_views):
+                name = views.names[j]
+                s = samples.get(name) or samples.get(f"{ds.name}/{name}")
+                if s is None or name not in ds.poses:
+                    continue
+                idx = np.asarray(loc.matcher.match(fq, sample_features(s)).indices).reshape(-1, 2)
+                if not len(idx):
+                    continue
+                F = fundamental_from_poses(ds.cameras[name], ds.poses[name], ds.cameras[q], pq)
+                ok = sampson_distance(F, s.keypoints[idx[:, 1]] + 0.5, fq.keypoints[idx[:, 0]] + 0.5) <= epipolar_px
+                for a, b in idx[ok]:
+                    label = int(s.labels[b])
+                    if label > 0:
+                        votes[a][label] = votes[a].get(label, 0) + 1
+            truth = np.array([max(v, key=v.get) if v else 0 for v in votes], np.int64)
+            out.append({"scene": scene, "pose": pq, "K": ds.cameras[q].K, "features": fq, "truth": truth})
+    return out
+
+
+def rule_agreement(work: Path, queries: list[dict], neighbors: list[int], radii: list[float]) -> list[dict]:
+    """Agreement of the projection rule with the matched labels, per (neighbours, radius)."""
+    from pram.recognition.precision import labelled_points, query_labels
+    points = labelled_points(work)
+    rows = []
+    for n in neighbors:
+        for r in radii:
+            agree = zero = total = 0
+            for q in queries:
+                f, pose = q["features"], q["pose"]
+                xyz, lab = points.visible_from(q["scene"], pose.R, pose.t, n)
+                gt = query_labels(f.keypoints, xyz, lab, q["K"], pose.R, pose.t, f.image_size, r)
+                agree += int((gt == q["truth"]).sum())
+                zero += int((gt == 0).sum())
+                total += len(gt)
+            rows.append({"neighbors": n, "radius": r, "agreement": agree / max(total, 1),
+                         "zero_share": zero / max(total, 1)})
+    return rows
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("work", type=Path)
     ap.add_argument("--neighbors", type=int, nargs="+", default=[0, 5, 10])
     ap.add_argument("--radius", type=float, default=3.0)
+    ap.add_argument("--queries", type=Path, nargs="*", default=[], help="dataset folders of the WORK's queries")
+    ap.add_argument("--match-truth", action="store_true", help="compare the rule with matched labels (needs --queries)")
+    ap.add_argument("--radii", type=float, nargs="+", default=[3, 4, 5, 6, 8])
     args = ap.parse_args()
     from pram import PramError
     try:
@@ -66,6 +187,29 @@ def main() -> None:
     print("|---|---|---|---|")
     for n, r in rows:
         print(f"| {n or 'all points'} | {r['agreement']:.3f} | {r['labelled_share']:.3f} | {r['keypoints']:,} |")
+    if args.queries:
+        try:
+            d = query_consistency(args.work, args.queries)
+        except PramError as e:
+            sys.exit(f"error: {e}")
+        print("\n| keypoint vs projection of its 3D point | matches | median px | within radius | within 5 px | 90th pct px |")
+        print("|---|---|---|---|---|---|")
+        for key in ("reference", "query"):
+            v = d[key]
+            if len(v):
+                print(f"| {key} (GT pose) | {len(v):,} | {np.median(v):.2f} | {np.mean(v <= args.radius):.3f} "
+                      f"| {np.mean(v <= 5):.3f} | {np.percentile(v, 90):.1f} |")
+        if args.match_truth:
+            try:
+                queries = matched_labels(args.work, args.queries)
+            except PramError as e:
+                sys.exit(f"error: {e}")
+            zero = np.mean(np.concatenate([q["truth"] for q in queries]) == 0)
+            print(f"\nmatched labels: {len(queries)} queries, label-0 share {zero:.3f}\n")
+            print("| visibility neighbours | radius px | agreement with the matched labels | label-0 share |")
+            print("|---|---|---|---|")
+            for r in rule_agreement(args.work, queries, args.neighbors, args.radii):
+                print(f"| {r['neighbors'] or 'all points'} | {r['radius']:g} | {r['agreement']:.3f} | {r['zero_share']:.3f} |")
 
 
 if __name__ == "__main__":

@@ -124,8 +124,14 @@ def test_stats():
     m = make_map(np.random.default_rng(4))
     s = map_summary(m)
     assert s["landmarks"] == 5 and s["vrfs"] == 5 and s["points3d"] == 300
-    h = hierarchical_map_bytes(num_observations=1000, num_points=200, num_images=10, descriptor_dim=64)
-    assert h["local_features"] == 1000 * (4 + 128)
+    h = hierarchical_map_bytes(num_keypoints=3000, num_observations=1000, num_points=200, num_images=10,
+                               descriptor_dim=64)
+    assert h["keypoints"] == 3000 * 4  # every reference keypoint, registered or not
+    assert h["local_descriptors"] == 1000 * 128  # only those of the keypoints with a 3D point
     assert h["global_descriptors"] == 10 * 4096 * 2
     assert h["points3d"] == 200 * 24 + 1000 * 8
-    assert h["total"] == h["local_features"] + h["global_descriptors"] + h["points3d"]
+    assert h["total"] == h["keypoints"] + h["local_descriptors"] + h["global_descriptors"] + h["points3d"]
+    every = hierarchical_map_bytes(3000, 1000, 200, 10, 64, all_descriptors=True)
+    assert every["local_descriptors"] == 3000 * 128 and every["total"] == h["total"] + 2000 * 128
+    with pytest.raises(ValueError):
+        hierarchical_map_bytes(10, 11, 5, 1, 64)

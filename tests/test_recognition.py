@@ -13,6 +13,7 @@ from pram.config import TrainConfig
 from pram.features.base import Features
 from pram.recognition import (Recognizer, TrainingData, load_recognizer, loss_weights, recognition_precision,
                               recognizer_config, save_recognizer, train_recognizer, weighted_cross_entropy)
+from pram.recognition.model import predicted_labels
 from pram.recognition.precision import LabelledPoints, query_labels
 from pram.recognition.samples import IGNORE, BatchSampler, Sample, transfer_labels
 
@@ -75,7 +76,19 @@ def test_tiny_model_overfits_tiny_map(tmp_path):
     prob = model.predict(s.keypoints, s.descriptors, s.image_size)
     assert prob.shape == (len(s), 4) and np.allclose(prob.sum(1), 1, atol=1e-5)
     assert (prob.argmax(1) == s.labels).mean() > 0.95
+    assert (model.predict_labels(s.keypoints, s.descriptors, s.image_size) == s.labels).mean() > 0.95
+    assert model.config.train_label0_share == pytest.approx(10 / 50)  # 10 clutter of 50 keypoints per image
     assert (tmp_path / "training_curves.png").stat().st_size > 1000
+
+
+def test_predicted_labels_undo_the_loss_weights():
+    # r = 0.2: the loss raised the odds of 0 against a landmark by (1 - r) / r = 4
+    prob = np.array([[0.6, 0.3, 0.1], [0.9, 0.05, 0.05], [0.2, 0.1, 0.7]])
+    assert predicted_labels(prob, 0.2).tolist() == [1, 0, 2]  # 0.6 / 4 = 0.15 < 0.3; 0.9 / 4 > 0.05
+    assert predicted_labels(prob, 0.0).tolist() == [0, 0, 2]  # unknown share: plain argmax
+    assert predicted_labels(prob, 0.5).tolist() == [0, 0, 2]  # balanced data: unweighted
+    t = predicted_labels(torch.tensor(prob), 0.2)
+    assert t.tolist() == [1, 0, 2] and prob[0, 0] == 0.6  # input left alone
 
 
 def test_checkpoint_resumes(tmp_path):
@@ -134,6 +147,24 @@ def test_batch_sampler_masks_short_images():
     b = s.batch(torch.Generator().manual_seed(0), 4, 40, 40)
     if b["mask"] is not None:
         assert (b["labels"][~b["mask"]] == IGNORE).all()
+
+
+def test_batch_sampler_shift_and_rotation_move_the_whole_keypoint_set():
+    kp = np.array([[10, 10], [90, 10], [50, 70]], np.float32)
+    s = BatchSampler([Sample("a", kp, np.eye(3, 4, dtype=np.float32), (100, 80), np.array([1, 2, 0]))])
+    b = s.batch(torch.Generator().manual_seed(1), 8, 3, 3, rotation_deg=30, shift_range=0.2)
+    out, lab = b["keypoints"].numpy(), b["labels"].numpy()
+    moved = False
+    for o, lb in zip(out, lab):
+        o = o[np.argsort(lb)]  # labels 0, 1, 2 -> kp rows 2, 0, 1
+        ref = kp[[2, 0, 1]]
+        # rigid: pairwise distances kept, so labels still sit on their own keypoints' geometry
+        assert np.allclose(np.linalg.norm(o[:, None] - o[None], axis=-1),
+                           np.linalg.norm(ref[:, None] - ref[None], axis=-1), atol=1e-3)
+        moved |= not np.allclose(o, ref, atol=1.0)
+    assert moved
+    still = s.batch(torch.Generator().manual_seed(1), 2, 3, 3)["keypoints"].numpy()
+    assert all(np.allclose(np.sort(x, axis=0), np.sort(kp, axis=0)) for x in still)
 
 
 def test_transfer_labels_under_warp():

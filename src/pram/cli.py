@@ -62,6 +62,9 @@ def print_map_summary(summary: dict) -> None:
                 ("map bytes", f"{st['map_bytes']:,}"),
                 ("hierarchical map bytes", f"{st['hierarchical_map_bytes']:,}"),
                 ("map / hierarchical", f"{100 * st['map_bytes'] / max(st['hierarchical_map_bytes'], 1):.2f} %")]
+        if st.get("hierarchical_map_bytes_all_descriptors"):
+            rows.append(("map / hierarchical, every keypoint's descriptor",
+                         f"{100 * st['map_bytes'] / st['hierarchical_map_bytes_all_descriptors']:.2f} %"))
         _print_table(rows, title="landmark map:")
     _print_table([(k, _fmt_s(v)) for k, v in summary["timings_s"].items()], title="time per stage:")
 

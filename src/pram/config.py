@@ -60,8 +60,9 @@ class LandmarkConfig:
     # under 10 % of the hierarchical one with recall 0.74 (docs/benchmarks.md, pruning radius table).
     prune_radius_px: float = 5.0
     # lambda_o is taken as given for VGA images (640x480, diagonal 800 px, as 7Scenes); for other sizes it
-    # scales with the image diagonal so pruning keeps the same angular density. None: 25 px everywhere.
-    prune_reference_diagonal_px: float | None = None
+    # scales with the image diagonal so pruning keeps the same angular density (Strecha, 1536x1024:
+    # 11.5 px). None: prune_radius_px at every image size.
+    prune_reference_diagonal_px: float | None = 800.0
     descriptor_dim: int | None = None  # None: full dimension; fewer: truncated (ablation); 0: none
     # "auto" (docs/landmarks.md): the finest landmark count for which nearly every reference image
     # still sees >= auto_min_support points of a single landmark (enough for lambda_i PnP inliers).
@@ -84,6 +85,10 @@ class RecognizerConfig:
     dropout: float = 0.0
     descriptor_dim: int = 0  # filled from the features at training time
     num_classes: int = 0  # lambda_l + 1, filled from the map at training time
+    # Share of label-0 keypoints in the training data (filled at training time; 0: unknown). The
+    # weighted loss trains P(0) up by (1 - r) / r against the true frequencies; the predicted label
+    # divides that back out (see recognition.model.predicted_labels).
+    train_label0_share: float = 0.0
 
 
 # A "cpu" model sees far fewer steps than a GPU one, so it is narrow and shallow: the position MLP
@@ -111,6 +116,8 @@ class TrainConfig:
     max_keypoints: int = 512
     jitter_px: float = 1.0  # std of the keypoint jitter
     scale_range: float = 0.15  # keypoint coordinates scaled by 1 +- this around a random centre
+    shift_range: float = 0.0  # all keypoints of a sample shifted by up to this share of the image size
+    rotation_deg: float = 0.0  # and rotated by up to this about the image centre
     # photometric + homography copies per reference image, extracted once (7Scenes, 15 min: 2 copies
     # precision@1 0.548, recall 0.70; 4 copies 0.566-0.569, 0.72 in two runs; 17 s more extraction)
     num_augmented: int = 4
@@ -181,7 +188,12 @@ class BaselineConfig:
 @dataclass
 class EvalConfig:
     thresholds: tuple[tuple[float, float], ...] = ((0.05, 5.0), (0.25, 2.0), (0.5, 5.0), (5.0, 10.0))
-    recognition_radius_px: float = 3.0  # a query keypoint takes the label of a map point this close
+    # A query keypoint takes the label of a map point projecting this close. Not the keypoint noise
+    # alone: the query's GT pose and the map disagree too (7Scenes: matched keypoints lie a median
+    # 4.4 px from their points' projections, against 2.0 px in the reference images). Against labels
+    # made as the training labels are (the query matched to its 10 nearest reference images), the
+    # rule agrees on 61 % of keypoints at 3 px, 71 % at 5 px, 72 % at 6 px (docs/benchmarks.md).
+    recognition_radius_px: float = 5.0
     # ... among the points seen by this many reference images nearest to the query (0: all points)
     recognition_visibility_neighbors: int = 10
 

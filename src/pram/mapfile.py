@@ -239,12 +239,18 @@ def map_file_bytes(path: Path | str) -> int:
     return os.path.getsize(path)
 
 
-def hierarchical_map_bytes(num_observations: int, num_points: int, num_images: int, descriptor_dim: int) -> dict:
-    """Bytes a hierarchical map of the same reference images holds (see the constants above): the
-    keypoints with a 3D point and their local descriptors, one global descriptor per image, the 3D
-    points with their tracks. Returns the parts and their total."""
-    local = num_observations * (HLOC_KEYPOINT_BYTES + descriptor_dim * HLOC_DESCRIPTOR_ITEM_BYTES)
+def hierarchical_map_bytes(num_keypoints: int, num_observations: int, num_points: int, num_images: int,
+                           descriptor_dim: int, all_descriptors: bool = False) -> dict:
+    """Bytes a hierarchical map of the same reference images holds (see the constants above): every
+    reference keypoint (num_keypoints, xy), the local descriptors of the keypoints with a 3D point
+    (num_observations; of every keypoint with all_descriptors, as hloc's feature file really keeps
+    them), one global descriptor per image, the 3D points with their tracks. Returns the parts and
+    their total."""
+    if num_observations > num_keypoints:
+        raise ValueError(f"{num_observations} observations of 3D points but only {num_keypoints} keypoints")
+    keypoints = num_keypoints * HLOC_KEYPOINT_BYTES
+    desc = (num_keypoints if all_descriptors else num_observations) * descriptor_dim * HLOC_DESCRIPTOR_ITEM_BYTES
     glob = num_images * GLOBAL_DESCRIPTOR_DIM * GLOBAL_DESCRIPTOR_ITEM_BYTES
     points = num_points * POINT_XYZ_BYTES + num_observations * TRACK_ELEMENT_BYTES
-    return {"local_features": int(local), "global_descriptors": int(glob), "points3d": int(points),
-            "total": int(local + glob + points)}
+    return {"keypoints": int(keypoints), "local_descriptors": int(desc), "global_descriptors": int(glob),
+            "points3d": int(points), "total": int(keypoints + desc + glob + points)}

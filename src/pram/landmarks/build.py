@@ -21,7 +21,7 @@ from .. import PramError
 from ..config import LandmarkConfig
 from ..geometry import rotmat_to_qvec
 from ..io_utils import atomic_path, write_json
-from ..mapfile import HLOC_DESCRIPTOR_ITEM_BYTES, HLOC_KEYPOINT_BYTES, VRF_PARAMS, LandmarkMap, compute_landmarks_id, compute_map_id, hierarchical_map_bytes, map_file_bytes, save_map
+from ..mapfile import VRF_PARAMS, LandmarkMap, compute_landmarks_id, compute_map_id, hierarchical_map_bytes, map_file_bytes, save_map
 from .cluster import choose_num_landmarks, cluster_points, image_support
 from .covisibility import covisibility
 from .descriptors import point_descriptors, reduce_dimension
@@ -220,7 +220,7 @@ def build_landmark_map(models: dict[str, pycolmap.Reconstruction], features_path
             r = results[-1]
             logger.info("scene %s: %d points, %d filtered, %d kept, %d landmarks (up: %s)", scene, len(r["sd"].xyz),
                         len(r["fidx"]), len(r["kidx"]), r["num_landmarks"], r["up_method"])
-        # hloc keeps every keypoint of a reference image (its matcher needs them all), not only those with a point
+        # a hierarchical map keeps every keypoint of a reference image, not only those with a 3D point
         all_keypoints = sum(int(_feature_group(ff, n, scene)["keypoints"].shape[0])
                             for scene, r in zip(scenes, results) for n in r["sd"].image_names)
 
@@ -263,10 +263,7 @@ def build_landmark_map(models: dict[str, pycolmap.Reconstruction], features_path
     save_map(m, work / "map.h5")
     _write_point_labels(work / "point_labels.h5", results)
 
-    stats = _stats(m, results, work / "map.h5", full_dim or dim)
-    n_obs = sum(r["n_obs"] for r in results)
-    extra = (all_keypoints - n_obs) * (HLOC_KEYPOINT_BYTES + (full_dim or dim) * HLOC_DESCRIPTOR_ITEM_BYTES)
-    stats["hierarchical_map_bytes_all_keypoints"] = stats["hierarchical_map_bytes"] + int(extra)
+    stats = _stats(m, results, work / "map.h5", full_dim or dim, all_keypoints)
     stats["seconds"] = time.perf_counter() - t0
     try:
         from .viz import write_landmarks_html, write_topdown_png
@@ -289,11 +286,12 @@ def _write_point_labels(path: Path, results: list[dict]) -> None:
                 g.create_dataset("kept", data=r["kept"])
 
 
-def _stats(m: LandmarkMap, results: list[dict], map_path: Path, full_dim: int) -> dict:
+def _stats(m: LandmarkMap, results: list[dict], map_path: Path, full_dim: int, num_keypoints: int) -> dict:
     n_obs = sum(r["n_obs"] for r in results)
     n_pts = sum(len(r["sd"].xyz) for r in results)
     n_img = sum(len(r["sd"].image_names) for r in results)
-    hier = hierarchical_map_bytes(n_obs, n_pts, n_img, full_dim)
+    hier = hierarchical_map_bytes(num_keypoints, n_obs, n_pts, n_img, full_dim)
+    hier_all = hierarchical_map_bytes(num_keypoints, n_obs, n_pts, n_img, full_dim, all_descriptors=True)
     map_bytes = map_file_bytes(map_path)
     per_scene = {}
     for r in results:
@@ -315,7 +313,11 @@ def _stats(m: LandmarkMap, results: list[dict], map_path: Path, full_dim: int) -
         "landmarks": m.num_landmarks, "vrfs": int(len(m.vrf_qvec)), "points3d_reconstructed": n_pts,
         "points3d_filtered": filtered, "points3d_kept": kept, "map_bytes": map_bytes,
         "hierarchical_map_bytes": hier["total"], "ratio": map_bytes / hier["total"] if hier["total"] else None,
-        "hierarchical_map_parts": hier, "pruned_share": 1 - kept / filtered if filtered else 0.0,
+        "hierarchical_map_parts": hier,
+        # what hloc's feature file really holds (a descriptor for every keypoint), the paper's baseline
+        "hierarchical_map_bytes_all_descriptors": hier_all["total"],
+        "ratio_all_descriptors": map_bytes / hier_all["total"] if hier_all["total"] else None,
+        "pruned_share": 1 - kept / filtered if filtered else 0.0,
         "map_id": m.map_id, "landmarks_id": m.landmarks_id, "feature_name": m.feature_name, "descriptor_dim": m.descriptor_dim,
         "reference_images": n_img, "scenes": per_scene,
     }

@@ -132,6 +132,25 @@ class Recognizer(nn.Module):
         self.train(was_training)
         return prob.float().cpu().numpy()
 
+    def predict_labels(self, keypoints: np.ndarray, descriptors: np.ndarray, image_size: tuple[int, int]
+                       ) -> np.ndarray:
+        """One image -> the predicted label of each keypoint (0..L), see predicted_labels."""
+        return predicted_labels(self.predict(keypoints, descriptors, image_size), self.config.train_label0_share)
+
+
+def predicted_labels(probabilities: np.ndarray | torch.Tensor, label0_share: float = 0.0) -> np.ndarray | torch.Tensor:
+    """The label of each keypoint (the argmax of the true-frequency posterior) from the recognizer's
+    probabilities (N, L+1). The paper's loss weights label 0 by 1 - r and the landmarks by r (r = the
+    label-0 share of the training keypoints), which scales the model's odds of 0 against any
+    landmark by (1 - r) / r; the label that is most often right undoes that. Parameter-free; the
+    localizer's outlier test (lambda_s on P(0)) keeps the raw probabilities, as in the paper."""
+    if not 0.0 < label0_share < 1.0 or len(probabilities) == 0:
+        return probabilities.argmax(-1)
+    scale = label0_share / (1.0 - label0_share)
+    p = probabilities.clone() if isinstance(probabilities, torch.Tensor) else np.array(probabilities, copy=True)
+    p[..., 0] = p[..., 0] * scale
+    return p.argmax(-1)
+
 
 def count_parameters(model: nn.Module) -> int:
     return sum(p.numel() for p in model.parameters())

@@ -25,6 +25,7 @@ import numpy as np
 from .. import PramError
 from ..features.base import Features
 from ..geometry import camera_center
+from .model import predicted_labels
 
 
 @dataclass
@@ -59,14 +60,12 @@ class LabelledPoints:
         keep = self.scene == i
         return self.xyz[keep], self.labels[keep]
 
-    def visible_from(self, scene: str | int | None, R: np.ndarray, t: np.ndarray, neighbors: int = 10,
-                     max_angle_deg: float = 60.0, exclude_view: int | None = None
-                     ) -> tuple[np.ndarray, np.ndarray]:
-        """Points observed by the `neighbors` reference images nearest to the camera (R, t) whose
-        viewing directions are within max_angle_deg of its own (exclude_view: a view not to use, for
-        a leave-one-out check); every point of the scene when neighbors is 0 or no views are known."""
-        if neighbors <= 0 or self.views is None:
-            return self.of_scene(scene)
+    def nearest_views(self, scene: str | int | None, R: np.ndarray, t: np.ndarray, neighbors: int = 10,
+                      max_angle_deg: float = 60.0, exclude_view: int | None = None) -> list[int]:
+        """Indices into `views` of the `neighbors` reference images nearest to the camera (R, t) whose
+        viewing directions are within max_angle_deg of its own (exclude_view: one not to use)."""
+        if self.views is None:
+            return []
         i = self._scene_index(scene)
         v = self.views
         R = np.asarray(R, np.float64)
@@ -78,10 +77,19 @@ class LabelledPoints:
         dist[far] = np.inf
         if exclude_view is not None:
             dist[exclude_view] = np.inf
-        near = [j for j in np.argsort(dist, kind="stable")[:neighbors] if np.isfinite(dist[j])]
+        return [int(j) for j in np.argsort(dist, kind="stable")[:neighbors] if np.isfinite(dist[j])]
+
+    def visible_from(self, scene: str | int | None, R: np.ndarray, t: np.ndarray, neighbors: int = 10,
+                     max_angle_deg: float = 60.0, exclude_view: int | None = None
+                     ) -> tuple[np.ndarray, np.ndarray]:
+        """Points observed by the nearest reference images (see nearest_views); every point of the
+        scene when neighbors is 0 or no views are known."""
+        if neighbors <= 0 or self.views is None:
+            return self.of_scene(scene)
+        near = self.nearest_views(scene, R, t, neighbors, max_angle_deg, exclude_view)
         if not near:
             return np.zeros((0, 3)), np.zeros(0, np.int64)
-        idx = np.unique(np.concatenate([v.points[j] for j in near]))
+        idx = np.unique(np.concatenate([self.views.points[j] for j in near]))
         return self.xyz[idx], self.labels[idx]
 
     @classmethod
@@ -162,7 +170,8 @@ def recognition_precision(model: Any, points: LabelledPoints | Any, query_featur
     gt = query_labels(f.keypoints, xyz, lab, K, R, t, f.image_size, radius_px)
     if probabilities is None:
         probabilities = model.predict(f.keypoints, f.descriptors, f.image_size)
-    pred = probabilities.argmax(1) if len(gt) else np.zeros(0, np.int64)
+    share = float(getattr(getattr(model, "config", None), "train_label0_share", 0.0))
+    pred = predicted_labels(probabilities, share) if len(gt) else np.zeros(0, np.int64)
     ok = pred == gt
     lab_mask = gt > 0
     return {"keypoints": int(len(gt)), "labelled": int(lab_mask.sum()), "correct": int(ok.sum()),

@@ -307,7 +307,8 @@ class BatchSampler:
         self.num_samples = len(samples)
 
     def batch(self, gen: torch.Generator, batch_size: int, min_kpts: int, max_kpts: int,
-              jitter_px: float = 0.0, scale_range: float = 0.0) -> dict[str, torch.Tensor]:
+              jitter_px: float = 0.0, scale_range: float = 0.0, shift_range: float = 0.0,
+              rotation_deg: float = 0.0) -> dict[str, torch.Tensor]:
         ids = torch.randint(self.num_samples, (batch_size,), generator=gen)
         n = int(torch.randint(min_kpts, max_kpts + 1, (1,), generator=gen))
         n = min(n, int(self.counts[ids].max()))
@@ -329,6 +330,13 @@ class BatchSampler:
             s = 1 + (torch.rand(batch_size, 1, 1, generator=gen) * 2 - 1) * scale_range
             ctr = torch.rand(batch_size, 1, 2, generator=gen) * size[:, None]
             kpts = ctr + (kpts - ctr) * s
+        if rotation_deg > 0:  # in-plane rotation about the image centre
+            a = torch.deg2rad((torch.rand(batch_size, generator=gen) * 2 - 1) * rotation_deg)
+            rot = torch.stack([torch.stack([a.cos(), -a.sin()], -1), torch.stack([a.sin(), a.cos()], -1)], -2)
+            ctr = size[:, None] / 2
+            kpts = ctr + (kpts - ctr) @ rot.transpose(1, 2)
+        if shift_range > 0:  # the whole keypoint set moves, as under a small camera pan
+            kpts = kpts + (torch.rand(batch_size, 1, 2, generator=gen) * 2 - 1) * shift_range * size[:, None]
         if jitter_px > 0:
             kpts = kpts + torch.randn(kpts.shape, generator=gen) * jitter_px
         labels = self.labels[idx].masked_fill(~mask, IGNORE)

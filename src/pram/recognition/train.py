@@ -22,7 +22,7 @@ from tqdm import tqdm
 from .. import PramError
 from ..config import TrainConfig
 from ..io_utils import atomic_path, write_json
-from .model import Recognizer, count_parameters, recognizer_config, save_recognizer
+from .model import Recognizer, count_parameters, predicted_labels, recognizer_config, save_recognizer
 from .samples import IGNORE, BatchSampler, Sample, TrainingData, training_data
 
 logger = logging.getLogger("pram")
@@ -52,6 +52,13 @@ def weighted_cross_entropy(logits: torch.Tensor, labels: torch.Tensor, label_smo
     return (loss_weights(labels) * ce).sum() / labels.numel()
 
 
+def label0_share(samples: list[Sample]) -> float:
+    """Share of label 0 among the known labels of the training samples (the r of the loss weights)."""
+    zero = sum(int((s.labels == 0).sum()) for s in samples)
+    known = sum(int((s.labels != IGNORE).sum()) for s in samples)
+    return round(zero / known, 6) if known else 0.0
+
+
 def lr_factor(progress: float, warmup: float, final: float) -> float:
     if progress < warmup:
         return max(progress / warmup, 0.01)
@@ -64,7 +71,7 @@ def evaluate_samples(model: Recognizer, samples: list[Sample]) -> dict[str, floa
     """Precision@1 over the known-label keypoints of samples (all of them, and labelled ones only)."""
     correct = total = correct_l = total_l = 0
     for s in samples:
-        pred = model.predict(s.keypoints, s.descriptors, s.image_size).argmax(1)
+        pred = model.predict_labels(s.keypoints, s.descriptors, s.image_size)
         known = s.labels != IGNORE
         ok = (pred == s.labels) & known
         correct += int(ok.sum())
@@ -113,7 +120,8 @@ def train_recognizer(work: Path | str, preset: str = "cpu", max_minutes: float |
         raise PramError(f"training data has {data.num_classes} classes, the map {num_landmarks + 1}")
 
     torch.manual_seed(cfg.seed)
-    mcfg = recognizer_config(preset, data.descriptor_dim, data.num_classes, **(model_overrides or {}))
+    mcfg = recognizer_config(preset, data.descriptor_dim, data.num_classes,
+                             **{"train_label0_share": label0_share(data.train), **(model_overrides or {})})
     model = Recognizer(mcfg).to(device)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     gen = torch.Generator().manual_seed(cfg.seed)
@@ -184,7 +192,7 @@ def train_recognizer(work: Path | str, preset: str = "cpu", max_minutes: float |
         for g in opt.param_groups:
             g["lr"] = lr
         b = sampler.batch(gen, cfg.batch_size, cfg.min_keypoints, cfg.max_keypoints, cfg.jitter_px,
-                          cfg.scale_range)
+                          cfg.scale_range, cfg.shift_range, cfg.rotation_deg)
         logits = model(b["keypoints"], b["descriptors"], b["image_size"], b["mask"])
         loss = weighted_cross_entropy(logits, b["labels"], cfg.label_smoothing)
         opt.zero_grad(set_to_none=True)
@@ -194,7 +202,8 @@ def train_recognizer(work: Path | str, preset: str = "cpu", max_minutes: float |
         opt.step()
         with torch.no_grad():
             known = b["labels"] != IGNORE
-            prec = float(((logits.argmax(-1) == b["labels"]) & known).sum() / known.sum().clamp(min=1))
+            pred = predicted_labels(logits.softmax(-1), mcfg.train_label0_share)
+            prec = float(((pred == b["labels"]) & known).sum() / known.sum().clamp(min=1))
         loss_v = loss.item()
         ema_loss = loss_v if ema_loss is None else 0.9 * ema_loss + 0.1 * loss_v
         ema_prec = prec if ema_prec is None else 0.9 * ema_prec + 0.1 * prec
