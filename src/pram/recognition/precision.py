@@ -1,15 +1,16 @@
 """Recognition precision@1 on query keypoints (paper Sec. 4, Table "recognition"). EVALUATION ONLY.
 
 Ground truth of a query keypoint, from the query's GT pose: the landmark of the nearest labelled map
-3D point projecting within `radius_px` (EvalConfig.recognition_radius_px = 3) and in front of the
+3D point projecting within `radius_px` (EvalConfig.recognition_radius_px = 5) and in front of the
 camera, else 0. Only points the query can see take part: without depth, a point counts as visible when
 one of the `visibility_neighbors` (EvalConfig, 10) reference images nearest to the query (viewing
-directions within 60 degrees) observes it; 0 uses every point, occluded ones included. Checked against
-the known labels of the reference images themselves (each labelled from its neighbours, itself left
-out): on 7Scenes the labelling agrees with them on 77.0 % of keypoints with every point and 85.4 %
-with the visible ones (docs/benchmarks.md). The paper reports #correct keypoints / #all keypoints, so
-`precision_at_1` counts every keypoint (label-0 ones included); `precision_at_1_labelled` counts only
-keypoints with a GT landmark.
+directions within 60 degrees) observes it; 0 uses every point, occluded ones included. The rule was
+checked against labels made as the training labels are (the query matched to its nearest reference
+images, `benchmarks/labelling.py --match-truth`): on 7Scenes it agrees with them on 61 % of keypoints
+at 3 px and 71 % at 5 px, because the query GT poses and the map disagree by a few pixels. The paper
+reports #correct keypoints / #all keypoints, so `precision_at_1` counts every keypoint (label-0 ones
+included), with the recognizer's predicted label (`model.predicted_labels`); `precision_at_1_labelled`
+counts only keypoints with a GT landmark.
 
 The labelled points should be all points that label training keypoints (WORK/sfm + point_labels.h5,
 pruned ones included, see `labelled_points`): the pruned map alone would leave most keypoints at 0.
@@ -135,7 +136,7 @@ def labelled_points(work: Path | str) -> LabelledPoints:
 
 
 def query_labels(keypoints: np.ndarray, xyz: np.ndarray, labels: np.ndarray, K: np.ndarray, R: np.ndarray,
-                 t: np.ndarray, image_size: tuple[int, int], radius_px: float = 3.0) -> np.ndarray:
+                 t: np.ndarray, image_size: tuple[int, int], radius_px: float = 5.0) -> np.ndarray:
     """GT label of each keypoint (OpenCV pixel convention, K in the same convention)."""
     from scipy.spatial import cKDTree
     out = np.zeros(len(keypoints), np.int64)
@@ -159,7 +160,7 @@ def query_labels(keypoints: np.ndarray, xyz: np.ndarray, labels: np.ndarray, K: 
 
 def recognition_precision(model: Any, points: LabelledPoints | Any, query_features: Features, K: np.ndarray,
                           R: np.ndarray, t: np.ndarray, scene: str | int | None = None,
-                          radius_px: float = 3.0, probabilities: np.ndarray | None = None,
+                          radius_px: float = 5.0, probabilities: np.ndarray | None = None,
                           visibility_neighbors: int = 10) -> dict[str, Any]:
     """Precision@1 of one query. points: LabelledPoints or a LandmarkMap; K, R, t: the query's GT
     intrinsics and world->camera pose; probabilities: the model's output if already computed."""
