@@ -65,6 +65,11 @@ def agreement(work: Path, neighbors: list[int], radius: float) -> dict[int, dict
                 "keypoints": c["total"]} for n, c in counts.items()}
 
 
+def _plain(ds, name: str) -> str:
+    """A reference image's name in its dataset (multi-scene models prefix it with the scene)."""
+    return name[len(ds.prefix):] if ds.prefix and name.startswith(ds.prefix) else name
+
+
 def query_consistency(work: Path, dataset_paths: list[Path], min_score: float = 0.5) -> dict[str, np.ndarray]:
     """Distances (px) between matched keypoints and the projection of their 3D point: 'query' under
     the queries' GT poses, 'reference' under the reference images' own poses."""
@@ -81,26 +86,25 @@ def query_consistency(work: Path, dataset_paths: list[Path], min_score: float = 
     out: dict[str, list[float]] = {"query": [], "reference": []}
     for ds in datasets:
         rec = pycolmap.Reconstruction(str(models[ds.name] if ds.name in models else next(iter(models.values()))))
-        images = {im.name: im for im in rec.images.values()}
-        names = [n for n in images if n in ds.poses]
-        centers = np.array([camera_center(ds.poses[n].R, ds.poses[n].t) for n in names])
-        feat_name = (lambda n: n) if len(datasets) == 1 else (lambda n: f"{ds.name}/{n}")
+        images = {im.name: im for im in rec.images.values()}  # names as in features.h5
+        names = [n for n in images if _plain(ds, n) in ds.poses]
+        centers = np.array([camera_center(ds.poses[_plain(ds, n)].R, ds.poses[_plain(ds, n)].t) for n in names])
         for q in ds.queries:
             if q not in ds.poses:
                 continue
             pq = ds.poses[q]
             ref = names[int(np.argmin(np.linalg.norm(centers - camera_center(pq.R, pq.t), axis=1)))]
             fq = loc.extractor.extract(ds.read_image(q))
-            fr = read_features(work / "features.h5", feat_name(ref))
+            fr = read_features(work / "features.h5", ref)
             idx = np.asarray(loc.matcher.match(fq, fr).indices).reshape(-1, 2)
-            img, pr = images[ref], ds.poses[ref]
+            img, pr, cam = images[ref], ds.poses[_plain(ds, ref)], ds.cameras[_plain(ds, ref)]
             for a, b in idx:
                 p2d = img.points2D[int(b)]
                 if not p2d.has_point3D():
                     continue
                 X = rec.points3D[p2d.point3D_id].xyz
                 for key, pose, K, kp in (("query", pq, ds.cameras[q].K, fq.keypoints[a]),
-                                         ("reference", pr, ds.cameras[ref].K, fr.keypoints[b])):
+                                         ("reference", pr, cam.K, fr.keypoints[b])):
                     x = K @ (pose.R @ X + pose.t)
                     out[key].append(float(np.linalg.norm(x[:2] / x[2] - kp)))
     return {k: np.asarray(v) for k, v in out.items()}
@@ -132,13 +136,13 @@ def matched_labels(work: Path, dataset_paths: list[Path], num_views: int = 10) -
             votes: list[dict[int, int]] = [{} for _ in range(len(fq))]
             for j in points.nearest_views(scene, pq.R, pq.t, num_views):
                 name = views.names[j]
-                s = samples.get(name) or samples.get(f"{ds.name}/{name}")
-                if s is None or name not in ds.poses:
+                s, plain = samples.get(name), _plain(ds, name)
+                if s is None or plain not in ds.poses:
                     continue
                 idx = np.asarray(loc.matcher.match(fq, sample_features(s)).indices).reshape(-1, 2)
                 if not len(idx):
                     continue
-                F = fundamental_from_poses(ds.cameras[name], ds.poses[name], ds.cameras[q], pq)
+                F = fundamental_from_poses(ds.cameras[plain], ds.poses[plain], ds.cameras[q], pq)
                 ok = sampson_distance(F, s.keypoints[idx[:, 1]] + 0.5, fq.keypoints[idx[:, 0]] + 0.5) <= epipolar_px
                 for a, b in idx[ok]:
                     label = int(s.labels[b])

@@ -116,8 +116,10 @@ class TrainConfig:
     max_keypoints: int = 512
     jitter_px: float = 1.0  # std of the keypoint jitter
     scale_range: float = 0.15  # keypoint coordinates scaled by 1 +- this around a random centre
-    shift_range: float = 0.0  # all keypoints of a sample shifted by up to this share of the image size
-    rotation_deg: float = 0.0  # and rotated by up to this about the image centre
+    # all keypoints of a sample shifted by up to this share of the image size and rotated by up to
+    # this about the image centre (7Scenes, 0.1 and 10 deg: no gain within the run-to-run spread)
+    shift_range: float = 0.0
+    rotation_deg: float = 0.0
     # photometric + homography copies per reference image, extracted once (7Scenes, 15 min: 2 copies
     # precision@1 0.548, recall 0.70; 4 copies 0.566-0.569, 0.72 in two runs; 17 s more extraction)
     num_augmented: int = 4
@@ -190,7 +192,7 @@ class EvalConfig:
     thresholds: tuple[tuple[float, float], ...] = ((0.05, 5.0), (0.25, 2.0), (0.5, 5.0), (5.0, 10.0))
     # A query keypoint takes the label of a map point projecting this close. Not the keypoint noise
     # alone: the query's GT pose and the map disagree too (7Scenes: matched keypoints lie a median
-    # 4.4 px from their points' projections, against 2.0 px in the reference images). Against labels
+    # 4.0 px from their points' projections, against 1.9 px in the reference images). Against labels
     # made as the training labels are (the query matched to its 10 nearest reference images), the
     # rule agrees on 61 % of keypoints at 3 px, 71 % at 5 px, 72 % at 6 px (docs/benchmarks.md).
     recognition_radius_px: float = 5.0
