@@ -1,4 +1,4 @@
-"""benchmarks/compare.py and benchmarks/ablation.py end to end on a tiny generated scene."""
+"""benchmarks/compare.py, ablation.py and labelling.py end to end on a tiny generated scene."""
 from __future__ import annotations
 
 import importlib.util
@@ -6,6 +6,7 @@ import json
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -67,3 +68,24 @@ def test_ablation_rows_reuse_or_retrain_as_their_switch_needs(tiny_scene, tmp_pa
     assert json.loads((work / "row_04.json").read_text())["training_s"] == 0
     # SIFT + NN cannot match coordinates alone: that row says so instead of stopping the table
     assert "not possible" in table[8] and "learned matcher" in table[8]
+
+
+def test_labelling_checks_the_precision_labels_on_a_tiny_run(tiny_scene, tmp_path):
+    from pram.run import run_pram
+    labelling = _script("labelling")
+    work = tmp_path / "w"
+    run_pram([tiny_scene], work, features="sift", max_minutes=0.05)
+    agree = labelling.agreement(work, [0, 10], 3.0)
+    assert set(agree) == {0, 10} and all(0 < r["agreement"] <= 1 for r in agree.values())
+    d = labelling.query_consistency(work, [tiny_scene], min_score=0.0)
+    assert len(d["query"]) == len(d["reference"]) > 0
+    # rendered images with exact poses: both sides reproject within a few pixels
+    assert np.median(d["reference"]) < 1.5 and np.median(d["query"]) < 1.5
+    queries = labelling.matched_labels(work, [tiny_scene])
+    assert len(queries) == 3 and any((q["truth"] > 0).any() for q in queries)
+    rows = labelling.rule_agreement(work, queries, [0, 10], [1.0, 5.0])
+    assert [(r["neighbors"], r["radius"]) for r in rows] == [(0, 1.0), (0, 5.0), (10, 1.0), (10, 5.0)]
+    assert all(0 <= r["agreement"] <= 1 and 0 <= r["zero_share"] <= 1 for r in rows)
+    # a wider radius labels more keypoints; with exact GT poses a tight one agrees better
+    assert rows[1]["zero_share"] <= rows[0]["zero_share"]
+    assert rows[0]["agreement"] > rows[1]["agreement"]
