@@ -76,24 +76,28 @@ def query_consistency(work: Path, dataset_paths: list[Path], min_score: float = 
     import pycolmap
     from pram.datasets.layout import load_datasets
     from pram.features.io import read_features
-    from pram.geometry import camera_center
     from pram.localization.localizer import Localizer
+    from pram.recognition.precision import labelled_points
     from pram.recognition.samples import scene_models
     loc = Localizer.from_work(work)
     loc.matcher.min_score = min_score
     datasets = load_datasets(dataset_paths)
     models = scene_models(work)
+    points = labelled_points(work)
     out: dict[str, list[float]] = {"query": [], "reference": []}
     for ds in datasets:
+        scene = ds.name if len(datasets) > 1 else None
         rec = pycolmap.Reconstruction(str(models[ds.name] if ds.name in models else next(iter(models.values()))))
         images = {im.name: im for im in rec.images.values()}  # names as in features.h5
-        names = [n for n in images if _plain(ds, n) in ds.poses]
-        centers = np.array([camera_center(ds.poses[_plain(ds, n)].R, ds.poses[_plain(ds, n)].t) for n in names])
         for q in ds.queries:
             if q not in ds.poses:
                 continue
             pq = ds.poses[q]
-            ref = names[int(np.argmin(np.linalg.norm(centers - camera_center(pq.R, pq.t), axis=1)))]
+            # the nearest camera centre, whatever its viewing direction
+            near = points.nearest_views(scene, pq.R, pq.t, 1, max_angle_deg=180.0)
+            if not near or _plain(ds, points.views.names[near[0]]) not in ds.poses:
+                continue
+            ref = points.views.names[near[0]]
             fq = loc.extractor.extract(ds.read_image(q))
             fr = read_features(work / "features.h5", ref)
             idx = np.asarray(loc.matcher.match(fq, fr).indices).reshape(-1, 2)
