@@ -18,7 +18,7 @@ from pram.landmarks.covisibility import covisibility
 from pram.landmarks.descriptors import medoid_index, point_descriptors
 from pram.landmarks.filter import filter_points, variance_share
 from pram.landmarks.ground import estimate_up, project_to_ground
-from pram.landmarks.prune import make_projector, prune_landmark
+from pram.landmarks.prune import make_projector, prune_landmark, prune_landmark_to_coverage, radius_steps
 from pram.landmarks.vrf import image_order, landmark_image_counts, select_vrfs
 from pram.mapfile import load_map
 
@@ -204,6 +204,16 @@ def test_pruning_removes_exactly_the_overlapping_points():
     keep3 = prune_landmark(xyz3, [seen1, seen2, np.array([10])], [p1, p2, p3], radius=25.0)
     assert np.nonzero(~keep3)[0].tolist() == [5, 7, 10]
 
+    # the smallest radius after which F1 (keeps its 5 points) observes the asked share of the kept
+    radii = [5.0, 15.0, 25.0]
+    for share, want_r, want_kept in ((0.5, 5.0, 10), (0.55, 15.0, 9), (0.6, 25.0, 8), (0.7, 25.0, 8)):
+        k, r = prune_landmark_to_coverage(xyz, [seen1, seen2], [p1, p2], radii, share)
+        assert (r, int(k.sum())) == (want_r, want_kept), share
+    assert np.array_equal(prune_landmark_to_coverage(xyz, [seen1, seen2], [p1, p2], radii, 0.6)[0], keep)
+    steps = radius_steps(5.0, 25.0)
+    assert steps[0] == 5.0 and steps[-1] == 25.0 and np.allclose(np.diff(steps[:-1]) / steps[:-2], 0.25)
+    assert radius_steps(5.0, 5.0) == [5.0]
+
 
 # ---------------------------------------------------------------------------------------------
 # full build on a synthetic reconstruction
@@ -289,6 +299,8 @@ def test_build_landmark_map_multi_scene(tmp_path):
     assert m.descriptors.dtype == np.float16 and m.descriptors.shape == (m.num_points, 32)
     for s in stats["scenes"].values():
         assert s["vrf_coverage_kept_min"] >= 0.5
+        assert 5.0 <= s["prune_radius_px_min"] <= s["prune_radius_px_median"] <= s["prune_radius_px_max"] <= 25.0
+    assert stats["vrf_coverage_kept_min"] == min(s["vrf_coverage_kept_min"] for s in stats["scenes"].values())
     # the up direction of the rotated scene was found
     assert np.allclose(stats["scenes"]["a"]["up"], rot([1, 2, 0.5], 50) @ [0, 0, 1], atol=0.02)
     assert stats["map_bytes"] == (work / "map.h5").stat().st_size

@@ -59,6 +59,8 @@ def print_map_summary(summary: dict) -> None:
         rows = [("landmarks", str(st["landmarks"])), ("VRFs", str(st["vrfs"])),
                 ("3D points (reconstructed / filtered / kept)",
                  f"{st['points3d_reconstructed']} / {st['points3d_filtered']} / {st['points3d_kept']}"),
+                ("pruned", f"{100 * st.get('pruned_share', 0):.1f} % of the filtered points"),
+                ("VRF observes (min over landmarks)", f"{100 * st.get('vrf_coverage_kept_min', 0):.0f} % of its points"),
                 ("map bytes", f"{st['map_bytes']:,}"),
                 ("hierarchical map bytes", f"{st['hierarchical_map_bytes']:,}"),
                 ("map / hierarchical", f"{100 * st['map_bytes'] / max(st['hierarchical_map_bytes'], 1):.2f} %")]

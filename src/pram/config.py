@@ -63,6 +63,12 @@ class LandmarkConfig:
     # scales with the image diagonal so pruning keeps the same angular density (Strecha, 1536x1024:
     # 11.5 px). None: prune_radius_px at every image size.
     prune_reference_diagonal_px: float | None = 800.0
+    # Paper Sec. 3.2: a VRF should observe the major part of its landmark's points. Pruning keeps every
+    # point of the VRF, so a larger radius raises that share; per landmark, the radius grows (x1.25
+    # steps, up to prune_max_radius_px, scaled like prune_radius_px) until the VRF observes at least
+    # this share of the kept points. 0: one radius for all.
+    prune_min_vrf_coverage: float = 0.5
+    prune_max_radius_px: float = 25.0  # the paper's lambda_o
     descriptor_dim: int | None = None  # None: full dimension; fewer: truncated (ablation); 0: none
     # "auto" (docs/landmarks.md): the finest landmark count for which nearly every reference image
     # still sees >= auto_min_support points of a single landmark (enough for lambda_i PnP inliers).

@@ -27,8 +27,8 @@ from .covisibility import covisibility
 from .descriptors import point_descriptors, reduce_dimension
 from .filter import filter_points
 from .ground import estimate_up, project_to_ground
-from .prune import make_projector, prune_landmark
-from .vrf import image_order, landmark_image_counts, select_vrfs
+from .prune import make_projector, prune_landmark_to_coverage, radius_steps
+from .vrf import image_order, landmark_image_counts, select_vrfs, vrf_coverage
 
 logger = logging.getLogger("pram")
 
@@ -155,9 +155,13 @@ def build_scene(scene: str, rec: pycolmap.Reconstruction, ff: h5py.File, cfg: La
     vrf = select_vrfs(counts)
 
     kept = np.ones(len(fidx), dtype=bool)
+    radii_used = np.zeros(K)
     if cfg.prune:
         projectors = [make_projector(c, R, t) for c, R, t in zip(sd.cameras, sd.R, sd.t)]
         radius = prune_radius(cfg, sd.cameras)
+        radii = [radius]
+        if cfg.prune_min_vrf_coverage > 0 and cfg.prune_radius_px > 0:
+            radii = radius_steps(radius, radius * cfg.prune_max_radius_px / cfg.prune_radius_px)
         lab_of_obs = labels[f_obs_point]
         for lab in tqdm(range(K), desc=f"pruning {scene}", unit="landmark", leave=False):
             pts = np.nonzero(labels == lab)[0]
@@ -166,8 +170,9 @@ def build_scene(scene: str, rec: pycolmap.Reconstruction, ff: h5py.File, cfg: La
             m = lab_of_obs == lab
             op, oi = f_obs_point[m], f_obs_image[m]
             image_points = [np.unique(local[op[oi == i]]) for i in orders[lab]]
-            keep_local = prune_landmark(sd.xyz[fidx[pts]], image_points, [projectors[i] for i in orders[lab]],
-                                        radius)
+            keep_local, radii_used[lab] = prune_landmark_to_coverage(
+                sd.xyz[fidx[pts]], image_points, [projectors[i] for i in orders[lab]], radii,
+                cfg.prune_min_vrf_coverage)
             kept[pts] = keep_local
 
     kidx = fidx[kept]  # sorted indices into sd
@@ -178,11 +183,8 @@ def build_scene(scene: str, rec: pycolmap.Reconstruction, ff: h5py.File, cfg: La
     ksel = np.isin(sd.obs_point, kidx)
     k_obs_point, k_obs_image = np.searchsorted(kidx, sd.obs_point[ksel]), sd.obs_image[ksel]
     kept_counts = landmark_image_counts(labels[kept], k_obs_point, k_obs_image, K, I)
-    n_f = np.bincount(labels, minlength=K)
-    n_k = np.bincount(labels[kept], minlength=K)
-    rows = np.arange(K)
-    cov_f = counts[rows, vrf] / np.maximum(n_f, 1)
-    cov_k = kept_counts[rows, vrf] / np.maximum(n_k, 1)
+    cov_f = vrf_coverage(labels, counts, vrf)
+    cov_k = vrf_coverage(labels[kept], kept_counts, vrf)
     support_k = image_support(labels[kept], k_obs_point, k_obs_image, I)
     # in view: share of the kept points that project into the VRF (in front, inside the image), i.e.
     # what landmark-wise matching can use, whether or not the VRF image itself detected them
@@ -198,7 +200,7 @@ def build_scene(scene: str, rec: pycolmap.Reconstruction, ff: h5py.File, cfg: La
     return dict(
         scene=scene, sd=sd, up=up, up_method=up_method, labels=labels, fidx=fidx, kept=kept, kidx=kidx,
         desc=desc, vrf=vrf, vrf_fields=vrf_f, counts=counts, num_landmarks=K, requested=n_req, trials=trials,
-        cov_f=cov_f, cov_k=cov_k, in_view_k=in_view_k, support_k=support_k, n_obs=n_obs, xy=xy)
+        radii_used=radii_used, cov_f=cov_f, cov_k=cov_k, in_view_k=in_view_k, support_k=support_k, n_obs=n_obs, xy=xy)
 
 
 def build_landmark_map(models: dict[str, pycolmap.Reconstruction], features_path: Path, work: Path,
@@ -305,6 +307,9 @@ def _stats(m: LandmarkMap, results: list[dict], map_path: Path, full_dim: int, n
             "vrf_in_view_kept_min": float(r["in_view_k"].min()),
             "vrf_in_view_kept_median": float(np.median(r["in_view_k"])),
             "images_with_support_64": float(np.mean(r["support_k"] >= 64)),
+            "prune_radius_px_min": float(r["radii_used"].min()),
+            "prune_radius_px_median": float(np.median(r["radii_used"])),
+            "prune_radius_px_max": float(r["radii_used"].max()),
             "auto_trials": r["trials"],
         }
     filtered = sum(len(r["fidx"]) for r in results)
@@ -318,6 +323,9 @@ def _stats(m: LandmarkMap, results: list[dict], map_path: Path, full_dim: int, n
         "hierarchical_map_bytes_all_descriptors": hier_all["total"],
         "ratio_all_descriptors": map_bytes / hier_all["total"] if hier_all["total"] else None,
         "pruned_share": 1 - kept / filtered if filtered else 0.0,
+        # over every landmark of every scene: the share of its kept points its VRF observes / has in view
+        "vrf_coverage_kept_min": min(float(r["cov_k"].min()) for r in results),
+        "vrf_in_view_kept_min": min(float(r["in_view_k"].min()) for r in results),
         "map_id": m.map_id, "landmarks_id": m.landmarks_id, "feature_name": m.feature_name, "descriptor_dim": m.descriptor_dim,
         "reference_images": n_img, "scenes": per_scene,
     }

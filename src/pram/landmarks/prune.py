@@ -70,3 +70,26 @@ def prune_landmark(xyz: np.ndarray, image_points: Sequence[np.ndarray], projecto
                 tree = cKDTree(uv[valid])
         trees.append(tree)
     return keep
+
+
+def radius_steps(radius: float, max_radius: float, factor: float = 1.25) -> list[float]:
+    """radius, radius * factor, ... up to and including max_radius."""
+    out = [radius]
+    while out[-1] * factor < max_radius:
+        out.append(out[-1] * factor)
+    if max_radius > out[-1]:
+        out.append(max_radius)
+    return out
+
+
+def prune_landmark_to_coverage(xyz: np.ndarray, image_points: Sequence[np.ndarray], projectors: Sequence[Projector],
+                               radii: Sequence[float], min_coverage: float) -> tuple[np.ndarray, float]:
+    """prune_landmark at the smallest of radii (ascending) after which the first image (the VRF, which
+    keeps all its points) observes >= min_coverage of the kept points; the last radius if none does.
+    Returns (keep-mask, radius used)."""
+    n_first = len(np.unique(image_points[0])) if len(image_points) else 0
+    for r in radii:
+        keep = prune_landmark(xyz, image_points, projectors, r)
+        if n_first >= min_coverage * keep.sum():
+            break
+    return keep, r

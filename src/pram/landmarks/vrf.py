@@ -28,3 +28,10 @@ def select_vrfs(counts: np.ndarray) -> np.ndarray:
     vrf = np.argmax(counts, axis=1)
     vrf[counts.max(axis=1) == 0] = -1
     return vrf
+
+
+def vrf_coverage(labels: np.ndarray, counts: np.ndarray, vrf: np.ndarray) -> np.ndarray:
+    """(L,) share of each landmark's points that its VRF observes."""
+    sizes = np.bincount(labels, minlength=len(counts))
+    seen = np.where(vrf >= 0, counts[np.arange(len(counts)), np.maximum(vrf, 0)], 0)
+    return seen / np.maximum(sizes, 1)
