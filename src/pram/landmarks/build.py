@@ -200,7 +200,8 @@ def build_scene(scene: str, rec: pycolmap.Reconstruction, ff: h5py.File, cfg: La
     return dict(
         scene=scene, sd=sd, up=up, up_method=up_method, labels=labels, fidx=fidx, kept=kept, kidx=kidx,
         desc=desc, vrf=vrf, vrf_fields=vrf_f, counts=counts, num_landmarks=K, requested=n_req, trials=trials,
-        radii_used=radii_used, cov_f=cov_f, cov_k=cov_k, in_view_k=in_view_k, support_k=support_k, n_obs=n_obs, xy=xy)
+        radii_used=radii_used, cov_f=cov_f, cov_k=cov_k, in_view_k=in_view_k, support_k=support_k, n_obs=n_obs,
+        xy=xy)
 
 
 def build_landmark_map(models: dict[str, pycolmap.Reconstruction], features_path: Path, work: Path,

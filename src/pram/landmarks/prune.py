@@ -7,6 +7,9 @@ lambda_o pixels of a point kept at step j (the points kept at step j are observe
 positions there are their projections). Otherwise it is kept. A decided point is never revisited:
 a dropped point does not shadow later points, and points observed by the same image are never
 compared with each other (F_i keeps all its non-overlapping points).
+
+prune_landmark_to_coverage picks the radius per landmark: the smallest of a grid after which the VRF
+observes a given share of the kept points (LandmarkConfig.prune_min_vrf_coverage).
 """
 from __future__ import annotations
 
@@ -87,6 +90,8 @@ def prune_landmark_to_coverage(xyz: np.ndarray, image_points: Sequence[np.ndarra
     """prune_landmark at the smallest of radii (ascending) after which the first image (the VRF, which
     keeps all its points) observes >= min_coverage of the kept points; the last radius if none does.
     Returns (keep-mask, radius used)."""
+    if not len(radii):
+        raise ValueError("no pruning radius given")
     n_first = len(np.unique(image_points[0])) if len(image_points) else 0
     for r in radii:
         keep = prune_landmark(xyz, image_points, projectors, r)
