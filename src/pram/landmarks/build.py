@@ -83,12 +83,14 @@ def _feature_group(ff: h5py.File, name: str, scene: str) -> h5py.Group:
     raise PramError(f"no features for image {name} (scene {scene}) in {ff.filename}")
 
 
-def prune_radius(cfg: LandmarkConfig, cameras) -> float:
-    """lambda_o in pixels for this scene's images (see LandmarkConfig.prune_reference_diagonal_px)."""
+def prune_radius(cfg: LandmarkConfig, cameras, px: float | None = None) -> float:
+    """A pruning radius (default lambda_o = prune_radius_px) in pixels for this scene's images (see
+    LandmarkConfig.prune_reference_diagonal_px)."""
+    px = cfg.prune_radius_px if px is None else px
     if not cfg.prune_reference_diagonal_px:
-        return cfg.prune_radius_px
+        return px
     diag = float(np.median([np.hypot(c.width, c.height) for c in cameras]))
-    return cfg.prune_radius_px * diag / cfg.prune_reference_diagonal_px
+    return px * diag / cfg.prune_reference_diagonal_px
 
 
 def _medoid_descriptors(ff: h5py.File, scene: str, sd: SceneData, points: np.ndarray) -> np.ndarray:
@@ -160,8 +162,8 @@ def build_scene(scene: str, rec: pycolmap.Reconstruction, ff: h5py.File, cfg: La
         projectors = [make_projector(c, R, t) for c, R, t in zip(sd.cameras, sd.R, sd.t)]
         radius = prune_radius(cfg, sd.cameras)
         radii = [radius]
-        if cfg.prune_min_vrf_coverage > 0 and cfg.prune_radius_px > 0:
-            radii = radius_steps(radius, radius * cfg.prune_max_radius_px / cfg.prune_radius_px)
+        if cfg.prune_min_vrf_coverage > 0 and radius > 0:
+            radii = radius_steps(radius, prune_radius(cfg, sd.cameras, cfg.prune_max_radius_px))
         lab_of_obs = labels[f_obs_point]
         for lab in tqdm(range(K), desc=f"pruning {scene}", unit="landmark", leave=False):
             pts = np.nonzero(labels == lab)[0]
