@@ -65,7 +65,7 @@ def rows_to_run(descriptor_dim: int, features: str = "xfeat") -> list[tuple[str,
 
 
 def evaluate_work(work: Path, datasets, cfg, precision: bool = True) -> dict:
-    from pram.run import localize_and_evaluate
+    from pram.pipeline import localize_and_evaluate
     metrics = localize_and_evaluate(work, datasets, cfg, precision)[0]
     stats = json.loads((work / "map_stats.json").read_text())
     metrics["map_bytes"] = int(stats["map_bytes"])
@@ -79,12 +79,12 @@ def landmark_variant(base: Path, work: Path, cfg, max_minutes: float) -> float:
     landmarks are the same, else train one. Returns the training seconds (0 when reused)."""
     from pram.landmarks.build import build_landmark_map
     from pram.mapfile import load_map
-    from pram.mapping import load_scene_models
+    from pram.work import WorkDir
     from pram.recognition.train import train_recognizer
     work.mkdir(parents=True, exist_ok=True)
     for name in ("sfm", "features.h5", "matches.h5", "datasets.json"):
         _link_or_copy(base / name, work / name)
-    build_landmark_map(load_scene_models(work), work / "features.h5", work, cfg.landmarks, cfg.features.name)
+    build_landmark_map(WorkDir(work).load_scene_models(), work / "features.h5", work, cfg.landmarks, cfg.features.name)
     if load_map(work / "map.h5").recognizer_key == load_map(base / "map.h5").recognizer_key:
         for name in ("recognizer.pt", "recognizer_last.pt"):
             (work / name).unlink(missing_ok=True)
@@ -96,8 +96,7 @@ def landmark_variant(base: Path, work: Path, cfg, max_minutes: float) -> float:
 
 
 def run_row(group: str, overrides: dict, datasets, base: Path, work: Path, max_minutes: float) -> dict:
-    from pram.pipeline import config_for
-    from pram.run import run_pram
+    from pram.pipeline import config_for, run_pram
     cfg = config_for(datasets).updated(overrides)
     if group in ("default", "features"):
         summary = work / "training_summary.json"
@@ -105,7 +104,7 @@ def run_row(group: str, overrides: dict, datasets, base: Path, work: Path, max_m
             m = evaluate_work(work, datasets, cfg)
             m["training_s"] = 60 * json.loads(summary.read_text())["train_minutes"]
             return m
-        m = run_pram([str(d.root) for d in datasets], work, cfg=cfg, max_minutes=max_minutes)
+        m = run_pram(datasets, work, cfg, max_minutes=max_minutes)
         m["points3d"] = m["map"]["points3d"]
         return m
     if group in ("clustering", "pruning", "descriptors"):

@@ -51,10 +51,15 @@ def run_group(group: list[Path], work: Path, max_minutes: float, features: str |
     there by a later run (unless rerun), so an interrupted benchmark continues with the next group."""
     import json
     from pram.baseline.run import run_baseline
-    from pram.run import run_pram
+    from pram.datasets.layout import load_datasets
+    from pram.pipeline import config_for, run_pram
     if (work / "compare.json").is_file() and not rerun:
         return json.loads((work / "compare.json").read_text())
-    pram = run_pram([str(p) for p in group], work, features=features, max_minutes=max_minutes)
+    datasets = load_datasets(group)
+    cfg = config_for(datasets)
+    if features:
+        cfg = cfg.updated({"features": {"name": features}})
+    pram = run_pram(datasets, work, cfg, max_minutes=max_minutes)
     hm = run_baseline([str(p) for p in group], work, features=features)
     out = {"pram": pram, "hierarchical": hm}
     (work / "compare.json").write_text(json.dumps(out, indent=1, default=str))

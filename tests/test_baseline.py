@@ -20,7 +20,7 @@ from pram.features.base import Features
 from pram.features.io import write_features
 from pram.features.sift import NearestNeighborMatcher
 from pram.geometry import pose_error
-from pram.mapping import WorkInfo
+from pram.work import WorkDir, WorkInfo
 
 W, H, F = 640, 480, 500.0
 CAM = Camera("PINHOLE", W, H, np.array([F, F, W / 2, H / 2]))
@@ -114,13 +114,12 @@ def write_map(work: Path, scenes: list[Scene], feature_name: str = "sift", datas
         d = work / "sfm" if len(scenes) == 1 else work / "sfm" / name
         d.mkdir(parents=True, exist_ok=True)
         s.rec.write(str(d))
-    WorkInfo(datasets=datasets or [str(work / n) for n in names], scenes=names, features=feature_name,
-             matcher="nn", config={}).save(work)
+    WorkDir(work).save_info(WorkInfo(datasets=datasets or [str(work / n) for n in names], scenes=names,
+                                     features=feature_name, matcher="nn", config={}))
 
 
 def localizer_for(work: Path, k: int = 5) -> HierarchicalLocalizer:
-    from pram.mapping import load_scene_models
-    refs = reference_images(load_scene_models(work), work / "features.h5")
+    refs = reference_images(WorkDir(work).load_scene_models(), work / "features.h5")
     cfg = BaselineConfig(num_retrieved=k, vocabulary_size=16)
     index = build_retrieval_index(work / "features.h5", list(refs), cfg)
     return HierarchicalLocalizer(index, refs, None, NearestNeighborMatcher(ratio_test=0.9), cfg)
@@ -337,6 +336,7 @@ def test_run_baseline_end_to_end_synthetic(tmp_path, monkeypatch):
     work = tmp_path / "work"
     write_map(work, [s], datasets=[str(root.resolve())])
     import pram.features
+    import pram.mapping  # noqa: F401  (imported before the patch, so it keeps the real registry)
     monkeypatch.setattr(pram.features, "get_extractor", lambda cfg, device=None: CodedImageExtractor(views))
     m = run_baseline([root], work)
     assert m["method"] == "hierarchical" and m["num_queries"] == 3 and m["num_localized"] == 3

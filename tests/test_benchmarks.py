@@ -71,10 +71,11 @@ def test_ablation_rows_reuse_or_retrain_as_their_switch_needs(tiny_scene, tmp_pa
 
 
 def test_labelling_checks_the_precision_labels_on_a_tiny_run(tiny_scene, tmp_path):
-    from pram.run import run_pram
+    from pram.config import PramConfig
+    from pram.pipeline import run_pram
     labelling = _script("labelling")
     work = tmp_path / "w"
-    run_pram([tiny_scene], work, features="sift", max_minutes=0.05)
+    run_pram([tiny_scene], work, PramConfig().updated({"features": {"name": "sift"}}), max_minutes=0.05)
     agree = labelling.agreement(work, [0, 10], 3.0)
     assert set(agree) == {0, 10} and all(0 < r["agreement"] <= 1 for r in agree.values())
     d = labelling.query_consistency(work, [tiny_scene], min_score=0.0)

@@ -11,7 +11,7 @@ from pram import PramError
 from pram.datasets.layout import Pose, load_dataset
 from pram.demo import WORLD_UP, Scene, build_scene, camera_paths, demo_camera, generate_scene, render, render_view
 from pram.demo.render import Quad, opencv_K
-from pram.geometry import project
+from pram.geometry import project_pinhole as project
 
 
 def _rot(rvec) -> np.ndarray:

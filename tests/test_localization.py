@@ -14,7 +14,8 @@ from pram.features.base import Features
 from pram.features.sift import NearestNeighborMatcher
 from pram.geometry import pose_error, rotmat_to_qvec
 from pram.localization import (Localizer, covisible_landmarks, estimate_pose, landmark_view, match_by_projection,
-                               rank_landmarks, read_poses, write_poses)
+                               rank_landmarks)
+from pram.posefile import read_poses, write_poses
 from pram.localization.pose import project_points
 from pram.mapfile import LandmarkMap
 
@@ -164,7 +165,7 @@ def test_estimate_pose_conventions_exact():
     manual = pc[:, :2] / pc[:, 2:] * [K[0, 0], K[1, 1]] + K[:2, 2] - 0.5
     np.testing.assert_allclose(uv, manual, atol=1e-9)
     for backend in ("pycolmap", "poselib"):
-        est = estimate_pose(uv, X, CAM, 12.0, backend=backend)
+        est = estimate_pose(uv, X, CAM, backend=backend)
         dt, dr = pose_error(est.R, est.t, R, t)
         assert est.num_inliers == 200 and dt < 1e-6 and dr < 1e-5, backend
     assert estimate_pose(uv[:3], X[:3], CAM) is None
@@ -229,8 +230,8 @@ def test_wide_first_refinement_round_recovers_a_pose_many_pixels_off(scene):
     desc = np.asarray(m.descriptors, np.float32)
 
     def refined(radius):
-        return refine_with_covisible(feats.keypoints, feats.descriptors, m.xyz, desc, off, CAM, radius,
-                                     0.5, 12.0, 8).pose
+        return refine_with_covisible(feats.keypoints, feats.descriptors, m.xyz, desc, off, CAM,
+                                     LocalizerConfig(refine_descriptor_min_sim=0.5, min_matches=8), radius).pose
 
     narrow, schedule = refined(25.0), refined((60.0, 30.0, 15.0))
     assert narrow is None or pose_error(narrow.R, narrow.t, R, t)[1] > 2.0
@@ -368,10 +369,10 @@ def test_localize_many_and_pose_file(scene, tmp_path):
     assert not res["q/bad.jpg"].success and "corrupt" in res["q/bad.jpg"].reason
     assert not res["q/missing.png"].success and "not found" in res["q/missing.png"].reason
     out = tmp_path / "poses.txt"
-    assert write_poses(out, res) == 1
+    assert write_poses(out, {n: r.pose for n, r in res.items() if r.success}) == 1
     poses = read_poses(out)
     assert list(poses) == ["q/good.png"]
-    Rr, tr = poses["q/good.png"]
+    Rr, tr = poses["q/good.png"].R, poses["q/good.png"].t
     assert pose_error(Rr, tr, res["q/good.png"].R, res["q/good.png"].t)[0] < 1e-6
     with pytest.raises(PramError, match="q/good.png"):
         loc.localize_many([("q/good.png", good, Camera("PINHOLE", 10, 10, np.array([5.0, 5, 5, 5])))])

@@ -13,6 +13,7 @@ logger = logging.getLogger("pram")
 
 
 def _config(args, datasets=None):
+    """The job's configuration: the dataset preset, then the command line's overrides (parsed only here)."""
     from .config import PramConfig
     from .pipeline import config_for
     cfg = config_for(datasets, getattr(args, "preset_name", None)) if datasets else PramConfig()
@@ -107,12 +108,11 @@ def cmd_train(args) -> int:
 
 
 def cmd_localize(args) -> int:
-    from .pipeline import items_from_list, localize_items
+    from .pipeline import items_from_list, localize_work
     items = items_from_list(Path(args.queries), Path(args.images))
-    out = localize_items(Path(args.work), items, Path(args.out))
-    ok = sum(r.success for r in out["results"].values())
-    print(f"localized {ok} / {len(items)} queries -> {args.out}")
-    _print_table([(k, f"{v:.0f} ms") for k, v in out["timing_ms"].items()], title="median time per query:")
+    run = localize_work(Path(args.work), items, Path(args.out))
+    print(f"localized {run.num_localized} / {len(items)} queries -> {args.out}")
+    _print_table([(k, f"{v:.0f} ms") for k, v in run.timing_ms.items()], title="median time per query:")
     return 0
 
 
@@ -128,9 +128,11 @@ def cmd_evaluate(args) -> int:
 
 
 def cmd_run(args) -> int:
-    from .run import run_pram
-    m = run_pram(args.datasets, Path(args.out), features=args.features, landmarks=args.landmarks,
-                 preset=args.preset, max_minutes=args.max_minutes, report=args.report)
+    from .datasets.layout import load_datasets
+    from .pipeline import run_pram
+    datasets = load_datasets(args.datasets)
+    m = run_pram(datasets, Path(args.out), _config(args, datasets), preset=args.preset,
+                 max_minutes=args.max_minutes, report=args.report)
     print_metrics(m)
     if args.json:
         from .io_utils import write_json

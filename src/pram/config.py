@@ -9,6 +9,16 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any, Union
 
+from . import PramError
+
+
+@dataclass
+class RansacConfig:
+    """LO-RANSAC of the absolute pose (P3P minimal solver), shared by PRAM and the hierarchical method."""
+    threshold_px: float = 12.0
+    max_iterations: int = 10000
+    seed: int = 0  # -1: random
+
 
 @dataclass
 class FeatureConfig:
@@ -41,7 +51,6 @@ class PairsConfig:
 class ReconstructionConfig:
     epipolar_threshold_px: float = 4.0  # Sampson distance under the known poses
     min_matches: int = 15
-    min_track_length: int = 2
     max_reprojection_error_px: float = 4.0
     min_triangulation_angle_deg: float = 1.5
 
@@ -154,9 +163,7 @@ class LocalizerConfig:
     # pose with many inliers: 7Scenes recall at (5 cm, 5 deg) 0.66 -> 0.72 (docs/benchmarks.md).
     # None: the matcher's own setting.
     match_min_score: float | None = 0.3
-    ransac_threshold_px: float = 12.0
-    ransac_max_iterations: int = 10000
-    ransac_seed: int = 0  # -1: random
+    ransac: RansacConfig = field(default_factory=RansacConfig)
     pose_backend: str = "pycolmap"  # pycolmap | poselib
     min_matches: int = 8
     # Nearest-neighbour fallback when the map's descriptors are truncated (ablation), on the kept dims
@@ -185,9 +192,7 @@ class BaselineConfig:
     vocabulary_samples: int = 100_000  # reference descriptors the k-means is fitted on (sampled)
     power_norm: float = 0.5  # signed power normalisation of the VLAD vector (0.5: signed square root)
     seed: int = 0
-    ransac_threshold_px: float = 12.0
-    ransac_max_iterations: int = 10000
-    ransac_seed: int = 0
+    ransac: RansacConfig = field(default_factory=RansacConfig)
     min_matches: int = 8  # 2D-3D matches needed to try a pose
     min_inliers: int = 0  # hloc accepts any pose RANSAC returns; > 0 turns low-inlier poses into failures
     refine: bool = True  # non-linear refinement on the RANSAC inliers
@@ -195,6 +200,7 @@ class BaselineConfig:
 
 @dataclass
 class EvalConfig:
+    # recall thresholds (metres, degrees), reported as METRICS.json's recall keys
     thresholds: tuple[tuple[float, float], ...] = ((0.05, 5.0), (0.25, 2.0), (0.5, 5.0), (5.0, 10.0))
     # A query keypoint takes the label of a map point projecting this close. Not the keypoint noise
     # alone: the query's GT pose and the map disagree too (7Scenes: matched keypoints lie a median
@@ -224,20 +230,57 @@ class PramConfig:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "PramConfig":
-        kwargs = {}
-        for f in dataclasses.fields(cls):
-            sub_cls = f.default_factory  # type: ignore[misc]
-            sub = d.get(f.name, {})
-            known = {x.name for x in dataclasses.fields(sub_cls)}
-            kwargs[f.name] = sub_cls(**{k: _untuple(v) for k, v in sub.items() if k in known})
-        return cls(**kwargs)
+        """The inverse of to_dict. An unknown stage or key is a PramError naming it (a typo in a preset
+        is never ignored); keys that earlier versions wrote into WORK/datasets.json are read as before."""
+        return _dataclass_from_dict(cls, _migrated(d), "")
 
     def updated(self, overrides: dict[str, dict[str, Any]]) -> "PramConfig":
         d = self.to_dict()
         for stage, values in overrides.items():
+            if stage not in d:
+                raise PramError(f"unknown configuration section {stage!r} (known: {', '.join(d)})")
             d[stage].update(values)
         return PramConfig.from_dict(d)
 
+
+def _dataclass_from_dict(cls: type, d: Any, where: str) -> Any:
+    if not isinstance(d, dict):
+        raise PramError(f"configuration {where or 'root'}: expected a mapping, got {type(d).__name__}")
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(d) - set(fields))
+    if unknown:
+        raise PramError(f"unknown configuration key {where + unknown[0]!r} (known in "
+                        f"{where.rstrip('.') or 'the configuration'}: {', '.join(fields)})")
+    kwargs = {}
+    for k, v in d.items():
+        f = fields[k]
+        nested = f.default_factory if f.default_factory is not dataclasses.MISSING else None  # type: ignore[misc]
+        if dataclasses.is_dataclass(nested):
+            kwargs[k] = _dataclass_from_dict(nested, v, f"{where}{k}.")
+        else:
+            kwargs[k] = _untuple(v)
+    return cls(**kwargs)
+
+
+# Keys earlier versions saved in WORK/datasets.json: (section, key) -> None (retired) or a new path
+_LEGACY_KEYS: dict[tuple[str, str], tuple[str, ...] | None] = {
+    ("reconstruction", "min_track_length"): None,
+    **{(s, f"ransac_{k}"): ("ransac", k) for s in ("localizer", "baseline")
+       for k in ("threshold_px", "max_iterations", "seed")},
+}
+
+
+def _migrated(d: dict[str, Any]) -> dict[str, Any]:
+    if not isinstance(d, dict):
+        return d
+    out = {k: (dict(v) if isinstance(v, dict) else v) for k, v in d.items()}
+    for (section, key), new in _LEGACY_KEYS.items():
+        sub = out.get(section)
+        if isinstance(sub, dict) and key in sub:
+            value = sub.pop(key)
+            if new is not None:
+                sub.setdefault(new[0], {})[new[1]] = value
+    return out
 
 def _untuple(v: Any) -> Any:
     if isinstance(v, list):
@@ -259,6 +302,6 @@ def preset_config(name: str | None = None) -> PramConfig:
     cfg = PramConfig()
     if name:
         if name not in DATASET_PRESETS:
-            raise ValueError(f"unknown preset {name!r}; choose from {sorted(DATASET_PRESETS)}")
+            raise PramError(f"unknown dataset preset {name!r}; choose from {', '.join(sorted(DATASET_PRESETS))}")
         cfg = cfg.updated(DATASET_PRESETS[name])
     return cfg

@@ -7,45 +7,11 @@ from typing import Iterable, Sequence
 import numpy as np
 
 from . import PramError
-from .datasets.layout import Pose, read_colmap_text_model
-from .geometry import pose_error
-from .io_utils import atomic_path
+from .datasets.layout import read_colmap_text_model
+from .geometry import Pose, pose_error
+from .posefile import read_poses, write_poses  # noqa: F401 (pose files of the evaluated results)
 
 RECALL_KEYS = {(0.05, 5.0): "0.05m_5deg", (0.25, 2.0): "0.25m_2deg", (0.5, 5.0): "0.5m_5deg", (5.0, 10.0): "5m_10deg"}
-
-
-def write_poses(path: Path | str, poses: dict[str, Pose]) -> None:
-    """`name qw qx qy qz tx ty tz` (world->camera), one line per query."""
-    for name in poses:
-        if not name or any(c.isspace() for c in name):
-            raise PramError(f"query name with whitespace cannot go into a pose file: {name!r}")
-    with atomic_path(path) as tmp:
-        with open(tmp, "w") as f:
-            for name, p in poses.items():
-                q, t = p.qvec, p.t
-                f.write(name + " " + " ".join(f"{v:.10f}" for v in (*q, *t)) + "\n")
-
-
-def read_poses(path: Path | str) -> dict[str, Pose]:
-    path = Path(path)
-    if not path.is_file():
-        raise PramError(f"pose file not found: {path}")
-    out: dict[str, Pose] = {}
-    for i, ln in enumerate(path.read_text().splitlines(), 1):
-        ln = ln.strip()
-        if not ln or ln.startswith("#"):
-            continue
-        p = ln.split()
-        if len(p) != 8:
-            raise PramError(f"{path}:{i}: expected 'name qw qx qy qz tx ty tz', got {ln!r}")
-        try:
-            v = [float(x) for x in p[1:]]
-        except ValueError:
-            raise PramError(f"{path}:{i}: non-numeric pose values") from None
-        if not np.all(np.isfinite(v)) or np.linalg.norm(v[:4]) < 1e-8:
-            raise PramError(f"{path}:{i}: invalid pose")
-        out[p[0]] = Pose.from_qt(v[:4], v[4:])
-    return out
 
 
 def read_query_list(path: Path | str) -> list[str]:

@@ -1,7 +1,16 @@
-"""Pose conventions and projection. Poses are world->camera: x_cam = R @ x_world + t."""
+"""The geometry layer: cameras, poses and projection. Poses are world->camera: x_cam = R @ x_world + t.
+
+Pixel conventions: COLMAP puts the centre of the top-left pixel at (0.5, 0.5), OpenCV at (0, 0). Camera
+parameters are COLMAP's; keypoints are OpenCV pixels (`project_points` and `in_image` work in them).
+"""
 from __future__ import annotations
 
+from dataclasses import dataclass
+from typing import Sequence
+
 import numpy as np
+
+from . import PramError
 
 
 def qvec_to_rotmat(q: np.ndarray) -> np.ndarray:
@@ -29,22 +38,47 @@ def rotmat_to_qvec(R: np.ndarray) -> np.ndarray:
 
 
 def camera_center(R: np.ndarray, t: np.ndarray) -> np.ndarray:
-    return -R.T @ t
+    """Centre of a world->camera pose (R, t) in the world frame."""
+    return -np.asarray(R).T @ np.asarray(t).reshape(3)
 
 
-def intrinsics_matrix(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
-    return np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
+def world_to_camera(points: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """(N, 3) world points -> (N, 3) camera-frame points."""
+    return np.asarray(points, np.float64).reshape(-1, 3) @ np.asarray(R, np.float64).T \
+        + np.asarray(t, np.float64).reshape(1, 3)
 
 
-def project(points: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Project Nx3 world points. Returns (Nx2 pixels, N depths). Pixel centres are at integers + 0.5
-    in COLMAP's convention; this function uses K as given (callers choose the convention)."""
-    pc = points @ R.T + t
+def project_points(points3d: np.ndarray, R: np.ndarray, t: np.ndarray, camera) -> tuple[np.ndarray, np.ndarray]:
+    """World points -> (OpenCV pixels (N, 2), depths (N,)) through the full camera model (distortion
+    included; `camera` a Camera or a pycolmap.Camera). Points behind the camera get NaN pixels."""
+    pc = world_to_camera(points3d, R, t)
     z = pc[:, 2]
-    uv = pc @ K.T
-    with np.errstate(divide="ignore", invalid="ignore"):
-        uv = uv[:, :2] / uv[:, 2:3]
+    uv = np.full((len(pc), 2), np.nan)
+    front = z > 1e-9
+    if front.any():
+        cam = camera.to_pycolmap() if isinstance(camera, Camera) else camera
+        uv[front] = np.asarray(cam.img_from_cam(np.ascontiguousarray(pc[front]), check_cheirality=False)) - 0.5
     return uv, z
+
+
+def project_pinhole(points3d: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """World points -> (pixels (N, 2) in K's own convention, depths (N,)) with a 3x3 intrinsic matrix;
+    NaN pixels behind the camera."""
+    pc = world_to_camera(points3d, R, t)
+    z = pc[:, 2]
+    uv = np.full((len(pc), 2), np.nan)
+    front = z > 1e-9
+    proj = pc[front] @ np.asarray(K, np.float64).T
+    uv[front] = proj[:, :2] / proj[:, 2:3]
+    return uv, z
+
+
+def in_image(uv: np.ndarray, width: int, height: int, margin: float = 0.0) -> np.ndarray:
+    """Pixels (OpenCV convention) inside the image [-0.5, W - 0.5] x [-0.5, H - 0.5], grown by margin."""
+    with np.errstate(invalid="ignore"):
+        return ((uv[:, 0] >= -0.5 - margin) & (uv[:, 0] <= width - 0.5 + margin)
+                & (uv[:, 1] >= -0.5 - margin) & (uv[:, 1] <= height - 0.5 + margin))
 
 
 def pose_error(R_est: np.ndarray, t_est: np.ndarray, R_gt: np.ndarray, t_gt: np.ndarray) -> tuple[float, float]:
@@ -53,3 +87,77 @@ def pose_error(R_est: np.ndarray, t_est: np.ndarray, R_gt: np.ndarray, t_gt: np.
     cos = (np.trace(R_est.T @ R_gt) - 1) / 2
     dr = float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
     return dt, dr
+
+
+# Camera models the pipeline handles, with their parameter counts (COLMAP names).
+SUPPORTED_MODELS = {
+    "SIMPLE_PINHOLE": 3, "PINHOLE": 4, "SIMPLE_RADIAL": 4, "RADIAL": 5, "OPENCV": 8,
+}
+
+
+@dataclass
+class Camera:
+    model: str
+    width: int
+    height: int
+    params: np.ndarray
+
+    def __post_init__(self) -> None:
+        self.params = np.asarray(self.params, dtype=np.float64)
+        if self.model not in SUPPORTED_MODELS:
+            raise PramError(f"unsupported camera model {self.model!r} (supported: {', '.join(SUPPORTED_MODELS)})")
+        if len(self.params) != SUPPORTED_MODELS[self.model]:
+            raise PramError(
+                f"camera model {self.model} needs {SUPPORTED_MODELS[self.model]} parameters, got {len(self.params)}")
+        if self.width <= 0 or self.height <= 0 or not np.all(np.isfinite(self.params)):
+            raise PramError(f"invalid camera {self.model} {self.width}x{self.height} {self.params.tolist()}")
+
+    @property
+    def K(self) -> np.ndarray:
+        p = self.params
+        if self.model in ("SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL"):
+            f, cx, cy = p[0], p[1], p[2]
+            fx = fy = f
+        else:
+            fx, fy, cx, cy = p[:4]
+        return np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
+
+    def to_pycolmap(self, camera_id: int = 1):
+        import pycolmap
+        return pycolmap.Camera(model=self.model, width=int(self.width), height=int(self.height),
+                               params=self.params.tolist(), camera_id=camera_id)
+
+    @classmethod
+    def from_pycolmap(cls, cam) -> "Camera":
+        return cls(cam.model.name, int(cam.width), int(cam.height), np.array(cam.params))
+
+    def line(self) -> str:
+        return f"{self.model} {self.width} {self.height} " + " ".join(f"{v:.6f}" for v in self.params)
+
+
+@dataclass
+class Pose:
+    """world->camera."""
+    R: np.ndarray
+    t: np.ndarray
+
+    @classmethod
+    def from_qt(cls, qvec: Sequence[float], tvec: Sequence[float]) -> "Pose":
+        return cls(qvec_to_rotmat(np.asarray(qvec, float)), np.asarray(tvec, dtype=np.float64))
+
+    @property
+    def qvec(self) -> np.ndarray:
+        return rotmat_to_qvec(self.R)
+
+    @property
+    def center(self) -> np.ndarray:
+        return camera_center(self.R, self.t)
+
+    def to_rigid3d(self):
+        import pycolmap
+        return pycolmap.Rigid3d(pycolmap.Rotation3d(np.ascontiguousarray(self.R)), np.asarray(self.t, float))
+
+    @classmethod
+    def from_rigid3d(cls, rig) -> "Pose":
+        m = np.asarray(rig.matrix())
+        return cls(m[:, :3].copy(), m[:, 3].copy())

@@ -1,4 +1,4 @@
-"""Small I/O helpers: atomic writes, JSON."""
+"""Small I/O helpers: atomic writes, JSON, reading an image."""
 from __future__ import annotations
 
 import contextlib
@@ -66,3 +66,18 @@ def _json_default(o: Any) -> Any:
 
 def read_json(path: Path | str) -> Any:
     return json.loads(Path(path).read_text())
+
+
+def read_image(path: Path | str):
+    """RGB uint8 HxWx3; a one-line PramError for missing or unreadable files."""
+    import cv2
+    import numpy as np
+    from . import PramError
+    path = Path(path)
+    if not path.is_file():
+        raise PramError(f"image not found: {path}")
+    data = np.fromfile(str(path), dtype=np.uint8)
+    img = cv2.imdecode(data, cv2.IMREAD_COLOR) if data.size else None
+    if img is None:
+        raise PramError(f"cannot read image (corrupt or not an image): {path}")
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)

@@ -4,63 +4,23 @@ from __future__ import annotations
 import logging
 import os
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Sequence
 
 import h5py
-import pycolmap
 
 from . import PramError
 from .config import PramConfig
-from .datasets.layout import PosedDataset, load_datasets
+from .datasets.layout import PosedDataset
 from .features import get_extractor, get_matcher, matcher_name
 from .features.io import extract_images, read_features_group
-from .io_utils import atomic_dir, read_json, write_json
+from .io_utils import atomic_dir
+from .work import WorkDir, WorkInfo
 from .reconstruction import (
     match_pairs, model_summary, pairs_exhaustive, pairs_from_poses, sfm_unknown_poses, triangulate_known_poses,
 )
 
 logger = logging.getLogger("pram")
-
-
-@dataclass
-class WorkInfo:
-    """WORK/datasets.json: which datasets a WORK folder was built from."""
-    datasets: list[str]
-    scenes: list[str]
-    features: str
-    matcher: str
-    config: dict = field(default_factory=dict)
-
-    @classmethod
-    def load(cls, work: Path) -> "WorkInfo":
-        p = Path(work) / "datasets.json"
-        if not p.is_file():
-            raise PramError(f"{work} is not a pram WORK folder (no datasets.json); run `pram map` first")
-        d = read_json(p)
-        return cls(**{k: d[k] for k in ("datasets", "scenes", "features", "matcher", "config") if k in d})
-
-    def save(self, work: Path) -> None:
-        write_json(Path(work) / "datasets.json", self.__dict__)
-
-    def load_datasets(self, check_images: bool = False) -> list[PosedDataset]:
-        return load_datasets(self.datasets, check_images=check_images)
-
-
-def scene_model_dir(work: Path, datasets: Sequence[PosedDataset], ds: PosedDataset) -> Path:
-    return Path(work) / "sfm" if len(datasets) == 1 else Path(work) / "sfm" / ds.name
-
-
-def load_scene_models(work: Path) -> dict[str, pycolmap.Reconstruction]:
-    info = WorkInfo.load(work)
-    out = {}
-    for scene in info.scenes:
-        d = Path(work) / "sfm" if len(info.scenes) == 1 else Path(work) / "sfm" / scene
-        if not (d / "images.bin").is_file():
-            raise PramError(f"missing reference model {d}; run `pram map` again")
-        out[scene] = pycolmap.Reconstruction(str(d))
-    return out
 
 
 def _signature_of(path: Path) -> str | None:
@@ -71,13 +31,13 @@ def _signature_of(path: Path) -> str | None:
         return None
 
 
-def _feature_files(work: Path, signature: str) -> tuple[Path, Path]:
+def _feature_files(work: WorkDir, signature: str) -> tuple[Path, Path]:
     """features.h5 / matches.h5 of an earlier run are reused (resumed) when made with the same settings;
     otherwise new ones are built beside them and replace them only when the whole map succeeds."""
-    final = work / "features.h5", work / "matches.h5"
+    final = work.features, work.matches
     if final[0].exists() and _signature_of(final[0]) == signature:
         return final
-    partial = work / "features.partial.h5", work / "matches.partial.h5"
+    partial = work.features_partial, work.matches_partial
     if partial[0].exists() and _signature_of(partial[0]) != signature:
         for p in partial:
             p.unlink(missing_ok=True)
@@ -86,8 +46,8 @@ def _feature_files(work: Path, signature: str) -> tuple[Path, Path]:
 
 def build_reference_models(datasets: Sequence[PosedDataset], work: Path, cfg: PramConfig) -> dict:
     """Extract features, match and reconstruct every scene. WORK/sfm is replaced only on success."""
-    work = Path(work)
-    work.mkdir(parents=True, exist_ok=True)
+    work = WorkDir(work)
+    work.root.mkdir(parents=True, exist_ok=True)
     timings: dict[str, float] = {}
     extractor = get_extractor(cfg.features)
     matcher = get_matcher(cfg.features.name, cfg.matcher)
@@ -119,12 +79,12 @@ def build_reference_models(datasets: Sequence[PosedDataset], work: Path, cfg: Pr
 
     t0 = time.perf_counter()
     summaries = {}
-    with atomic_dir(work / "sfm") as sfm_tmp, h5py.File(features_path, "r") as ff:
+    with atomic_dir(work.sfm) as sfm_tmp, h5py.File(features_path, "r") as ff:
         for ds in datasets:
             names = [ds.prefix + n for n in ds.mapping]
             feats = {n: read_features_group(ff[n]) for n in names}
             cams = {ds.prefix + n: c for n, c in ds.cameras.items()}
-            out_dir = sfm_tmp if len(datasets) == 1 else sfm_tmp / ds.name
+            out_dir = sfm_tmp / work.model_dir(ds.name, len(datasets)).relative_to(work.sfm)
             paths = {ds.prefix + n: ds.image_path(n) for n in ds.mapping}
             if ds.has_mapping_poses:
                 poses = {ds.prefix + n: ds.poses[n] for n in ds.mapping}
@@ -140,10 +100,10 @@ def build_reference_models(datasets: Sequence[PosedDataset], work: Path, cfg: Pr
             s["method"] = "triangulation (known poses)" if ds.has_mapping_poses else "incremental SfM"
             summaries[ds.name] = s
     timings["reconstruction"] = time.perf_counter() - t0
-    for final, path in ((work / "features.h5", features_path), (work / "matches.h5", matches_path)):
+    for final, path in ((work.features, features_path), (work.matches, matches_path)):
         if path != final:
             os.replace(path, final)
-    WorkInfo(datasets=[str(ds.root.resolve()) for ds in datasets], scenes=[ds.name for ds in datasets],
-             features=cfg.features.name, matcher=matcher_name(cfg.features.name, cfg.matcher),
-             config=cfg.to_dict()).save(work)
+    work.save_info(WorkInfo(datasets=[str(ds.root.resolve()) for ds in datasets], scenes=[ds.name for ds in datasets],
+                            features=cfg.features.name, matcher=matcher_name(cfg.features.name, cfg.matcher),
+                            config=cfg.to_dict()))
     return {"scenes": summaries, "timings_s": timings, "features": fsum, "matching": msum}

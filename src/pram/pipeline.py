@@ -1,69 +1,76 @@
-"""Whole-job orchestration used by the CLI and the Python API: map, localize, run."""
+"""Whole jobs, used by the CLI, the benchmarks and the Python API: map, localize, evaluate, run.
+
+The stages themselves live in their packages (reconstruction in pram.mapping, the landmark map in
+pram.landmarks, training in pram.recognition, localization in pram.localization); this module only
+chains them over a WORK folder (pram.work.WorkDir). Configuration arrives complete: command-line
+overrides are applied by the CLI (or the caller) before a job starts.
+"""
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
+from typing import Any, Sequence
 
-import numpy as np
+from tqdm import tqdm
 
 from . import PramError
 from .config import PramConfig, preset_config
-from .datasets.layout import PosedDataset, read_queries_with_intrinsics
-from .io_utils import read_json, write_json
+from .datasets.layout import PosedDataset, load_datasets, read_queries_with_intrinsics
+from .datasets.prepare import detect_preset
+from .evaluation import pose_errors, pose_metrics
+from .geometry import Camera
+from .io_utils import write_json
+from .localization.base import LocalizationResult, median_timings
+from .posefile import write_poses
+from .work import WorkDir
 
 logger = logging.getLogger("pram")
 
+QueryItem = tuple[str, Path, Camera]  # (name in pose files and metrics, image file, camera)
+
 
 def detect_preset_for(datasets: Sequence[PosedDataset]) -> str | None:
-    """A prepared benchmark carries its preset in pram.json (see pram.datasets.prepare)."""
-    presets = set()
-    for ds in datasets:
-        p = ds.root / "pram.json"
-        if p.is_file():
-            try:
-                presets.add(read_json(p).get("preset"))
-            except ValueError:
-                raise PramError(f"{p} is not valid JSON") from None
-    presets.discard(None)
+    """The preset the datasets were tagged with by `pram data prepare` (pram.json); one for all."""
+    presets = {detect_preset(ds.root) for ds in datasets} - {None}
     if len(presets) > 1:
         raise PramError(f"datasets with different presets given together: {sorted(presets)}")
     return presets.pop() if presets else None
 
 
 def config_for(datasets: Sequence[PosedDataset], preset: str | None = None) -> PramConfig:
+    """The configuration of a job on these datasets: `preset` or the datasets' own, else the defaults."""
     return preset_config(preset or detect_preset_for(datasets))
 
 
-def map_datasets(datasets: Sequence[PosedDataset], work: Path, cfg: PramConfig) -> dict:
+# map -----------------------------------------------------------------------------------------
+def map_datasets(datasets: Sequence[PosedDataset], work: Path | str, cfg: PramConfig) -> dict:
     """`pram map`: reference models, then the landmark map. Returns the summary."""
     from .landmarks.build import build_landmark_map
-    from .mapping import build_reference_models, load_scene_models
+    from .mapping import build_reference_models
 
-    work = Path(work)
+    work = WorkDir(work)
     t0 = time.perf_counter()
-    summary = build_reference_models(datasets, work, cfg)
+    summary = build_reference_models(datasets, work.root, cfg)
     t1 = time.perf_counter()
-    models = load_scene_models(work)
-    stats = build_landmark_map(models, work / "features.h5", work, cfg.landmarks, cfg.features.name)
+    stats = build_landmark_map(work.load_scene_models(), work.features, work.root, cfg.landmarks,
+                               cfg.features.name)
     summary["timings_s"]["landmarks"] = time.perf_counter() - t1
     summary["timings_s"]["total"] = time.perf_counter() - t0
     summary["map_stats"] = stats
-    write_json(work / "map_summary.json", summary)
+    write_json(work.map_summary, summary)
     return summary
 
 
-def query_items(datasets: Sequence[PosedDataset]) -> list[tuple[str, Path, object]]:
+# localize ------------------------------------------------------------------------------------
+def query_items(datasets: Sequence[PosedDataset]) -> list[QueryItem]:
     """(prefixed name, image path, camera) of every query of the datasets."""
-    items = []
-    for ds in datasets:
-        for q in ds.queries:
-            items.append((ds.prefix + q, ds.image_path(q), ds.cameras[q]))
-    return items
+    return [(ds.prefix + q, ds.image_path(q), ds.cameras[q]) for ds in datasets for q in ds.queries]
 
 
-def items_from_list(queries_file: Path, images_dir: Path) -> list[tuple[str, Path, object]]:
+def items_from_list(queries_file: Path, images_dir: Path) -> list[QueryItem]:
     cams = read_queries_with_intrinsics(queries_file)
     if not Path(images_dir).is_dir():
         raise PramError(f"image folder not found: {images_dir}")
@@ -72,20 +79,119 @@ def items_from_list(queries_file: Path, images_dir: Path) -> list[tuple[str, Pat
     return [(n, Path(images_dir) / n, c) for n, c in cams.items()]
 
 
-def localize_items(work: Path, items, out: Path, cfg: PramConfig | None = None) -> dict:
-    """Localize queries, write the pose file; returns per-query results and median timings."""
-    from .evaluation import write_poses
+@dataclass
+class LocalizationRun:
+    results: dict[str, LocalizationResult]
+    timing_ms: dict[str, float]  # median per query and stage
+
+    @property
+    def num_localized(self) -> int:
+        return sum(r.success for r in self.results.values())
+
+
+def localize_items(localizer, items: Sequence[QueryItem], out: Path | str) -> LocalizationRun:
+    """Localize queries with a loaded localizer (PRAM or HM) and write the pose file of the localized
+    ones."""
+    results = localizer.localize_many(items)
+    write_poses(out, {n: r.pose for n, r in results.items() if r.success})
+    return LocalizationRun(results, median_timings(results.values(), localizer.stages))
+
+
+def localize_work(work: Path | str, items: Sequence[QueryItem], out: Path | str,
+                  cfg: PramConfig | None = None) -> LocalizationRun:
+    """`pram localize`: WORK's map and recognizer, queries -> pose file."""
     from .localization import Localizer
-
-    loc = Localizer.from_work(Path(work), cfg)
-    results = loc.localize_many(items)
-    from .datasets.layout import Pose
-    poses = {n: Pose(r.R, r.t) for n, r in results.items() if r.success}
-    write_poses(out, poses)
-    return {"results": results, "timing_ms": median_timings(results.values()), "localizer": loc}
+    return localize_items(Localizer.from_work(work, cfg), items, out)
 
 
-def median_timings(results) -> dict[str, float]:
-    keys = ("features", "recognition", "matching", "pose", "refinement", "total")
-    results = list(results)
-    return {k: float(np.median([r.timings_ms.get(k, 0.0) for r in results])) if results else 0.0 for k in keys}
+# evaluate ------------------------------------------------------------------------------------
+def evaluate_results(results: dict[str, LocalizationResult], datasets: Sequence[PosedDataset],
+                     cfg: PramConfig | None = None) -> dict:
+    """Pose accuracy of the results against the datasets' GT (METRICS.json's accuracy part)."""
+    gt = {ds.prefix + n: p for ds in datasets for n, p in ds.poses.items()}
+    queries = [ds.prefix + q for ds in datasets for q in ds.queries]
+    est = {n: r.pose for n, r in results.items() if r.success}
+    thresholds = (cfg or PramConfig()).evaluation.thresholds
+    return pose_metrics(pose_errors(est, gt, queries), thresholds)
+
+
+def recognition_precision_on_queries(loc, results: dict[str, LocalizationResult],
+                                     datasets: Sequence[PosedDataset], cfg: PramConfig, work: Path) -> float | None:
+    """Evaluation only: the keypoints the localizer extracted, labelled from the query's GT pose (never
+    seen by the localizer) with every labelled 3D point of WORK (pruned ones too: they are still on their
+    landmark's surface)."""
+    from .recognition.precision import labelled_points, recognition_precision
+    points = labelled_points(work)
+    correct = total = 0
+    for ds in datasets:
+        for q in tqdm(ds.queries, desc="recognition precision", unit="img", leave=False):
+            r = results.get(ds.prefix + q)
+            if q not in ds.poses or r is None or r.features is None:
+                continue
+            pose = ds.poses[q]
+            p = recognition_precision(loc.recognizer, points, r.features, ds.cameras[q].K, pose.R, pose.t,
+                                      scene=ds.name if len(datasets) > 1 else None,
+                                      radius_px=cfg.evaluation.recognition_radius_px,
+                                      visibility_neighbors=cfg.evaluation.recognition_visibility_neighbors)
+            correct += p["correct"]
+            total += p["keypoints"]
+    return correct / total if total else None
+
+
+def localize_and_evaluate(work: Path | str, datasets: Sequence[PosedDataset], cfg: PramConfig,
+                          precision: bool = True) -> tuple[dict, dict[str, LocalizationResult], Any]:
+    """Localize every query of the datasets with WORK's map and recognizer (WORK/poses.txt), compare with
+    GT. Returns (metrics with recall, errors, median timing_ms and recognition precision, the per-query
+    results, the Localizer)."""
+    from .localization import Localizer
+    work = WorkDir(work)
+    items = query_items(datasets)
+    if not items:
+        raise PramError("the datasets list no queries to localize")
+    loc = Localizer.from_work(work.root, cfg)
+    run = localize_items(loc, items, work.poses)
+    metrics = evaluate_results(run.results, datasets, cfg)
+    metrics["timing_ms"] = run.timing_ms
+    metrics["recognition_precision_at_1"] = (
+        recognition_precision_on_queries(loc, run.results, datasets, cfg, work.root) if precision else None)
+    return metrics, run.results, loc
+
+
+# run -----------------------------------------------------------------------------------------
+def run_pram(datasets: Sequence[PosedDataset] | Sequence[str | Path], work: Path | str, cfg: PramConfig | None = None,
+             preset: str = "cpu", max_minutes: float | None = 15.0, max_steps: int | None = None,
+             report: bool = False) -> dict:
+    """`pram run`: map + train + localize + evaluate; writes WORK/metrics.json (and WORK/report.html)."""
+    from .recognition.train import train_recognizer
+
+    if not datasets:
+        raise PramError("no dataset given")
+    if not isinstance(datasets[0], PosedDataset):
+        datasets = load_datasets(datasets)
+    cfg = cfg or config_for(datasets)
+    work = WorkDir(work)
+    t0 = time.perf_counter()
+    map_summary = map_datasets(datasets, work.root, cfg)
+    t_map = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    train_cfg = cfg.train if max_steps is None else dataclasses.replace(cfg.train, max_steps=max_steps)
+    train_summary = train_recognizer(work.root, preset=preset, max_minutes=max_minutes, config=train_cfg)
+    t_train = time.perf_counter() - t0
+    metrics, results, loc = localize_and_evaluate(work.root, datasets, cfg)
+    st = map_summary["map_stats"]
+    metrics.update({
+        "map_bytes": int(st["map_bytes"]),
+        "hierarchical_map_bytes": int(st["hierarchical_map_bytes"]),
+        "map": {"landmarks": int(st["landmarks"]), "points3d": int(st["points3d_kept"]), "vrfs": int(st["vrfs"])},
+        "features": cfg.features.name,
+        "method": "pram",
+        "map_build_s": t_map,
+        "training_s": t_train,
+        "training": {k: v for k, v in train_summary.items() if not isinstance(v, (dict, list))},
+        "failures": {n: r.reason for n, r in results.items() if not r.success},
+    })
+    write_json(work.metrics, metrics)
+    if report:
+        from .report import write_report
+        write_report(work.root, datasets, results, metrics, loc=loc)
+    return metrics

@@ -26,15 +26,14 @@ from typing import Iterable
 import h5py
 import numpy as np
 import pycolmap
-from tqdm import tqdm
 
 from .. import PramError
 from ..config import BaselineConfig, PramConfig
-from ..datasets.layout import Camera, read_image
 from ..features.base import Extractor, Features, Matcher
 from ..features.io import read_features_group
-from ..localization.localizer import LocalizationResult, check_camera, query_image
-from ..localization.pose import PoseEstimate, _as_pycolmap_camera
+from ..geometry import Camera
+from ..localization.base import BaseLocalizer, LocalizationResult, check_camera, pose_confidence, zero_timings
+from ..localization.pose import PoseEstimate, _as_pycolmap_camera, ransac_options
 from .retrieval import RetrievalIndex, load_or_build_index
 
 logger = logging.getLogger("pram")
@@ -43,16 +42,12 @@ logger = logging.getLogger("pram")
 STAGES = ("features", "retrieval", "recognition", "matching", "pose", "refinement", "total")
 
 
-def _zero_timings() -> dict[str, float]:
-    return {k: 0.0 for k in STAGES}
-
-
 @dataclass
 class HierarchicalResult(LocalizationResult):
     """LocalizationResult of the hierarchical method (landmark / candidates unused)."""
     retrieved: list[str] = field(default_factory=list)  # top-k reference images, best first
     retrieval_scores: list[float] = field(default_factory=list)
-    timings_ms: dict[str, float] = field(default_factory=_zero_timings)
+    timings_ms: dict[str, float] = field(default_factory=lambda: zero_timings(STAGES))
 
 
 @dataclass
@@ -131,14 +126,6 @@ def lift_matches(matches: Iterable[tuple[ReferenceImage, np.ndarray, np.ndarray]
     return out
 
 
-def _ransac_options(cfg: BaselineConfig) -> pycolmap.AbsolutePoseEstimationOptions:
-    opts = pycolmap.AbsolutePoseEstimationOptions()
-    opts.ransac.max_error = float(cfg.ransac_threshold_px)
-    opts.ransac.max_num_trials = int(cfg.ransac_max_iterations)
-    opts.ransac.random_seed = int(cfg.ransac_seed)
-    return opts
-
-
 def estimate_and_refine(points2d: np.ndarray, points3d: np.ndarray, camera, cfg: BaselineConfig
                         ) -> tuple[PoseEstimate | None, float, float]:
     """LO-RANSAC pose then refinement on its inliers (points2d in OpenCV pixels).
@@ -147,7 +134,7 @@ def estimate_and_refine(points2d: np.ndarray, points3d: np.ndarray, camera, cfg:
     p3 = np.asarray(points3d, np.float64).reshape(-1, 3)
     cam = _as_pycolmap_camera(camera)
     t0 = time.perf_counter()
-    ret = pycolmap.estimate_absolute_pose(uv, p3, cam, _ransac_options(cfg)) if len(uv) >= 4 else None
+    ret = pycolmap.estimate_absolute_pose(uv, p3, cam, ransac_options(cfg.ransac)) if len(uv) >= 4 else None
     t_pose = (time.perf_counter() - t0) * 1000
     if ret is None:
         return None, t_pose, 0.0
@@ -164,8 +151,12 @@ def estimate_and_refine(points2d: np.ndarray, points3d: np.ndarray, camera, cfg:
     return PoseEstimate(m[:, :3].copy(), m[:, 3].copy(), mask), t_pose, t_ref
 
 
-class HierarchicalLocalizer:
+class HierarchicalLocalizer(BaseLocalizer):
     """Retrieval index + reference images + extractor + matcher, loaded once."""
+
+    stages = STAGES
+    result_type = HierarchicalResult
+    name = "hierarchical"
 
     def __init__(self, index: RetrievalIndex, references: dict[str, ReferenceImage], extractor: Extractor | None,
                  matcher: Matcher, cfg: BaselineConfig | None = None):
@@ -187,18 +178,18 @@ class HierarchicalLocalizer:
         extracted with the feature settings the WORK was built with; cfg gives the matcher and the
         BaselineConfig (None: the WORK's configuration and the default BaselineConfig)."""
         from ..features import get_extractor, get_matcher
-        from ..mapping import WorkInfo, load_scene_models
-        work = Path(work)
-        info = WorkInfo.load(work)
+        from ..work import WorkDir
+        work = WorkDir(work)
+        info = work.info()
         work_cfg = PramConfig.from_dict(info.config or {})
         if cfg is None:  # the baseline section saved with a map is only the defaults of that day
             cfg = dataclasses.replace(work_cfg, baseline=BaselineConfig())
-        features_path = work / "features.h5"
+        features_path = work.features
         if not features_path.is_file():
             raise PramError(f"{features_path} not found; run `pram map` first")
-        models = load_scene_models(work)
+        models = work.load_scene_models()
         refs = reference_images(models, features_path)
-        index = load_or_build_index(index_path or work / "retrieval.h5", features_path, list(refs), cfg.baseline)
+        index = load_or_build_index(index_path or work.retrieval, features_path, list(refs), cfg.baseline)
         fcfg = dataclasses.replace(work_cfg.features if info.config else cfg.features, name=info.features)
         extractor = get_extractor(fcfg, device=device)
         matcher = get_matcher(info.features, cfg.matcher, device=device)
@@ -235,19 +226,6 @@ class HierarchicalLocalizer:
             out.append((ref, m.indices, m.scores))
         return out
 
-    def localize(self, image: np.ndarray, camera: Camera) -> HierarchicalResult:
-        """Pose of an RGB uint8 image (H, W, 3) taken with `camera` (COLMAP intrinsics of this size)."""
-        if self.extractor is None:
-            raise PramError("this HierarchicalLocalizer has no feature extractor: use localize_features")
-        image = query_image(image, camera)
-        t0 = time.perf_counter()
-        feats = self.extractor.extract(image)
-        t_feat = (time.perf_counter() - t0) * 1000
-        res = self.localize_features(feats, camera)
-        res.timings_ms["features"] = t_feat
-        res.timings_ms["total"] += t_feat
-        return res
-
     def localize_features(self, query: Features, camera: Camera, k: int | None = None,
                           matches: list | None = None) -> HierarchicalResult:
         """Retrieval, matching, lifting and pose from already extracted query features. `matches` (from
@@ -255,10 +233,10 @@ class HierarchicalLocalizer:
         matching: the first k of them are used (k-ablation without matching again)."""
         cfg = self.cfg
         k = int(k or cfg.num_retrieved)
-        tm = _zero_timings()
+        tm = zero_timings(STAGES)
         t_start = time.perf_counter()
         check_camera(camera, *query.image_size, what="feature set's image")
-        res = HierarchicalResult(False, timings_ms=tm, num_keypoints=len(query))
+        res = HierarchicalResult(False, timings_ms=tm, num_keypoints=len(query), features=query)
 
         def done(reason: str = "") -> HierarchicalResult:
             res.reason = reason
@@ -309,27 +287,7 @@ class HierarchicalLocalizer:
         if est.num_inliers < cfg.min_inliers:
             return done(f"only {est.num_inliers} inliers (< {cfg.min_inliers})")
         res.success, res.R, res.t, res.refined = True, est.R, est.t, bool(cfg.refine)
+        res.matches = np.stack([lm.query_idx, lm.point3D_ids], 1).astype(np.int64)
+        res.inliers = est.inliers
+        res.confidence = pose_confidence(est.num_inliers, len(lm.query_idx), cfg.min_inliers or 64)  # 64: lambda_i indoor
         return done()
-
-    # ------------------------------------------------------------------------------------------
-    def localize_many(self, items: Iterable[tuple[str, Path | str, Camera]], desc: str = "hierarchical"
-                      ) -> dict[str, HierarchicalResult]:
-        """Localize (name, image path, camera) queries; an unreadable image gives a failed result."""
-        items = list(items)
-        out: dict[str, HierarchicalResult] = {}
-        for name, path, camera in tqdm(items, desc=desc, unit="img", disable=not items):
-            t0 = time.perf_counter()
-            try:
-                image = read_image(path)
-            except PramError as e:
-                logger.warning("%s: %s", name, e)
-                r = HierarchicalResult(False, reason=str(e))
-                r.timings_ms["total"] = (time.perf_counter() - t0) * 1000
-                out[name] = r
-                continue
-            try:
-                out[name] = self.localize(image, camera)
-            except PramError as e:
-                raise PramError(f"query {name}: {e}") from None
-        logger.info("hierarchical: localized %d of %d queries", sum(r.success for r in out.values()), len(out))
-        return out

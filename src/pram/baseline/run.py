@@ -7,41 +7,30 @@ import time
 from pathlib import Path
 from typing import Sequence
 
-import numpy as np
 
 from .. import PramError
 from ..config import BaselineConfig, PramConfig
-from ..datasets.layout import PosedDataset, Pose, load_datasets
+from ..datasets.layout import PosedDataset, load_datasets
 from ..io_utils import write_json
-from .hierarchical import STAGES, HierarchicalLocalizer
+from ..work import WorkDir
+from .hierarchical import HierarchicalLocalizer
 
 logger = logging.getLogger("pram")
 
-POSES_FILE = "poses_hierarchical.txt"
-METRICS_FILE = "metrics_hierarchical.json"
-
-
-def median_timings(results) -> dict[str, float]:
-    results = list(results)
-    return {k: float(np.median([r.timings_ms.get(k, 0.0) for r in results])) if results else 0.0 for k in STAGES}
-
-
 def reusable_work(work: Path, datasets: Sequence[PosedDataset], features: str | None = None) -> bool:
     """True when WORK already holds the reference model of exactly these datasets (and features)."""
-    from ..mapping import WorkInfo
-    work = Path(work)
-    if not (work / "datasets.json").is_file() or not (work / "features.h5").is_file():
+    work = WorkDir(work)
+    if not work.datasets_json.is_file() or not work.features.is_file():
         return False
     try:
-        info = WorkInfo.load(work)
-    except (PramError, ValueError, KeyError, TypeError):
+        info = work.info()
+    except PramError:
         return False
     if [str(Path(d).resolve()) for d in info.datasets] != [str(ds.root.resolve()) for ds in datasets]:
         return False
     if features and features != info.features:
         return False
-    sfm = [work / "sfm"] if len(info.scenes) == 1 else [work / "sfm" / s for s in info.scenes]
-    return all((d / "images.bin").is_file() for d in sfm)
+    return work.has_models()
 
 
 def ensure_reference_map(datasets: Sequence[PosedDataset], work: Path, features: str | None = None,
@@ -49,7 +38,7 @@ def ensure_reference_map(datasets: Sequence[PosedDataset], work: Path, features:
     """Reuse WORK's reference model when it matches, else build it (pram.mapping resumes). Returns the
     configuration to localize with (the map's features and matcher, cfg's baseline settings) and the
     seconds spent building."""
-    from ..mapping import WorkInfo, build_reference_models
+    from ..mapping import build_reference_models
     from ..pipeline import config_for
     work = Path(work)
     wanted = features or (cfg.features.name if cfg is not None else None)
@@ -63,7 +52,7 @@ def ensure_reference_map(datasets: Sequence[PosedDataset], work: Path, features:
         t0 = time.perf_counter()
         build_reference_models(datasets, work, build_cfg)
         t_build = time.perf_counter() - t0
-    map_cfg = PramConfig.from_dict(WorkInfo.load(work).config or {})
+    map_cfg = WorkDir(work).config()
     # the map's features and matcher; the baseline settings are the caller's (or today's defaults)
     map_cfg = dataclasses.replace(map_cfg, baseline=cfg.baseline if cfg is not None else BaselineConfig())
     return map_cfg, t_build
@@ -71,14 +60,12 @@ def ensure_reference_map(datasets: Sequence[PosedDataset], work: Path, features:
 
 def evaluate_hierarchical(loc: HierarchicalLocalizer, datasets: Sequence[PosedDataset], work: Path) -> dict:
     """Localize every query of the datasets, write WORK/poses_hierarchical.txt, return METRICS.json."""
-    from ..evaluation import write_poses
-    from ..pipeline import query_items
-    from ..run import evaluate_results
+    from ..pipeline import evaluate_results, localize_items, query_items
     items = query_items(datasets)
     if not items:
         raise PramError("the datasets list no queries to localize")
-    results = loc.localize_many(items)
-    write_poses(Path(work) / POSES_FILE, {n: Pose(r.R, r.t) for n, r in results.items() if r.success})
+    run = localize_items(loc, items, WorkDir(work).poses_hierarchical)
+    results = run.results
     metrics = evaluate_results(results, datasets)
     mb = loc.map_bytes()
     K, D = loc.index.centers.shape
@@ -87,7 +74,7 @@ def evaluate_hierarchical(loc: HierarchicalLocalizer, datasets: Sequence[PosedDa
         "map_bytes": int(mb["total"]),
         "map": {"landmarks": 0, "points3d": mb["num_points3d"], "vrfs": 0, "reference_images": mb["num_images"]},
         "map_bytes_parts": mb,
-        "timing_ms": median_timings(results.values()),
+        "timing_ms": run.timing_ms,
         "features": loc.index.features or "",
         "matcher": getattr(loc.matcher, "name", ""),
         "method": "hierarchical",
@@ -114,5 +101,5 @@ def run_baseline(dataset_args: Sequence[str | Path], work: Path, features: str |
     metrics["map_build_s"] = t_build
     metrics["setup_s"] = t_map - t_build  # load the map, build or load the retrieval index
     metrics["training_s"] = float(loc.index.build_s)  # HM "trains" only its vocabulary
-    write_json(work / METRICS_FILE, metrics)
+    write_json(WorkDir(work).metrics_hierarchical, metrics)
     return metrics

@@ -13,85 +13,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable, Sequence
 
-import cv2
 import numpy as np
 
 from .. import PramError
-from ..geometry import qvec_to_rotmat, rotmat_to_qvec
-
-# Camera models the pipeline handles, with their parameter counts (COLMAP names).
-SUPPORTED_MODELS = {
-    "SIMPLE_PINHOLE": 3, "PINHOLE": 4, "SIMPLE_RADIAL": 4, "RADIAL": 5, "OPENCV": 8,
-}
-
-
-@dataclass
-class Camera:
-    model: str
-    width: int
-    height: int
-    params: np.ndarray
-
-    def __post_init__(self) -> None:
-        self.params = np.asarray(self.params, dtype=np.float64)
-        if self.model not in SUPPORTED_MODELS:
-            raise PramError(f"unsupported camera model {self.model!r} (supported: {', '.join(SUPPORTED_MODELS)})")
-        if len(self.params) != SUPPORTED_MODELS[self.model]:
-            raise PramError(
-                f"camera model {self.model} needs {SUPPORTED_MODELS[self.model]} parameters, got {len(self.params)}")
-        if self.width <= 0 or self.height <= 0 or not np.all(np.isfinite(self.params)):
-            raise PramError(f"invalid camera {self.model} {self.width}x{self.height} {self.params.tolist()}")
-
-    @property
-    def K(self) -> np.ndarray:
-        p = self.params
-        if self.model in ("SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL"):
-            f, cx, cy = p[0], p[1], p[2]
-            fx = fy = f
-        else:
-            fx, fy, cx, cy = p[:4]
-        return np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
-
-    def to_pycolmap(self, camera_id: int = 1):
-        import pycolmap
-        return pycolmap.Camera(model=self.model, width=int(self.width), height=int(self.height),
-                               params=self.params.tolist(), camera_id=camera_id)
-
-    @classmethod
-    def from_pycolmap(cls, cam) -> "Camera":
-        return cls(cam.model.name, int(cam.width), int(cam.height), np.array(cam.params))
-
-    def line(self) -> str:
-        return f"{self.model} {self.width} {self.height} " + " ".join(f"{v:.6f}" for v in self.params)
-
-
-@dataclass
-class Pose:
-    """world->camera."""
-    R: np.ndarray
-    t: np.ndarray
-
-    @classmethod
-    def from_qt(cls, qvec: Sequence[float], tvec: Sequence[float]) -> "Pose":
-        return cls(qvec_to_rotmat(np.asarray(qvec, float)), np.asarray(tvec, dtype=np.float64))
-
-    @property
-    def qvec(self) -> np.ndarray:
-        return rotmat_to_qvec(self.R)
-
-    @property
-    def center(self) -> np.ndarray:
-        return -self.R.T @ self.t
-
-    def to_rigid3d(self):
-        import pycolmap
-        return pycolmap.Rigid3d(pycolmap.Rotation3d(np.ascontiguousarray(self.R)), np.asarray(self.t, float))
-
-    @classmethod
-    def from_rigid3d(cls, rig) -> "Pose":
-        m = np.asarray(rig.matrix())
-        return cls(m[:, :3].copy(), m[:, 3].copy())
-
+from ..geometry import SUPPORTED_MODELS, Camera, Pose  # noqa: F401 (the dataset layout's types)
+from ..io_utils import read_image
 
 @dataclass
 class PosedDataset:
@@ -116,18 +42,6 @@ class PosedDataset:
 
     def read_image(self, name: str) -> np.ndarray:
         return read_image(self.image_path(name))
-
-
-def read_image(path: Path | str) -> np.ndarray:
-    """RGB uint8 HxWx3; a one-line PramError for missing or unreadable files."""
-    path = Path(path)
-    if not path.is_file():
-        raise PramError(f"image not found: {path}")
-    data = np.fromfile(str(path), dtype=np.uint8)
-    img = cv2.imdecode(data, cv2.IMREAD_COLOR) if data.size else None
-    if img is None:
-        raise PramError(f"cannot read image (corrupt or not an image): {path}")
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 
 def _read_list(path: Path) -> list[str]:

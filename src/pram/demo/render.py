@@ -18,6 +18,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from ..geometry import camera_center
+
 
 @dataclass
 class Quad:
@@ -136,7 +138,7 @@ def _rasterize(quads, K, R, t, width, height, near, background, need_index, need
         img[:] = background
     invz = np.zeros((height, width), np.float32)  # 0: nothing hit yet (infinitely far)
     idx = np.full((height, width), -1, np.int16) if need_index else None
-    C = -R.T @ t
+    C = camera_center(R, t)
     for qi, quad in enumerate(quads):
         if not quad.double_sided and np.dot(C - quad.origin, quad.normal) <= 1e-9:
             continue  # back face

@@ -22,7 +22,7 @@ def demo_config() -> PramConfig:
 
 def run_demo(out: Path, seed: int = 0, max_minutes: float = 8.0, num_mapping: int = 30,
              num_queries: int = 15) -> dict:
-    from ..run import run_pram
+    from ..pipeline import run_pram
     out = Path(out)
     t0 = time.perf_counter()
     scene = generate_scene(out / "scene", seed=seed, num_mapping=num_mapping, num_queries=num_queries)

@@ -19,21 +19,18 @@ import numpy as np
 import pycolmap
 from scipy.spatial import cKDTree
 
+from ..geometry import in_image, project_points
+
 Projector = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
 
 
 def make_projector(camera: pycolmap.Camera, R: np.ndarray, t: np.ndarray) -> Projector:
-    """xyz (M, 3) -> (uv (M, 2) COLMAP pixels, valid (M,): in front of the camera and inside the image)."""
+    """xyz (M, 3) -> (uv (M, 2) OpenCV pixels, valid (M,): in front of the camera and inside the image)."""
     W, H = camera.width, camera.height
 
     def project(xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        pc = np.asarray(xyz, dtype=np.float64) @ R.T + t
-        valid = pc[:, 2] > 1e-6
-        uv = np.full((len(pc), 2), np.nan)
-        if valid.any():
-            uv[valid] = np.asarray(camera.img_from_cam(pc[valid]))
-        with np.errstate(invalid="ignore"):
-            valid &= np.isfinite(uv).all(1) & (uv[:, 0] >= 0) & (uv[:, 0] <= W) & (uv[:, 1] >= 0) & (uv[:, 1] <= H)
+        uv, z = project_points(xyz, R, t, camera)
+        valid = (z > 1e-6) & np.isfinite(uv).all(1) & in_image(uv, W, H)
         return uv, valid
 
     return project

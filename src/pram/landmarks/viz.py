@@ -7,7 +7,7 @@ from typing import Sequence
 
 import numpy as np
 
-from ..geometry import qvec_to_rotmat
+from ..geometry import camera_center, qvec_to_rotmat
 from ..io_utils import atomic_path
 from ..mapfile import LandmarkMap
 from .ground import ground_basis
@@ -36,7 +36,7 @@ def _subsample(n: int, max_n: int, seed: int = 0) -> np.ndarray:
 
 
 def vrf_centers(m: LandmarkMap) -> np.ndarray:
-    return np.stack([-qvec_to_rotmat(q).T @ t for q, t in zip(m.vrf_qvec, m.vrf_tvec)]) if m.num_landmarks else \
+    return np.stack([camera_center(qvec_to_rotmat(q), t) for q, t in zip(m.vrf_qvec, m.vrf_tvec)]) if m.num_landmarks else \
         np.zeros((0, 3))
 
 
@@ -50,7 +50,7 @@ def _frustum_lines(m: LandmarkMap, label: int, depth: float) -> np.ndarray:
     rays = np.asarray(cam.cam_from_img(corners))
     pts_c = np.concatenate([rays, np.ones((4, 1))], 1) * depth
     pts_w = (pts_c - t) @ R  # R^T (p - t)
-    c = -R.T @ t
+    c = camera_center(R, t)
     nan = np.full(3, np.nan)
     seq = [c, pts_w[0], nan, c, pts_w[1], nan, c, pts_w[2], nan, c, pts_w[3], nan,
            pts_w[0], pts_w[1], pts_w[2], pts_w[3], pts_w[0]]

@@ -1,7 +1,7 @@
 """Localization by sparse landmark recognition (paper Algorithm 1)."""
-from .io import read_poses, write_poses  # noqa: F401
-from .localizer import (STAGES, Candidates, LocalizationResult, Localizer, check_camera,  # noqa: F401
-                        rank_landmarks)
+from .base import (STAGES, BaseLocalizer, CandidateAttempt, LocalizationResult, check_camera,  # noqa: F401
+                   median_timings)
+from .localizer import Candidates, Localizer, rank_landmarks  # noqa: F401
 from .matching import LandmarkMatcher, LandmarkView, landmark_view, landmark_views  # noqa: F401
 from .pose import PoseEstimate, estimate_pose  # noqa: F401
 from .refine import covisible_landmarks, match_by_projection, refine_with_covisible  # noqa: F401

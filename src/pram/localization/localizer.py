@@ -18,55 +18,22 @@ from __future__ import annotations
 import dataclasses
 import logging
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterable
 
 import numpy as np
-from tqdm import tqdm
 
 from .. import PramError
 from ..config import LocalizerConfig, PramConfig
-from ..datasets.layout import Camera, read_image
 from ..features.base import Features
-from ..geometry import rotmat_to_qvec
+from ..geometry import Camera
+from .base import (STAGES, BaseLocalizer, CandidateAttempt, LocalizationResult, check_camera,  # noqa: F401
+                   pose_confidence, query_image, zero_timings)
 from .matching import LandmarkMatcher, landmark_views
 from .pose import PoseEstimate, estimate_pose
 from .refine import covisible_landmarks, refine_with_covisible, refine_with_matcher
 
 logger = logging.getLogger("pram")
-
-STAGES = ("features", "recognition", "matching", "pose", "refinement", "total")
-
-
-@dataclass
-class LocalizationResult:
-    success: bool
-    R: np.ndarray | None = None  # world->camera
-    t: np.ndarray | None = None
-    num_inliers: int = 0
-    num_matches: int = 0  # 2D-3D matches the final pose was estimated from
-    landmark: int | None = None  # label whose verification gave the pose
-    scene: str | None = None
-    reason: str = ""  # why it failed ("" on success)
-    timings_ms: dict[str, float] = field(default_factory=lambda: {k: 0.0 for k in STAGES})
-    num_keypoints: int = 0
-    num_kept_keypoints: int = 0  # after the outlier removal
-    candidates: list[int] = field(default_factory=list)  # ranked candidate labels
-    candidates_tried: int = 0
-    initial_inliers: int = 0  # of the verified pose, before the refinement
-    refined: bool = False  # the refined pose replaced the initial one
-
-    @property
-    def qvec(self) -> np.ndarray | None:
-        return None if self.R is None else rotmat_to_qvec(self.R)
-
-    def to_dict(self) -> dict[str, Any]:
-        d = dataclasses.asdict(self)
-        d["R"] = None if self.R is None else np.asarray(self.R).tolist()
-        d["t"] = None if self.t is None else np.asarray(self.t).tolist()
-        d["qvec"] = None if self.R is None else self.qvec.tolist()
-        return d
 
 
 @dataclass
@@ -96,25 +63,17 @@ def rank_landmarks(prob: np.ndarray, outlier_threshold: float = 0.9, num_candida
     return Candidates(kept, labels.astype(np.int64), conf.astype(np.float32), ranked[:num_candidates])
 
 
-def check_camera(camera: Camera, width: int, height: int, what: str = "image") -> None:
-    if (int(camera.width), int(camera.height)) != (int(width), int(height)):
-        raise PramError(f"camera intrinsics are for {camera.width}x{camera.height} but the {what} is "
-                        f"{width}x{height}: the query's intrinsics line does not belong to this image")
+@dataclass
+class Verified:
+    """The first candidate whose landmark-wise matches gave a pose with >= lambda_i inliers."""
+    label: int
+    pose: PoseEstimate
+    matches: np.ndarray  # (M, 2) query keypoint index, map point index
 
 
-def query_image(image: np.ndarray, camera: Camera) -> np.ndarray:
-    """The query as RGB (H, W, 3) uint8, checked against the size its intrinsics are for."""
-    image = np.asarray(image)
-    if image.ndim == 2:
-        image = np.repeat(image[:, :, None], 3, axis=2)
-    if image.ndim != 3 or image.shape[2] != 3 or image.size == 0:
-        raise PramError(f"expected an RGB image (H, W, 3), got an array of shape {image.shape}")
-    check_camera(camera, image.shape[1], image.shape[0])
-    return image
-
-
-class Localizer:
-    """Loads once, localizes many: map + recognizer + extractor + matcher."""
+class Localizer(BaseLocalizer):
+    """Loads once, localizes many: map + recognizer + extractor + matcher. Thread-safe: one Localizer
+    can serve several threads (nothing is written during a query)."""
 
     def __init__(self, map, recognizer, extractor, matcher, cfg: LocalizerConfig | None = None):
         self.map = map
@@ -135,7 +94,7 @@ class Localizer:
         self.point_descriptors = np.asarray(map.descriptors, np.float32).reshape(map.num_points, -1)
         self._matchers: dict[int, LandmarkMatcher] = {}
         if extractor is not None:  # refuse an impossible descriptor setup before the first query
-            self._landmark_matcher(int(extractor.descriptor_dim))
+            self.landmark_matcher(int(extractor.descriptor_dim))
 
     @classmethod
     def from_work(cls, work: Path | str, cfg: PramConfig | None = None, device=None) -> "Localizer":
@@ -143,16 +102,14 @@ class Localizer:
         WORK folder was built with (datasets.json), else the defaults."""
         from ..features import get_extractor, get_matcher
         from ..mapfile import load_map
-        try:
-            from ..recognition import load_recognizer
-        except ImportError:
-            from ..recognition.model import load_recognizer
-        work = Path(work)
-        m = load_map(work / "map.h5")
+        from ..recognition.model import load_recognizer
+        from ..work import WorkDir
+        work = WorkDir(work)
+        m = load_map(work.map)
         if cfg is None:
-            cfg = _work_config(work)
+            cfg = work.config()
         fcfg = dataclasses.replace(cfg.features, name=m.feature_name)
-        recognizer = load_recognizer(work / "recognizer.pt", m.recognizer_key, device=device)
+        recognizer = load_recognizer(work.recognizer, m.recognizer_key, device=device)
         extractor = get_extractor(fcfg, device=device)
         mcfg = cfg.matcher
         if cfg.localizer.match_min_score is not None:
@@ -160,33 +117,22 @@ class Localizer:
         matcher = get_matcher(m.feature_name, mcfg, device=device)
         return cls(m, recognizer, extractor, matcher, cfg.localizer)
 
-    def _landmark_matcher(self, query_dim: int) -> LandmarkMatcher:
+    def landmark_matcher(self, query_dim: int) -> LandmarkMatcher:
+        # built at the first query of each descriptor size; dict assignment is atomic, and two threads
+        # racing here build equal matchers
         if query_dim not in self._matchers:
             self._matchers[query_dim] = LandmarkMatcher(self.matcher, self.map.descriptor_dim, query_dim,
                                                         self.cfg.nn_ratio_test)
         return self._matchers[query_dim]
 
-    # ------------------------------------------------------------------------------------------
-    def localize(self, image: np.ndarray, camera: Camera) -> LocalizationResult:
-        """Pose of an RGB uint8 image (H, W, 3) taken with `camera` (COLMAP intrinsics of this size)."""
-        if self.extractor is None:
-            raise PramError("this Localizer has no feature extractor: use localize_features")
-        image = query_image(image, camera)
-        t0 = time.perf_counter()
-        feats = self.extractor.extract(image)
-        t_feat = (time.perf_counter() - t0) * 1000
-        res = self.localize_features(feats, camera)
-        res.timings_ms["features"] = t_feat
-        res.timings_ms["total"] += t_feat
-        return res
-
+    # Algorithm 1 ------------------------------------------------------------------------------
     def localize_features(self, query: Features, camera: Camera) -> LocalizationResult:
-        """Algorithm 1 from already extracted query features (OpenCV pixel keypoints)."""
-        cfg = self.cfg
-        tm = {k: 0.0 for k in STAGES}
+        """Algorithm 1 from already extracted query features (OpenCV pixel keypoints): recognize,
+        rank the candidate landmarks, verify them in turn, refine with the co-visible landmarks."""
+        tm = zero_timings()
         t_start = time.perf_counter()
         check_camera(camera, *query.image_size, what="feature set's image")
-        res = LocalizationResult(False, timings_ms=tm, num_keypoints=len(query))
+        res = LocalizationResult(False, timings_ms=tm, num_keypoints=len(query), features=query)
 
         def done(reason: str = "") -> LocalizationResult:
             res.reason = reason
@@ -203,7 +149,26 @@ class Localizer:
         if prob.shape != (len(query), self.map.num_landmarks + 1):
             raise PramError(f"the recognizer returned probabilities of shape {prob.shape}, expected "
                             f"({len(query)}, {self.map.num_landmarks + 1}) for this map")
+        cand, query_sets, min_kpts = self.rank(prob, res)
+        if len(cand.kept) == 0:
+            return done("all keypoints rejected as outliers")
+        if not res.candidates:
+            return done(f"no landmark predicted for at least {min_kpts} keypoints")
+        verified = self.verify(query, camera, cand, query_sets, res)
+        if verified is None:
+            tried = [a for a in res.attempts if a.num_inliers > 0]
+            best = max(tried, key=lambda a: a.num_inliers) if tried else None
+            extra = (f" (best: landmark {best.label} with {best.num_inliers} inliers < {self.cfg.min_inliers})"
+                     if best else "")
+            return done(f"no landmark passed verification{extra}")
+        self.refine(query, camera, cand, verified, res)
+        return done()
 
+    def rank(self, prob: np.ndarray, res: LocalizationResult
+             ) -> tuple[Candidates, dict[int, np.ndarray], int]:
+        """Steps 3-4: outlier removal and the ranked candidates. Returns the candidates, the query
+        keypoints each candidate is matched with, and the keypoint count a candidate needs."""
+        cfg = self.cfg
         min_kpts = cfg.min_candidate_keypoints if cfg.min_candidate_keypoints is not None else cfg.min_inliers
         min_kpts = max(min_kpts, cfg.min_matches, 1)
         # with widened matching the candidate's own count is not the one that limits it
@@ -211,109 +176,81 @@ class Localizer:
                               cfg.num_candidates if not cfg.match_covisible_keypoints else self.map.num_landmarks,
                               1 if cfg.match_covisible_keypoints else min_kpts)
         res.num_kept_keypoints = len(cand.kept)
-        if len(cand.kept) == 0:
-            return done("all keypoints rejected as outliers")
-        ranked = [c[0] for c in cand.ranked]
+        res.labels = np.zeros(len(prob), np.int64)
+        res.label_confidence = np.zeros(len(prob), np.float32)
+        res.labels[cand.kept] = cand.labels
+        res.label_confidence[cand.kept] = cand.confidence
         query_sets: dict[int, np.ndarray] = {}
-        for lab in ranked:
+        for lab, _, _ in cand.ranked:
             members = self.covisible[lab] if cfg.match_covisible_keypoints else np.array([lab])
             query_sets[lab] = cand.kept[np.isin(cand.labels, members)]
+        ranked = cand.ranked
         if cfg.match_covisible_keypoints:
-            ranked = [lab for lab in ranked if len(query_sets[lab]) >= min_kpts][: cfg.num_candidates]
-        res.candidates = ranked
-        if not ranked:
-            return done(f"no landmark predicted for at least {min_kpts} keypoints")
+            ranked = [c for c in ranked if len(query_sets[c[0]]) >= min_kpts][: cfg.num_candidates]
+        res.candidates = [c[0] for c in ranked]
+        res.attempts = [CandidateAttempt(lab, conf, len(query_sets[lab])) for lab, conf, _ in ranked]
+        return cand, query_sets, min_kpts
 
-        matcher = self._landmark_matcher(query.descriptors.shape[1])
-        accepted: tuple[int, PoseEstimate, int] | None = None
-        best = (0, None)  # (inliers, label) of the best failed candidate, for the reason
-        for lab in ranked:
+    def verify(self, query: Features, camera: Camera, cand: Candidates, query_sets: dict[int, np.ndarray],
+               res: LocalizationResult) -> Verified | None:
+        """Step 5, progressive verification: the first candidate whose landmark-wise matches give a pose
+        with >= lambda_i inliers."""
+        cfg, tm = self.cfg, res.timings_ms
+        matcher = self.landmark_matcher(query.descriptors.shape[1])
+        for attempt in res.attempts:
+            lab = attempt.label
             res.candidates_tried += 1
             q_idx = query_sets[lab]
             view = self.views[lab]
             t0 = time.perf_counter()
             m = matcher.match(query.subset(q_idx), view)
             tm["matching"] += (time.perf_counter() - t0) * 1000
+            attempt.num_matches = len(m)
             if len(m) < max(cfg.min_matches, 4):
                 continue
-            p2d = query.keypoints[q_idx[m.indices[:, 0]]]
-            p3d = self.xyz[view.point_ids[m.indices[:, 1]]]
+            pairs = np.stack([q_idx[m.indices[:, 0]], view.point_ids[m.indices[:, 1]]], 1).astype(np.int64)
             t0 = time.perf_counter()
-            est = estimate_pose(p2d, p3d, camera, cfg.ransac_threshold_px, cfg.min_matches,
-                                cfg.ransac_max_iterations, cfg.ransac_seed, cfg.pose_backend)
+            est = estimate_pose(query.keypoints[pairs[:, 0]], self.xyz[pairs[:, 1]], camera, cfg.ransac,
+                                cfg.min_matches, cfg.pose_backend)
             tm["pose"] += (time.perf_counter() - t0) * 1000
-            n_in = est.num_inliers if est is not None else 0
-            logger.debug("landmark %d: %d keypoints, %d matches, %d inliers", lab, len(q_idx), len(m), n_in)
-            if est is not None and n_in >= cfg.min_inliers:
-                accepted = (lab, est, len(m))
-                break
-            if n_in > best[0]:
-                best = (n_in, lab)
-        if accepted is None:
-            extra = f" (best: landmark {best[1]} with {best[0]} inliers < {cfg.min_inliers})" if best[1] else ""
-            return done(f"no landmark passed verification{extra}")
+            attempt.num_inliers = est.num_inliers if est is not None else 0
+            logger.debug("landmark %d: %d keypoints, %d matches, %d inliers", lab, len(q_idx), len(m),
+                         attempt.num_inliers)
+            if est is not None and est.num_inliers >= cfg.min_inliers:
+                res.verification_matches, res.verification_inliers = pairs, est.inliers
+                return Verified(lab, est, pairs)
+        return None
 
-        lab, est, n_matches = accepted
+    def refine(self, query: Features, camera: Camera, cand: Candidates, verified: Verified,
+               res: LocalizationResult) -> None:
+        """Step 6: the points of the landmarks co-visible with the verified one, matched by projection
+        with its pose; the refined pose replaces the initial one when it has at least as many inliers."""
+        cfg = self.cfg
+        est = verified.pose
         res.initial_inliers = est.num_inliers
-        final, final_matches = est, n_matches
+        final, final_matches = est, verified.matches
         if cfg.refine:
             t0 = time.perf_counter()
             ref_kp = np.arange(len(query)) if cfg.refine_all_keypoints else cand.kept
-            pts = np.concatenate([self.point_ids[x] for x in self.covisible[lab]])
-            if cfg.refine_with_matcher and matcher.mode == "matcher":
+            pts = np.concatenate([self.point_ids[x] for x in self.covisible[verified.label]])
+            if cfg.refine_with_matcher and self.landmark_matcher(query.descriptors.shape[1]).mode == "matcher":
                 ref = refine_with_matcher(query, ref_kp, self.xyz[pts], self.point_descriptors[pts], est, camera,
-                                          self.matcher, cfg.ransac_threshold_px, cfg.min_matches,
-                                          cfg.ransac_max_iterations, cfg.ransac_seed, cfg.pose_backend)
+                                          self.matcher, cfg)
+                kp_ids = ref.keypoint_ids
             else:
                 ref = refine_with_covisible(query.keypoints[ref_kp], query.descriptors[ref_kp], self.xyz[pts],
-                                            self.point_descriptors[pts], est, camera, cfg.refine_radius_px,
-                                            cfg.refine_descriptor_min_sim, cfg.ransac_threshold_px,
-                                            cfg.min_matches, cfg.ransac_max_iterations, cfg.ransac_seed,
-                                            cfg.pose_backend)
-            tm["refinement"] = (time.perf_counter() - t0) * 1000
+                                            self.point_descriptors[pts], est, camera, cfg)
+                kp_ids = ref_kp[ref.keypoint_ids]
+            res.timings_ms["refinement"] = (time.perf_counter() - t0) * 1000
             if ref.pose is not None and ref.pose.num_inliers >= est.num_inliers:
-                final, final_matches, res.refined = ref.pose, ref.num_matches, True
+                final, res.refined = ref.pose, True
+                final_matches = np.stack([kp_ids, pts[ref.point_ids]], 1).astype(np.int64)
+        lab = verified.label
         res.success = True
         res.R, res.t = final.R, final.t
-        res.num_inliers, res.num_matches = final.num_inliers, final_matches
+        res.num_inliers, res.num_matches = final.num_inliers, len(final_matches)
+        res.matches, res.inliers = final_matches, final.inliers
+        res.confidence = pose_confidence(res.num_inliers, res.num_matches, cfg.min_inliers)
         res.landmark = int(lab)
         scene_idx = int(self.map.landmark_scene[lab - 1])
         res.scene = self.map.scene_names[scene_idx] if 0 <= scene_idx < len(self.map.scene_names) else None
-        return done()
-
-    # ------------------------------------------------------------------------------------------
-    def localize_many(self, items: Iterable[tuple[str, Path | str, Camera]], desc: str = "localize"
-                      ) -> dict[str, LocalizationResult]:
-        """Localize (name, image path, camera) queries. A missing or unreadable image gives a failed
-        result with the reason; intrinsics that do not fit the image raise PramError (a broken list)."""
-        items = list(items)
-        out: dict[str, LocalizationResult] = {}
-        for name, path, camera in tqdm(items, desc=desc, unit="img", disable=not items):
-            t0 = time.perf_counter()
-            try:
-                image = read_image(path)
-            except PramError as e:
-                logger.warning("%s: %s", name, e)
-                r = LocalizationResult(False, reason=str(e))
-                r.timings_ms["total"] = (time.perf_counter() - t0) * 1000
-                out[name] = r
-                continue
-            try:
-                out[name] = self.localize(image, camera)
-            except PramError as e:
-                raise PramError(f"query {name}: {e}") from None
-        n_ok = sum(r.success for r in out.values())
-        logger.info("localized %d of %d queries", n_ok, len(out))
-        return out
-
-
-def _work_config(work: Path) -> PramConfig:
-    p = work / "datasets.json"
-    if p.is_file():
-        from ..io_utils import read_json
-        try:
-            d = read_json(p).get("config") or {}
-            return PramConfig.from_dict(d)
-        except (ValueError, TypeError, AttributeError) as e:
-            logger.warning("ignoring the configuration in %s (%s)", p, e)
-    return PramConfig()

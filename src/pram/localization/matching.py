@@ -25,7 +25,7 @@ import torch
 from .. import PramError
 from ..features.base import Features, Matcher, Matches, empty_matches
 from ..features.sift import mutual_nn
-from .pose import in_image, project_points
+from ..geometry import in_image, project_points, qvec_to_rotmat
 
 logger = logging.getLogger("pram")
 
@@ -44,7 +44,6 @@ class LandmarkView:
 def landmark_view(m, label: int) -> LandmarkView:
     """Project the points of landmark `label` into its VRF; points behind it or outside its image are
     dropped (they still take part in the refinement, which projects with the query pose)."""
-    from ..geometry import qvec_to_rotmat
     i = label - 1
     cam = m.vrf_camera(label)
     R, t = qvec_to_rotmat(m.vrf_qvec[i]), np.asarray(m.vrf_tvec[i], np.float64)

@@ -13,7 +13,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from .. import PramError
-from ..datasets.layout import Camera
+from ..config import RansacConfig
+from ..geometry import Camera, project_points
 
 BACKENDS = ("pycolmap", "poselib")
 
@@ -41,9 +42,18 @@ def _as_camera(camera) -> Camera:
     return Camera.from_pycolmap(camera)
 
 
-def estimate_pose(points2d: np.ndarray, points3d: np.ndarray, camera, threshold_px: float = 12.0,
-                  min_matches: int = 4, max_iterations: int = 10000, seed: int = 0,
-                  backend: str = "pycolmap") -> PoseEstimate | None:
+def ransac_options(ransac: RansacConfig):
+    """pycolmap's absolute pose options for a RansacConfig."""
+    import pycolmap
+    opts = pycolmap.AbsolutePoseEstimationOptions()
+    opts.ransac.max_error = float(ransac.threshold_px)
+    opts.ransac.max_num_trials = int(ransac.max_iterations)
+    opts.ransac.random_seed = int(ransac.seed)
+    return opts
+
+
+def estimate_pose(points2d: np.ndarray, points3d: np.ndarray, camera, ransac: RansacConfig | None = None,
+                  min_matches: int = 4, backend: str = "pycolmap") -> PoseEstimate | None:
     """Robust absolute pose of a camera from M 2D-3D matches (points2d in OpenCV pixels).
     Returns None when there are too few matches or the solver finds no pose."""
     points2d = np.asarray(points2d, np.float64).reshape(-1, 2)
@@ -53,13 +63,11 @@ def estimate_pose(points2d: np.ndarray, points3d: np.ndarray, camera, threshold_
     if len(points2d) < max(min_matches, 4):
         return None
     uv = points2d + 0.5  # OpenCV -> COLMAP pixel convention
+    ransac = ransac or RansacConfig()
     if backend == "pycolmap":
         import pycolmap
-        opts = pycolmap.AbsolutePoseEstimationOptions()
-        opts.ransac.max_error = float(threshold_px)
-        opts.ransac.max_num_trials = int(max_iterations)
-        opts.ransac.random_seed = int(seed)
-        ret = pycolmap.estimate_and_refine_absolute_pose(uv, points3d, _as_pycolmap_camera(camera), opts)
+        ret = pycolmap.estimate_and_refine_absolute_pose(uv, points3d, _as_pycolmap_camera(camera),
+                                                         ransac_options(ransac))
         if ret is None:
             return None
         m = np.asarray(ret["cam_from_world"].matrix())
@@ -70,10 +78,10 @@ def estimate_pose(points2d: np.ndarray, points3d: np.ndarray, camera, threshold_
         cam = _as_camera(camera)
         cam_dict = {"model": cam.model, "width": int(cam.width), "height": int(cam.height),
                     "params": cam.params.tolist()}
-        ransac = {"max_reproj_error": float(threshold_px), "max_iterations": int(max_iterations)}
-        if seed >= 0:
-            ransac["seed"] = int(seed)
-        pose, info = poselib.estimate_absolute_pose(uv, points3d, cam_dict, ransac, {})
+        opts = {"max_reproj_error": float(ransac.threshold_px), "max_iterations": int(ransac.max_iterations)}
+        if ransac.seed >= 0:
+            opts["seed"] = int(ransac.seed)
+        pose, info = poselib.estimate_absolute_pose(uv, points3d, cam_dict, opts, {})
         inliers = np.asarray(info["inliers"], bool).reshape(-1)
         if inliers.sum() < 4:
             return None
@@ -88,23 +96,3 @@ def reprojection_errors(points2d: np.ndarray, points3d: np.ndarray, R: np.ndarra
     err = np.linalg.norm(uv - np.asarray(points2d, np.float64).reshape(-1, 2), axis=1)
     err[~(z > 0)] = np.inf
     return err
-
-
-def project_points(points3d: np.ndarray, R: np.ndarray, t: np.ndarray, camera) -> tuple[np.ndarray, np.ndarray]:
-    """World points -> (OpenCV pixels (N, 2), depths (N,)) through the full camera model (distortion
-    included). Points behind the camera get NaN pixels."""
-    pc = np.asarray(points3d, np.float64).reshape(-1, 3) @ np.asarray(R).T + np.asarray(t).reshape(1, 3)
-    z = pc[:, 2]
-    uv = np.full((len(pc), 2), np.nan)
-    front = z > 1e-9
-    if front.any():
-        cam = _as_pycolmap_camera(camera)
-        uv[front] = np.asarray(cam.img_from_cam(np.ascontiguousarray(pc[front]), check_cheirality=False)) - 0.5
-    return uv, z
-
-
-def in_image(uv: np.ndarray, width: int, height: int, margin: float = 0.0) -> np.ndarray:
-    """Pixels (OpenCV convention) inside the image [-0.5, W - 0.5] x [-0.5, H - 0.5], grown by margin."""
-    with np.errstate(invalid="ignore"):
-        return ((uv[:, 0] >= -0.5 - margin) & (uv[:, 0] <= width - 0.5 + margin)
-                & (uv[:, 1] >= -0.5 - margin) & (uv[:, 1] <= height - 0.5 + margin))

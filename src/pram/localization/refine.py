@@ -15,7 +15,9 @@ from typing import Sequence
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .pose import PoseEstimate, estimate_pose, in_image, project_points
+from ..config import LocalizerConfig
+from ..geometry import in_image, project_points
+from .pose import PoseEstimate, estimate_pose
 
 
 def covisible_landmarks(covisibility: np.ndarray, label: int, min_count: int = 1) -> np.ndarray:
@@ -79,22 +81,21 @@ class Refinement:
 
 
 def refine_with_covisible(keypoints: np.ndarray, descriptors: np.ndarray, xyz: np.ndarray,
-                          point_descriptors: np.ndarray, initial: PoseEstimate, camera,
-                          radius: float | Sequence[float], min_sim: float, threshold_px: float,
-                          min_matches: int, max_iterations: int = 10000, seed: int = 0,
-                          backend: str = "pycolmap") -> Refinement:
+                          point_descriptors: np.ndarray, initial: PoseEstimate, camera, cfg: LocalizerConfig,
+                          radius: float | Sequence[float] | None = None) -> Refinement:
     """Match the points to keypoints by projection with the current pose and re-estimate the pose, one
-    round per radius of `radius` (a number: one round): a wide first round can pull in a pose that is
-    off by many pixels, the narrower ones then drop the wrong matches the wide one let in. Returns the
-    last successful re-estimate (or pose None if the first fails)."""
+    round per radius of `radius` (default cfg.refine_radius_px; a number: one round): a wide first round
+    can pull in a pose that is off by many pixels, the narrower ones then drop the wrong matches the wide
+    one let in. Returns the last successful re-estimate (or pose None if the first fails)."""
+    radius = cfg.refine_radius_px if radius is None else radius
     pose: PoseEstimate | None = None
     current = initial
     kp = pt = np.zeros(0, np.int64)
     for radius_i in [float(r) for r in np.atleast_1d(radius)]:
         kp_i, pt_i = match_by_projection(keypoints, descriptors, xyz, point_descriptors, current.R, current.t,
-                                         camera, radius_i, min_sim)
-        est = estimate_pose(np.asarray(keypoints)[kp_i], xyz[pt_i], camera, threshold_px, min_matches,
-                            max_iterations, seed, backend)
+                                         camera, radius_i, cfg.refine_descriptor_min_sim)
+        est = estimate_pose(np.asarray(keypoints)[kp_i], xyz[pt_i], camera, cfg.ransac, cfg.min_matches,
+                            cfg.pose_backend)
         if est is None:
             if pose is None:  # report what the failed first attempt had
                 kp, pt = kp_i, pt_i
@@ -104,8 +105,7 @@ def refine_with_covisible(keypoints: np.ndarray, descriptors: np.ndarray, xyz: n
 
 
 def refine_with_matcher(query, keypoint_ids: np.ndarray, xyz: np.ndarray, point_descriptors: np.ndarray,
-                        initial: PoseEstimate, camera, matcher, threshold_px: float, min_matches: int,
-                        max_iterations: int = 10000, seed: int = 0, backend: str = "pycolmap") -> Refinement:
+                        initial: PoseEstimate, camera, matcher, cfg: LocalizerConfig) -> Refinement:
     """Like refine_with_covisible, but the 2D-3D matches come from the learned matcher (LighterGlue /
     LightGlue): the points projected with the initial pose form a virtual image of the query, and the
     matcher sees both their positions and their stored descriptors."""
@@ -114,14 +114,13 @@ def refine_with_matcher(query, keypoint_ids: np.ndarray, xyz: np.ndarray, point_
     uv, z = project_points(xyz, initial.R, initial.t, camera)
     w, h = int(camera.width), int(camera.height)
     vis = np.nonzero((z > 0) & in_image(uv, w, h))[0]
-    if len(vis) < min_matches or len(keypoint_ids) == 0:
+    if len(vis) < cfg.min_matches or len(keypoint_ids) == 0:
         return none
     virtual = Features(uv[vis].astype(np.float32), np.ones(len(vis), np.float32),
                        np.ascontiguousarray(point_descriptors[vis], dtype=np.float32), (w, h))
     m = matcher.match(query.subset(keypoint_ids), virtual)
-    if len(m) < min_matches:
+    if len(m) < cfg.min_matches:
         return none
     kp, pt = keypoint_ids[m.indices[:, 0]], vis[m.indices[:, 1]]
-    est = estimate_pose(query.keypoints[kp], xyz[pt], camera, threshold_px, min_matches, max_iterations, seed,
-                        backend)
+    est = estimate_pose(query.keypoints[kp], xyz[pt], camera, cfg.ransac, cfg.min_matches, cfg.pose_backend)
     return Refinement(est, len(kp), kp, pt)

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import threading
 from pathlib import Path
 from typing import Any
 
@@ -24,6 +25,9 @@ logger = logging.getLogger("pram")
 
 CHECKPOINT_FORMAT = "pram-recognizer"
 CHECKPOINT_VERSION = 1
+
+# predict on a model in training mode switches it to eval for the call: one caller at a time
+_MODE_LOCK = threading.Lock()
 
 
 def recognizer_config(preset: str, descriptor_dim: int, num_classes: int, **overrides: Any) -> RecognizerConfig:
@@ -122,14 +126,23 @@ class Recognizer(nn.Module):
         if descriptors.shape[1] != self.config.descriptor_dim:
             raise PramError(f"recognizer expects {self.config.descriptor_dim}-d descriptors, "
                             f"got {descriptors.shape[1]}-d")
-        was_training = self.training
-        self.eval()
+        if self.training:
+            with _MODE_LOCK:
+                self.eval()
+                try:
+                    return self._probabilities(keypoints, descriptors, image_size)
+                finally:
+                    self.train()
+        return self._probabilities(keypoints, descriptors, image_size)
+
+    def _probabilities(self, keypoints: np.ndarray, descriptors: np.ndarray, image_size: tuple[int, int]
+                       ) -> np.ndarray:
+        # reads the module state only: safe from several threads on a model in eval mode
         dev = next(self.parameters()).device
         kp = torch.as_tensor(np.asarray(keypoints, np.float32), device=dev)[None]
         de = torch.as_tensor(np.asarray(descriptors, np.float32), device=dev)[None]
         size = torch.tensor([image_size], dtype=torch.float32, device=dev)
         prob = self(kp, de, size).softmax(-1)[0]
-        self.train(was_training)
         return prob.float().cpu().numpy()
 
     def predict_labels(self, keypoints: np.ndarray, descriptors: np.ndarray, image_size: tuple[int, int]

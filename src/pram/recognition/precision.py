@@ -25,7 +25,8 @@ import numpy as np
 
 from .. import PramError
 from ..features.base import Features
-from ..geometry import camera_center
+from ..geometry import camera_center, project_pinhole
+from ..work import WorkDir
 from .model import predicted_labels
 
 
@@ -107,7 +108,7 @@ def labelled_points(work: Path | str) -> LabelledPoints:
     from .samples import read_point_labels, scene_models
     work = Path(work)
     models = scene_models(work)
-    labels_of = read_point_labels(work / "point_labels.h5", list(models))
+    labels_of = read_point_labels(WorkDir(work).point_labels, list(models))
     xyz, lab, sc = [], [], []
     centers, directions, view_scene, view_points, view_names = [], [], [], [], []
     for i, (scene, d) in enumerate(models.items()):
@@ -142,11 +143,9 @@ def query_labels(keypoints: np.ndarray, xyz: np.ndarray, labels: np.ndarray, K: 
     out = np.zeros(len(keypoints), np.int64)
     if len(xyz) == 0 or len(keypoints) == 0:
         return out
-    pc = xyz @ np.asarray(R).T + np.asarray(t)
-    front = pc[:, 2] > 1e-6
-    pc, lab = pc[front], labels[front]
-    uv = pc @ np.asarray(K).T
-    uv = uv[:, :2] / uv[:, 2:3]
+    uv, z = project_pinhole(xyz, R, t, K)
+    front = z > 1e-6
+    uv, lab = uv[front], labels[front]
     w, h = image_size
     inside = (uv[:, 0] > -radius_px) & (uv[:, 0] < w + radius_px) & (uv[:, 1] > -radius_px) & (uv[:, 1] < h + radius_px)
     uv, lab = uv[inside], lab[inside]

@@ -9,6 +9,7 @@ Query-like inputs come from two sources:
 """
 from __future__ import annotations
 
+import dataclasses
 import logging
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,7 +23,7 @@ from tqdm import tqdm
 from .. import PramError
 from ..features.base import Extractor, Features
 from ..features.io import read_features_group, write_features
-from ..io_utils import read_json
+from ..work import WorkDir
 
 logger = logging.getLogger("pram")
 
@@ -54,17 +55,9 @@ class TrainingData:
 
 
 def scene_models(work: Path) -> dict[str, Path]:
-    """scene name -> COLMAP model folder ('' for the single-scene WORK/sfm)."""
-    sfm = work / "sfm"
-    if not sfm.is_dir():
-        raise PramError(f"no reconstruction in {work} (missing sfm/); run `pram map` first")
-    if any((sfm / f).is_file() for f in ("images.bin", "images.txt")):
-        return {"": sfm}
-    subs = {d.name: d for d in sorted(sfm.iterdir())
-            if d.is_dir() and any((d / f).is_file() for f in ("images.bin", "images.txt"))}
-    if not subs:
-        raise PramError(f"no COLMAP model in {sfm}")
-    return subs
+    """scene name -> COLMAP model folder ('' for the model of a single-scene WORK)."""
+    dirs = WorkDir(work).scene_model_dirs()
+    return {"": next(iter(dirs.values()))} if len(dirs) == 1 else dirs
 
 
 def read_point_labels(path: Path, scenes: Sequence[str]) -> dict[str, dict[int, int]]:
@@ -105,11 +98,11 @@ def load_reference_samples(work: Path | str, features_path: Path | str | None = 
     """One sample per registered reference image of WORK/sfm, labelled from WORK/point_labels.h5.
     Sample names are the feature names (prefixed '<scene>/' in a multi-scene map)."""
     work = Path(work)
-    features_path = Path(features_path or work / "features.h5")
+    features_path = Path(features_path or WorkDir(work).features)
     if not features_path.is_file():
         raise PramError(f"missing {features_path}; run `pram map` first")
     models = scene_models(work)
-    point_labels = read_point_labels(work / "point_labels.h5", list(models))
+    point_labels = read_point_labels(WorkDir(work).point_labels, list(models))
     samples = []
     with h5py.File(features_path, "r") as f:
         for scene, model_dir in models.items():
@@ -125,44 +118,12 @@ def load_reference_samples(work: Path | str, features_path: Path | str | None = 
                 labels[idx] = [labels_of.get(p, 0) for p in pid.tolist()]
                 samples.append(Sample(fname, feats.keypoints, feats.descriptors, feats.image_size, labels))
     if not samples:
-        raise PramError(f"no reference images in {work / 'sfm'}")
+        raise PramError(f"no reference images in {WorkDir(work).sfm}")
     n_lab = sum(int((s.labels > 0).sum()) for s in samples)
     n_all = sum(len(s) for s in samples)
     logger.info("recognizer: %d reference images, %d keypoints, %.0f%% labelled",
                 len(samples), n_all, 100 * n_lab / max(n_all, 1))
     return samples
-
-
-def image_locator(work: Path) -> Callable[[str], Path] | None:
-    """Feature name -> image file, from WORK/datasets.json; None when the images cannot be found.
-    Reads {"datasets": [{"name": ..., "path": ...} | "path", ...]} (multi-scene names are '<name>/...')."""
-    meta = work / "datasets.json"
-    if not meta.is_file():
-        return None
-    d = read_json(meta)
-    entries = d.get("datasets", d) if isinstance(d, dict) else d
-    roots: dict[str, Path] = {}
-    for e in entries if isinstance(entries, list) else []:
-        if isinstance(e, str):
-            p = Path(e)
-            roots[p.resolve().name] = p
-        elif isinstance(e, dict):
-            p = Path(e.get("path") or e.get("root") or "")
-            roots[e.get("name") or p.resolve().name] = p
-    if not roots:
-        return None
-
-    def locate(name: str) -> Path:
-        if len(roots) == 1:
-            root = next(iter(roots.values()))
-            rel = name
-        else:
-            scene, _, rel = name.partition("/")
-            if scene not in roots:
-                raise PramError(f"image {name}: scene {scene!r} is not in {meta}")
-            root = roots[scene]
-        return root / "images" / rel
-    return locate
 
 
 # ---------------------------------------------------------------------------------------------
@@ -256,22 +217,18 @@ def training_data(work: Path | str, num_classes: int, num_augmented: int = 2, nu
     if top >= num_classes:
         raise PramError(f"point labels go up to {top} but the map has {num_classes - 1} landmarks; "
                         "point_labels.h5 and map.h5 disagree, run `pram map` again")
-    locate = image_locator(work)
+    locate = WorkDir(work).image_locator()
     train, val = list(ref), []
     if locate is not None and extractor is None and (num_augmented > 0 or num_validation_views > 0):
-        from ..config import FeatureConfig
         from ..features import get_extractor
-        meta = read_json(work / "datasets.json")
-        fc = meta.get("config", {}).get("features") or meta.get("features", {}) if isinstance(meta, dict) else {}
-        fc = fc if isinstance(fc, dict) else {"name": fc}
-        known = FeatureConfig.__dataclass_fields__
-        extractor = get_extractor(FeatureConfig(**{k: v for k, v in fc.items() if k in known}))
+        work_dir = WorkDir(work)
+        extractor = get_extractor(dataclasses.replace(work_dir.config().features, name=work_dir.info().features))
     if locate is not None and extractor is not None:
         missing = [s.name for s in ref if not locate(s.name).is_file()]
         if missing:
             logger.warning("recognizer: images not found (e.g. %s); no augmented views", locate(missing[0]))
         else:
-            cache = work / "recognizer_views.h5"
+            cache = WorkDir(work).recognizer_views
             train += build_views(ref, locate, extractor, num_augmented, cache, seed, tag="train")
             if num_validation_views > 0:
                 pick = np.linspace(0, len(ref) - 1, min(num_validation_views, len(ref))).round().astype(int)

@@ -156,5 +156,5 @@ def write_submission(poses: Mapping[str, Pose], path: Path | str) -> Path:
 
 def submission_from_poses_file(poses_file: Path | str, out: Path | str) -> Path:
     """POSES.txt written by `pram localize` -> the Aachen submission file."""
-    from ...evaluation import read_poses
+    from ...posefile import read_poses
     return write_submission(read_poses(poses_file), out)

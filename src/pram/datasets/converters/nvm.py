@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from ... import PramError
-from ...geometry import qvec_to_rotmat
+from ...geometry import camera_center, qvec_to_rotmat
 from ..layout import Camera, Pose
 
 logger = logging.getLogger("pram")
@@ -102,7 +102,7 @@ def read_nvm(path: Path | str, read_points: bool = True) -> NvmModel:
             focal, rot, vec, k = vals[0], np.array(vals[1:1 + nrot]), np.array(vals[1 + nrot:4 + nrot]), vals[4 + nrot]
             if r9t:
                 R = rot.reshape(3, 3)
-                center = -R.T @ vec
+                center = camera_center(R, vec)
             else:
                 R = qvec_to_rotmat(rot)
                 center = vec

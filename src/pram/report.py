@@ -10,8 +10,9 @@ from typing import Sequence
 
 import numpy as np
 
-from ..datasets.layout import PosedDataset
-from ..io_utils import atomic_path
+from .datasets.layout import PosedDataset
+from .io_utils import atomic_path
+from .work import WorkDir
 
 logger = logging.getLogger("pram")
 
@@ -89,19 +90,19 @@ def error_chart(errors: Sequence[tuple[float, float]]) -> str:
     return _img(_png(fig), "error distribution")
 
 
-def query_figures(loc, name: str, image: np.ndarray, camera, result, ref_image: np.ndarray | None) -> str:
+def query_figures(loc, name: str, image: np.ndarray, result, ref_image: np.ndarray | None) -> str:
     """Query keypoints coloured by predicted landmark (outliers marked), and its landmark-wise matches
     against the VRF that gave the pose (inliers green, others red)."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from ..landmarks.viz import landmark_colors
-    from ..localization.pose import project_points
+    from .landmarks.viz import landmark_colors
 
-    feats = loc.extractor.extract(image)
-    prob = np.asarray(loc.recognizer.predict(feats.keypoints, feats.descriptors, feats.image_size))
-    outlier = prob[:, 0] > loc.cfg.outlier_threshold
-    labels = prob[:, 1:].argmax(1) + 1
+    feats = result.features
+    if feats is None or result.labels is None:
+        return f"<p class='note'>{html.escape(name)}: {html.escape(result.reason or 'no keypoints')}</p>"
+    labels = result.labels
+    outlier = labels == 0
     colors = landmark_colors(loc.map.num_landmarks)
     fig, ax = plt.subplots(figsize=(5.2, 4))
     ax.imshow(image)
@@ -116,13 +117,11 @@ def query_figures(loc, name: str, image: np.ndarray, camera, result, ref_image: 
         return out + f"<p class='note'>not localized: {html.escape(result.reason)}</p>"
     label = int(result.landmark)
     view = loc.views[label]
-    sel = np.nonzero(~outlier & (labels == label))[0]
-    matches = loc._landmark_matcher(feats.descriptors.shape[1]).match(feats.subset(sel), view)
-    q = feats.keypoints[sel[matches.indices[:, 0]]]
-    r = view.features.keypoints[matches.indices[:, 1]]
-    xyz = loc.map.xyz[view.point_ids[matches.indices[:, 1]]]
-    uv, z = project_points(xyz, result.R, result.t, camera)
-    inl = (z > 0) & (np.linalg.norm(uv - q, axis=1) < loc.cfg.ransac_threshold_px)
+    pairs = result.verification_matches
+    in_view = {int(p): i for i, p in enumerate(view.point_ids)}
+    q = feats.keypoints[pairs[:, 0]]
+    r = view.features.keypoints[[in_view[int(p)] for p in pairs[:, 1]]].reshape(-1, 2)
+    inl = np.asarray(result.verification_inliers, bool)
     h0, w0 = image.shape[:2]
     ref = ref_image if ref_image is not None else np.full((int(view.features.image_size[1]),
                                                            int(view.features.image_size[0]), 3), 40, np.uint8)
@@ -136,7 +135,7 @@ def query_figures(loc, name: str, image: np.ndarray, camera, result, ref_image: 
         s = inl == ok
         for a, b in zip(q[s][:300], r[s][:300]):
             ax.plot([a[0], b[0] + w0], [a[1], b[1]], color=color, lw=0.5, alpha=0.8)
-    ax.set_title(f"landmark {label}: {int(inl.sum())} of {len(q)} matches are inliers of the pose "
+    ax.set_title(f"landmark {label}: {int(inl.sum())} of {len(q)} matches are inliers of its pose "
                  f"(query left, its virtual reference frame right)", fontsize=8)
     ax.axis("off")
     return out + _img(_png(fig), f"{name} matches")
@@ -155,17 +154,16 @@ img { max-width: 100%; } .queries { display: flex; flex-wrap: wrap; gap: 12px; }
 
 def write_report(work: Path, datasets: Sequence[PosedDataset], results: dict, metrics: dict, loc=None,
                  title: str = "pram localization report") -> Path:
-    from ..evaluation import pose_errors
-    from ..datasets.layout import Pose
-    from ..landmarks.viz import landmark_figure
+    from .evaluation import pose_errors
+    from .landmarks.viz import landmark_figure
 
-    work = Path(work)
+    work = WorkDir(work)
     if loc is None:
-        from ..localization import Localizer
-        loc = Localizer.from_work(work)
+        from .localization import Localizer
+        loc = Localizer.from_work(work.root)
     gt = {ds.prefix + n: p for ds in datasets for n, p in ds.poses.items()}
     queries = [ds.prefix + q for ds in datasets for q in ds.queries]
-    est = {n: Pose(r.R, r.t) for n, r in results.items() if r.success}
+    est = {n: r.pose for n, r in results.items() if r.success}
     errors = pose_errors(est, gt, queries)
     fig3d = landmark_figure(loc.map).to_html(include_plotlyjs=True, full_html=False, div_id="landmarks3d")
 
@@ -186,7 +184,7 @@ def write_report(work: Path, datasets: Sequence[PosedDataset], results: dict, me
         err = errors[n]
         cap = (f"{html.escape(n)}: {100 * err[0]:.1f} cm, {err[1]:.2f} deg, {r.num_inliers} inliers"
                if r.success else f"{html.escape(n)}: not localized")
-        parts.append(f"<div><h3>{cap}</h3>{query_figures(loc, n, ds.read_image(q), ds.cameras[q], r, ref)}</div>")
+        parts.append(f"<div><h3>{cap}</h3>{query_figures(loc, n, ds.read_image(q), r, ref)}</div>")
 
     page = f"""<!DOCTYPE html><html><head><meta charset="utf-8"><title>{html.escape(title)}</title>
 <style>{CSS}</style></head><body>
@@ -200,7 +198,7 @@ small camera. Drag to rotate.</p>{fig3d}
 <h2>Queries</h2><div class="queries">{''.join(parts)}</div>
 <h2>Error distribution</h2>{error_chart(list(errors.values()))}
 </body></html>"""
-    path = work / "report.html"
+    path = work.report
     with atomic_path(path) as tmp:
         tmp.write_text(page)
     logger.info("report written to %s", path)

@@ -1,0 +1,183 @@
+"""What every localizer shares: its result, its interface (one image, many images, timings).
+
+PRAM (pram.localization.Localizer) and the hierarchical method (pram.baseline.HierarchicalLocalizer)
+both implement `BaseLocalizer`; the CLI, `pram run`, the report, the service and the benchmarks read
+a `LocalizationResult` and never recompute what it holds.
+"""
+from __future__ import annotations
+
+import dataclasses
+import logging
+import time
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterable, Sequence
+
+import numpy as np
+from tqdm import tqdm
+
+from .. import PramError
+from ..features.base import Extractor, Features
+from ..geometry import Camera, Pose, camera_center, rotmat_to_qvec
+from ..io_utils import read_image
+
+logger = logging.getLogger("pram")
+
+STAGES = ("features", "recognition", "matching", "pose", "refinement", "total")
+
+
+def zero_timings(stages: Sequence[str] = STAGES) -> dict[str, float]:
+    return {k: 0.0 for k in stages}
+
+
+@dataclass
+class CandidateAttempt:
+    """One landmark tried by the progressive verification (paper Algorithm 1)."""
+    label: int
+    mean_confidence: float
+    num_keypoints: int  # query keypoints assigned to it
+    num_matches: int = 0  # landmark-wise 2D-3D matches
+    num_inliers: int = 0  # of the RANSAC pose from them (0: no pose)
+
+
+@dataclass
+class LocalizationResult:
+    success: bool
+    R: np.ndarray | None = None  # world->camera
+    t: np.ndarray | None = None
+    num_inliers: int = 0
+    num_matches: int = 0  # 2D-3D matches the final pose was estimated from
+    landmark: int | None = None  # label whose verification gave the pose
+    scene: str | None = None
+    reason: str = ""  # why it failed ("" on success)
+    timings_ms: dict[str, float] = field(default_factory=zero_timings)
+    num_keypoints: int = 0
+    num_kept_keypoints: int = 0  # after the outlier removal
+    candidates: list[int] = field(default_factory=list)  # ranked candidate labels
+    candidates_tried: int = 0
+    initial_inliers: int = 0  # of the verified pose, before the refinement
+    refined: bool = False  # the refined pose replaced the initial one
+    # In [0, 1], for a caller to threshold: 0 on failure; min(1, inliers / (2 lambda_i)) times the
+    # inlier ratio of the final matches (a pose with twice the inliers verification asks for, all of
+    # its matches inliers, scores 1).
+    confidence: float = 0.0
+    # What the localizer saw and did, for the report, the tracker and the evaluation (not in to_dict):
+    features: Features | None = field(default=None, repr=False)  # the query's keypoints + descriptors
+    labels: np.ndarray | None = field(default=None, repr=False)  # (N,) landmark per keypoint, 0 = rejected
+    label_confidence: np.ndarray | None = field(default=None, repr=False)  # (N,) its probability
+    attempts: list[CandidateAttempt] = field(default_factory=list, repr=False)
+    # the verified landmark's matches (keypoint index, map point index) and their inliers
+    verification_matches: np.ndarray | None = field(default=None, repr=False)  # (M, 2)
+    verification_inliers: np.ndarray | None = field(default=None, repr=False)  # (M,) bool
+    # the final pose's 2D-3D matches and inlier mask
+    matches: np.ndarray | None = field(default=None, repr=False)  # (K, 2)
+    inliers: np.ndarray | None = field(default=None, repr=False)  # (K,) bool
+
+    @property
+    def qvec(self) -> np.ndarray | None:
+        return None if self.R is None else rotmat_to_qvec(self.R)
+
+    @property
+    def pose(self) -> Pose | None:
+        return None if self.R is None else Pose(np.asarray(self.R), np.asarray(self.t, np.float64).reshape(3))
+
+    @property
+    def center(self) -> np.ndarray | None:
+        return None if self.R is None else camera_center(self.R, self.t)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready summary (the arrays of what the localizer saw are left out)."""
+        skip = {"features", "labels", "label_confidence", "attempts", "verification_matches",
+                "verification_inliers", "matches", "inliers"}
+        d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name not in skip}
+        d["timings_ms"] = dict(self.timings_ms)
+        d["candidates"] = [int(c) for c in self.candidates]
+        d["R"] = None if self.R is None else np.asarray(self.R).tolist()
+        d["t"] = None if self.t is None else np.asarray(self.t).tolist()
+        d["qvec"] = None if self.R is None else self.qvec.tolist()
+        d["center"] = None if self.R is None else self.center.tolist()
+        d["attempts"] = [dataclasses.asdict(a) for a in self.attempts]
+        return d
+
+
+def pose_confidence(num_inliers: int, num_matches: int, min_inliers: int) -> float:
+    if num_inliers <= 0 or num_matches <= 0:
+        return 0.0
+    return float(min(1.0, num_inliers / (2.0 * max(min_inliers, 1))) * num_inliers / num_matches)
+
+
+def check_camera(camera: Camera, width: int, height: int, what: str = "image") -> None:
+    if (int(camera.width), int(camera.height)) != (int(width), int(height)):
+        raise PramError(f"camera intrinsics are for {camera.width}x{camera.height} but the {what} is "
+                        f"{width}x{height}: the query's intrinsics line does not belong to this image")
+
+
+def query_image(image: np.ndarray, camera: Camera) -> np.ndarray:
+    """The query as RGB (H, W, 3) uint8, checked against the size its intrinsics are for."""
+    image = np.asarray(image)
+    if image.ndim == 2:
+        image = np.repeat(image[:, :, None], 3, axis=2)
+    if image.ndim != 3 or image.shape[2] != 3 or image.size == 0:
+        raise PramError(f"expected an RGB image (H, W, 3), got an array of shape {image.shape}")
+    check_camera(camera, image.shape[1], image.shape[0])
+    return image
+
+
+def median_timings(results: Iterable[LocalizationResult], stages: Sequence[str] = STAGES) -> dict[str, float]:
+    """Median time per query of each stage."""
+    results = list(results)
+    return {k: float(np.median([r.timings_ms.get(k, 0.0) for r in results])) if results else 0.0 for k in stages}
+
+
+class BaseLocalizer(ABC):
+    """Localize one image (`localize`), its extracted features (`localize_features`) or a list of image
+    files (`localize_many`). Subclasses set `extractor`, `stages` and `result_type`."""
+
+    extractor: Extractor | None
+    stages: Sequence[str] = STAGES
+    result_type: type[LocalizationResult] = LocalizationResult
+    name = "localize"
+
+    @abstractmethod
+    def localize_features(self, query: Features, camera: Camera) -> LocalizationResult:
+        """The pose from already extracted query features (OpenCV pixel keypoints)."""
+
+    def failed(self, reason: str, **fields: Any) -> LocalizationResult:
+        return self.result_type(False, reason=reason, timings_ms=zero_timings(self.stages), **fields)
+
+    def localize(self, image: np.ndarray, camera: Camera) -> LocalizationResult:
+        """Pose of an RGB uint8 image (H, W, 3) taken with `camera` (COLMAP intrinsics of this size)."""
+        if self.extractor is None:
+            raise PramError(f"this {type(self).__name__} has no feature extractor: use localize_features")
+        image = query_image(image, camera)
+        t0 = time.perf_counter()
+        feats = self.extractor.extract(image)
+        t_feat = (time.perf_counter() - t0) * 1000
+        res = self.localize_features(feats, camera)
+        res.timings_ms["features"] = t_feat
+        res.timings_ms["total"] += t_feat
+        return res
+
+    def localize_many(self, items: Iterable[tuple[str, Path | str, Camera]], desc: str | None = None
+                      ) -> dict[str, LocalizationResult]:
+        """Localize (name, image path, camera) queries. A missing or unreadable image gives a failed
+        result with the reason; intrinsics that do not fit the image raise PramError (a broken list)."""
+        items = list(items)
+        out: dict[str, LocalizationResult] = {}
+        for name, path, camera in tqdm(items, desc=desc or self.name, unit="img", disable=not items):
+            t0 = time.perf_counter()
+            try:
+                image = read_image(path)
+            except PramError as e:
+                logger.warning("%s: %s", name, e)
+                r = self.failed(str(e))
+                r.timings_ms["total"] = (time.perf_counter() - t0) * 1000
+                out[name] = r
+                continue
+            try:
+                out[name] = self.localize(image, camera)
+            except PramError as e:
+                raise PramError(f"query {name}: {e}") from None
+        logger.info("%s: localized %d of %d queries", self.name, sum(r.success for r in out.values()), len(out))
+        return out

@@ -1,0 +1,218 @@
+"""The WORK folder: every file a pram stage reads or writes there, and WORK/datasets.json.
+
+No other module spells a WORK file name: they ask a `WorkDir` for the path.
+
+    datasets.json            which datasets, scenes, features and configuration the WORK was built from
+    features.h5, matches.h5  local features of the mapping images and their verified matches
+    sfm/ or sfm/<scene>/     reference COLMAP model(s): one scene uses sfm/, several sfm/<scene>/
+    map.h5                   the landmark map (pram.mapfile); map_stats.json, map_summary.json
+    point_labels.h5          landmark of every labelled 3D point (training labels, pruned points too)
+    recognizer.pt            the best recognizer; recognizer_last.pt the latest (resume)
+    recognizer_views.h5      augmented training views, extracted once
+    poses.txt, metrics.json, report.html                     `pram run`
+    retrieval.h5, poses_hierarchical.txt, metrics_hierarchical.json   `pram baseline`
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable
+
+from . import PramError
+from .io_utils import read_json, write_json
+
+
+@dataclass
+class WorkInfo:
+    """WORK/datasets.json: which datasets a WORK folder was built from."""
+    datasets: list[str]
+    scenes: list[str]
+    features: str
+    matcher: str
+    config: dict = field(default_factory=dict)
+
+
+class WorkDir:
+    def __init__(self, root: Path | str):
+        self.root = Path(root)
+
+    def __repr__(self) -> str:
+        return f"WorkDir({str(self.root)!r})"
+
+    # files -------------------------------------------------------------------------------------
+    @property
+    def datasets_json(self) -> Path:
+        return self.root / "datasets.json"
+
+    @property
+    def features(self) -> Path:
+        return self.root / "features.h5"
+
+    @property
+    def matches(self) -> Path:
+        return self.root / "matches.h5"
+
+    @property
+    def features_partial(self) -> Path:
+        return self.root / "features.partial.h5"
+
+    @property
+    def matches_partial(self) -> Path:
+        return self.root / "matches.partial.h5"
+
+    @property
+    def sfm(self) -> Path:
+        return self.root / "sfm"
+
+    @property
+    def map(self) -> Path:
+        return self.root / "map.h5"
+
+    @property
+    def map_stats(self) -> Path:
+        return self.root / "map_stats.json"
+
+    @property
+    def map_summary(self) -> Path:
+        return self.root / "map_summary.json"
+
+    @property
+    def point_labels(self) -> Path:
+        return self.root / "point_labels.h5"
+
+    @property
+    def landmarks_html(self) -> Path:
+        return self.root / "landmarks.html"
+
+    @property
+    def landmarks_png(self) -> Path:
+        return self.root / "landmarks_topdown.png"
+
+    @property
+    def recognizer(self) -> Path:
+        return self.root / "recognizer.pt"
+
+    @property
+    def recognizer_last(self) -> Path:
+        return self.root / "recognizer_last.pt"
+
+    @property
+    def recognizer_views(self) -> Path:
+        return self.root / "recognizer_views.h5"
+
+    @property
+    def training_curves(self) -> Path:
+        return self.root / "training_curves.png"
+
+    @property
+    def training_summary(self) -> Path:
+        return self.root / "training_summary.json"
+
+    @property
+    def poses(self) -> Path:
+        return self.root / "poses.txt"
+
+    @property
+    def metrics(self) -> Path:
+        return self.root / "metrics.json"
+
+    @property
+    def report(self) -> Path:
+        return self.root / "report.html"
+
+    @property
+    def retrieval(self) -> Path:
+        return self.root / "retrieval.h5"
+
+    @property
+    def poses_hierarchical(self) -> Path:
+        return self.root / "poses_hierarchical.txt"
+
+    @property
+    def metrics_hierarchical(self) -> Path:
+        return self.root / "metrics_hierarchical.json"
+
+    def inputs(self) -> list[Path]:
+        """Files a finished WORK is made of (an output must never be one of them)."""
+        return [self.datasets_json, self.features, self.matches, self.map, self.point_labels,
+                self.recognizer, self.recognizer_last, self.recognizer_views, self.retrieval]
+
+    # reference models --------------------------------------------------------------------------
+    def model_dir(self, scene: str, num_scenes: int) -> Path:
+        """Reference model folder of a scene: sfm/ for a single-scene WORK, sfm/<scene>/ otherwise."""
+        return self.sfm if num_scenes == 1 else self.sfm / scene
+
+    def scene_model_dirs(self) -> dict[str, Path]:
+        """scene name -> reference model folder, in datasets.json's order (found on disk when a WORK has
+        no datasets.json)."""
+        if self.datasets_json.is_file():
+            scenes = self.info().scenes
+            return {s: self.model_dir(s, len(scenes)) for s in scenes}
+        if not self.sfm.is_dir():
+            raise PramError(f"no reconstruction in {self.root} (missing sfm/); run `pram map` first")
+        if _is_model(self.sfm):
+            return {"": self.sfm}
+        subs = {d.name: d for d in sorted(self.sfm.iterdir()) if d.is_dir() and _is_model(d)}
+        if not subs:
+            raise PramError(f"no COLMAP model in {self.sfm}")
+        return subs
+
+    def has_models(self) -> bool:
+        try:
+            return all((d / "images.bin").is_file() for d in self.scene_model_dirs().values())
+        except (PramError, ValueError, KeyError, TypeError):
+            return False
+
+    def load_scene_models(self) -> dict:
+        """scene name -> pycolmap.Reconstruction."""
+        import pycolmap
+        out = {}
+        for scene, d in self.scene_model_dirs().items():
+            if not (d / "images.bin").is_file():
+                raise PramError(f"missing reference model {d}; run `pram map` again")
+            out[scene] = pycolmap.Reconstruction(str(d))
+        return out
+
+    # datasets.json -----------------------------------------------------------------------------
+    def info(self) -> WorkInfo:
+        p = self.datasets_json
+        if not p.is_file():
+            raise PramError(f"{self.root} is not a pram WORK folder (no datasets.json); run `pram map` first")
+        try:
+            d = read_json(p)
+            return WorkInfo(**{k: d[k] for k in ("datasets", "scenes", "features", "matcher", "config") if k in d})
+        except (ValueError, TypeError, KeyError, AttributeError) as e:
+            raise PramError(f"{p} is not a valid pram datasets.json ({type(e).__name__})") from None
+
+    def save_info(self, info: WorkInfo) -> None:
+        write_json(self.datasets_json, asdict(info))
+
+    def config(self):
+        """The PramConfig the WORK was built with (the defaults where it has none)."""
+        from .config import PramConfig
+        if not self.datasets_json.is_file():
+            return PramConfig()
+        return PramConfig.from_dict(self.info().config or {})
+
+    def image_locator(self) -> Callable[[str], Path] | None:
+        """Image name (prefixed '<scene>/' in a multi-scene WORK) -> image file of its dataset; None
+        when the WORK does not say where its datasets are."""
+        if not self.datasets_json.is_file():
+            return None
+        roots = {Path(p).resolve().name: Path(p) for p in self.info().datasets}
+        if not roots:
+            return None
+        meta = self.datasets_json
+
+        def locate(name: str) -> Path:
+            if len(roots) == 1:
+                return next(iter(roots.values())) / "images" / name
+            scene, _, rel = name.partition("/")
+            if scene not in roots:
+                raise PramError(f"image {name}: scene {scene!r} is not in {meta}")
+            return roots[scene] / "images" / rel
+        return locate
+
+
+def _is_model(d: Path) -> bool:
+    return any((d / f).is_file() for f in ("images.bin", "images.txt"))
