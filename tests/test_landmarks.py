@@ -125,14 +125,14 @@ def test_auto_landmarks_keeps_support():
         op.append(idx)
         oi.append(np.full(len(idx), i))
     op, oi = np.concatenate(op), np.concatenate(oi)
-    n, labels, trials = choose_num_landmarks(xy, op, oi, 30, min_support=150, support_share=0.9)
+    n, labels, trials = choose_num_landmarks(xy, op, oi, 30, LandmarkConfig(auto_min_support=150, auto_support_share=0.9))
     assert 4 <= n <= 6000 // 150
     assert len(np.unique(labels)) == n
     assert trials and trials[0]["ok"]
     tried = [t["landmarks"] for t in trials]
     assert tried == sorted(tried)
     # a stricter support asks for coarser landmarks
-    n2, _, _ = choose_num_landmarks(xy, op, oi, 30, min_support=400, support_share=0.9)
+    n2, _, _ = choose_num_landmarks(xy, op, oi, 30, LandmarkConfig(auto_min_support=400, auto_support_share=0.9))
     assert n2 <= n
 
 

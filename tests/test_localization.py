@@ -409,3 +409,51 @@ def test_from_work_loads_everything(tmp_path):
     save_recognizer(tmp_path / "recognizer.pt", model, "another-map")
     with pytest.raises(PramError, match="trained for map"):
         Localizer.from_work(tmp_path, device="cpu")
+
+
+def test_one_localizer_serves_two_threads():
+    from concurrent.futures import ThreadPoolExecutor
+    m = synthetic_map()
+    queries = []
+    for i, y in enumerate((-1.5, -0.4, 0.3, 1.2, 2.0)):
+        R, t = query_pose(y)
+        feats, labels = synthetic_query(m, R, t, seed=10 + i)
+        queries.append((feats, one_hot_probs(labels, m.num_landmarks, seed=20 + i)))
+
+    class ByKeypoints:
+        num_classes = m.num_landmarks + 1
+
+        def predict(self, keypoints, descriptors, image_size):
+            return next(p for f, p in queries if np.array_equal(f.keypoints, keypoints))
+
+    loc = Localizer(m, ByKeypoints(), None, NearestNeighborMatcher(ratio_test=0.9), LocalizerConfig())
+    alone = [loc.localize_features(f, CAM) for f, _ in queries]
+    assert all(r.success for r in alone)
+    with ThreadPoolExecutor(2) as pool:
+        together = list(pool.map(lambda q: loc.localize_features(q[0], CAM), queries * 4))
+    for a, b in zip(alone * 4, together):
+        assert b.success and b.landmark == a.landmark and b.num_inliers == a.num_inliers
+        np.testing.assert_array_equal(a.R, b.R)
+        np.testing.assert_array_equal(a.t, b.t)
+
+
+def test_result_holds_what_the_localizer_saw(scene):
+    m, R, t, feats, labels = scene
+    loc = make_localizer(m, feats, one_hot_probs(labels, m.num_landmarks))
+    r = loc.localize_features(feats, CAM)
+    assert r.success and r.features is feats
+    # per-keypoint labels: 0 where rejected as an outlier, else the landmark it was assigned
+    assert r.labels.shape == (len(feats),) and set(np.unique(r.labels)) <= set(range(m.num_landmarks + 1))
+    assert np.all(r.labels[labels == 0] == 0) and np.mean(r.labels[labels > 0] == labels[labels > 0]) > 0.95
+    assert r.attempts and r.attempts[0].label == r.candidates[0] and r.attempts[-1].label == r.landmark
+    assert r.attempts[-1].num_inliers == r.initial_inliers >= loc.cfg.min_inliers
+    # the final 2D-3D matches and their inlier mask reproduce the pose's inlier count
+    assert r.matches.shape == (r.num_matches, 2) and r.inliers.sum() == r.num_inliers
+    uv, _ = project_points(m.xyz[r.matches[r.inliers, 1]], r.R, r.t, CAM)
+    assert np.median(np.linalg.norm(uv - feats.keypoints[r.matches[r.inliers, 0]], axis=1)) < 2.0
+    assert 0 < r.confidence <= 1
+    d = r.to_dict()
+    assert d["success"] and len(d["qvec"]) == 4 and len(d["center"]) == 3 and "features" not in d
+    failed = loc.localize_features(Features(np.zeros((0, 2), np.float32), np.zeros(0, np.float32),
+                                            np.zeros((0, 64), np.float32), (W, H)), CAM)
+    assert not failed.success and failed.confidence == 0 and failed.reason == "no keypoints"

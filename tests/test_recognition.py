@@ -213,3 +213,25 @@ def test_visible_points_come_from_the_nearest_reference_views():
                                  visibility_neighbors=2)["correct"] == 0
     assert recognition_precision(None, pts, feats, K, np.eye(3), np.zeros(3), probabilities=probs,
                                  visibility_neighbors=0)["correct"] == 1
+
+
+def test_predict_is_thread_safe_and_keeps_the_mode():
+    from concurrent.futures import ThreadPoolExecutor
+    torch.manual_seed(0)
+    m = Recognizer(recognizer_config("cpu", 64, 9, dropout=0.2)).eval()
+    rng = np.random.default_rng(0)
+    inputs = [(rng.random((n, 2), np.float32) * 600, rng.normal(size=(n, 64)).astype(np.float32))
+              for n in (40, 300, 120, 700, 64, 256)]
+    alone = [m.predict(k, d, (640, 480)) for k, d in inputs]
+    with ThreadPoolExecutor(2) as pool:
+        together = list(pool.map(lambda kd: m.predict(kd[0], kd[1], (640, 480)), inputs * 3))
+    for a, b in zip(alone * 3, together):
+        np.testing.assert_array_equal(a, b)
+    assert not m.training
+    # a model in training mode (dropout on) answers as in eval mode and stays in training mode
+    m.train()
+    with ThreadPoolExecutor(2) as pool:
+        during = list(pool.map(lambda kd: m.predict(kd[0], kd[1], (640, 480)), inputs))
+    assert m.training
+    for a, b in zip(alone, during):
+        np.testing.assert_array_equal(a, b)

@@ -175,7 +175,8 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True)
 
     def feats(sp):
-        sp.add_argument("--features", choices=["xfeat", "aliked", "sift"], default=None,
+        from .features import EXTRACTORS
+        sp.add_argument("--features", choices=list(EXTRACTORS), default=None,
                         help="local features (default xfeat + LighterGlue)")
 
     def preset(sp):

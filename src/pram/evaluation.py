@@ -11,7 +11,11 @@ from .datasets.layout import read_colmap_text_model
 from .geometry import Pose, pose_error
 from .posefile import read_poses, write_poses  # noqa: F401 (pose files of the evaluated results)
 
-RECALL_KEYS = {(0.05, 5.0): "0.05m_5deg", (0.25, 2.0): "0.25m_2deg", (0.5, 5.0): "0.5m_5deg", (5.0, 10.0): "5m_10deg"}
+
+
+def recall_key(t_m: float, r_deg: float) -> str:
+    """METRICS.json's name of a recall threshold: (0.05, 5.0) -> "0.05m_5deg"."""
+    return f"{t_m:g}m_{r_deg:g}deg"
 
 
 def read_query_list(path: Path | str) -> list[str]:
@@ -35,16 +39,19 @@ def pose_errors(estimates: dict[str, Pose], gt: dict[str, Pose], queries: Sequen
 
 
 def pose_metrics(errors: dict[str, tuple[float, float]],
-                 thresholds: Iterable[tuple[float, float]] = tuple(RECALL_KEYS)) -> dict:
+                 thresholds: Iterable[tuple[float, float]] | None = None) -> dict:
     """Recall over all queries (a miss counts as not recalled) and median errors over all queries."""
     n = len(errors)
     if n == 0:
         raise PramError("no queries to evaluate")
     dt = np.array([e[0] for e in errors.values()])
     dr = np.array([e[1] for e in errors.values()])
+    if thresholds is None:
+        from .config import EvalConfig
+        thresholds = EvalConfig().thresholds
     recall = {}
     for t_m, r_deg in thresholds:
-        key = RECALL_KEYS.get((t_m, r_deg), f"{t_m:g}m_{r_deg:g}deg")
+        key = recall_key(t_m, r_deg)
         recall[key] = float(np.mean((dt <= t_m) & (dr <= r_deg)))
     return {"num_queries": n, "num_localized": int(np.isfinite(dt).sum()),
             "median_translation_m": float(np.median(dt)), "median_rotation_deg": float(np.median(dr)),

@@ -5,7 +5,6 @@ from __future__ import annotations
 import logging
 import tempfile
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Sequence
 
@@ -112,15 +111,6 @@ def match_pairs(matcher: Matcher, features_path: Path, pairs: Sequence[tuple[str
             "seconds_per_pair": dt / done if done else 0.0}
 
 
-def read_matches(matches_path: Path, a: str, b: str) -> np.ndarray:
-    with h5py.File(matches_path, "r") as fm:
-        return fm[pair_key(a, b)]["matches"][()].astype(np.int64)
-
-
-# ---------------------------------------------------------------------------------------------
-# Geometric verification
-
-
 def _skew(v: np.ndarray) -> np.ndarray:
     return np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
 
@@ -155,14 +145,6 @@ def _undistorted_pixels(cam: Camera, kpts: np.ndarray) -> np.ndarray:
 
 # ---------------------------------------------------------------------------------------------
 # pycolmap models
-
-
-@dataclass
-class SceneModel:
-    """A per-scene reference model and where it is stored."""
-    name: str
-    path: Path
-    reconstruction: pycolmap.Reconstruction = field(repr=False)
 
 
 def _write_database(db_path: Path, rec: pycolmap.Reconstruction, features: dict[str, Features]) -> dict[str, int]:
@@ -286,18 +268,6 @@ def sfm_unknown_poses(names: Sequence[str], cameras: dict[str, Camera], features
         out_dir.mkdir(parents=True, exist_ok=True)
         best.write(str(out_dir))
     return best
-
-
-def import_colmap_model(model_dir: Path, features: dict[str, Features]) -> pycolmap.Reconstruction:
-    """An existing COLMAP model plus images: its poses are used as known poses (its points are rebuilt
-    from pram's features so point2D indices match features.h5)."""
-    if not model_dir.is_dir():
-        raise PramError(f"COLMAP model folder not found: {model_dir}")
-    try:
-        rec = pycolmap.Reconstruction(str(model_dir))
-    except Exception as e:  # pycolmap raises generic errors
-        raise PramError(f"cannot read COLMAP model {model_dir}: {e}") from None
-    return rec
 
 
 def model_summary(rec: pycolmap.Reconstruction) -> dict:

@@ -1,26 +1,40 @@
-"""Local features: one Extractor / Matcher interface, three implementations."""
+"""Local features: one Extractor / Matcher interface, implementations picked by name from a registry.
+
+A new extractor or matcher is a class implementing features.base.Extractor / Matcher, registered below
+as "module:Class" (imported only when picked, so an unused one costs nothing).
+"""
 from __future__ import annotations
 
+import importlib
+
+from .. import PramError
 from ..config import FeatureConfig, MatcherConfig
 from .base import Extractor, Features, Matcher, Matches, default_device  # noqa: F401
 
-EXTRACTORS = ("xfeat", "aliked", "sift")
+EXTRACTORS = {
+    "xfeat": "pram.features.xfeat:XFeatExtractor",
+    "aliked": "pram.features.aliked:AlikedExtractor",
+    "sift": "pram.features.sift:SiftExtractor",
+}
+MATCHERS = {
+    "lighterglue": "pram.features.xfeat:LighterGlueMatcher",
+    "lightglue": "pram.features.aliked:LightGlueMatcher",
+    "nn": "pram.features.sift:NearestNeighborMatcher",
+}
 DEFAULT_MATCHER = {"xfeat": "lighterglue", "aliked": "lightglue", "sift": "nn"}
 
 
+def _load(registry: dict[str, str], name: str, what: str) -> type:
+    if name not in registry:
+        raise PramError(f"unknown {what} {name!r}; choose from {', '.join(registry)}")
+    module, cls = registry[name].split(":")
+    return getattr(importlib.import_module(module), cls)
+
+
 def get_extractor(cfg: FeatureConfig, device=None) -> Extractor:
-    kw = dict(max_keypoints=cfg.max_keypoints, detection_threshold=cfg.detection_threshold,
+    cls = _load(EXTRACTORS, cfg.name, "features")
+    ext = cls(max_keypoints=cfg.max_keypoints, detection_threshold=cfg.detection_threshold,
               resize_max=cfg.resize_max, device=device)
-    if cfg.name == "xfeat":
-        from .xfeat import XFeatExtractor as cls
-    elif cfg.name == "aliked":
-        from .aliked import AlikedExtractor as cls
-    elif cfg.name == "sift":
-        from .sift import SiftExtractor as cls
-    else:
-        from .. import PramError
-        raise PramError(f"unknown features {cfg.name!r}; choose from {', '.join(EXTRACTORS)}")
-    ext = cls(**kw)
     ext.keypoint_density = cfg.keypoint_density
     ext.min_keypoints = cfg.min_keypoints
     return ext
@@ -31,15 +45,4 @@ def matcher_name(features: str, cfg: MatcherConfig) -> str:
 
 
 def get_matcher(features: str, cfg: MatcherConfig, device=None) -> Matcher:
-    name = matcher_name(features, cfg)
-    if name == "lighterglue":
-        from .xfeat import LighterGlueMatcher
-        return LighterGlueMatcher(min_score=cfg.min_score, device=device)
-    if name == "lightglue":
-        from .aliked import LightGlueMatcher
-        return LightGlueMatcher(features=features, min_score=cfg.min_score, device=device)
-    if name == "nn":
-        from .sift import NearestNeighborMatcher
-        return NearestNeighborMatcher(ratio_test=cfg.ratio_test, mutual=cfg.mutual, device=device)
-    from .. import PramError
-    raise PramError(f"unknown matcher {name!r}; choose from lighterglue, lightglue, nn")
+    return _load(MATCHERS, matcher_name(features, cfg), "matcher").from_config(cfg, features, device)

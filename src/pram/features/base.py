@@ -59,6 +59,12 @@ class Extractor(ABC):
 
 class Matcher(ABC):
     name: str
+    learned = False  # True: matches from positions too (LightGlue family), so descriptor-free maps work
+
+    @classmethod
+    def from_config(cls, cfg, features: str, device=None) -> "Matcher":
+        """The matcher for a MatcherConfig, for features of the named extractor."""
+        return cls(min_score=cfg.min_score, device=device)
 
     @abstractmethod
     def match(self, f0: Features, f1: Features) -> Matches:

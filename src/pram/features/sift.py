@@ -63,6 +63,10 @@ def mutual_nn(d0: torch.Tensor, d1: torch.Tensor, ratio: float | None = 0.8, mut
 class NearestNeighborMatcher(Matcher):
     name = "nn"
 
+    @classmethod
+    def from_config(cls, cfg, features: str, device=None) -> "NearestNeighborMatcher":
+        return cls(ratio_test=cfg.ratio_test, mutual=cfg.mutual, device=device)
+
     def __init__(self, ratio_test: float = 0.8, mutual: bool = True, device: torch.device | None = None):
         self.ratio = ratio_test
         self.mutual = mutual

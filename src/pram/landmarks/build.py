@@ -29,6 +29,7 @@ from .filter import filter_points
 from .ground import estimate_up, project_to_ground
 from .prune import make_projector, prune_landmark_to_coverage, radius_steps
 from .vrf import image_order, landmark_image_counts, select_vrfs, vrf_coverage
+from ..work import WorkDir
 
 logger = logging.getLogger("pram")
 
@@ -121,7 +122,35 @@ def _vrf_fields(cam: pycolmap.Camera, R: np.ndarray, t: np.ndarray) -> tuple:
     return cam.model.name, (cam.width, cam.height), params, rotmat_to_qvec(R), np.asarray(t, np.float64)
 
 
-def build_scene(scene: str, rec: pycolmap.Reconstruction, ff: h5py.File, cfg: LandmarkConfig) -> dict:
+@dataclass
+class SceneLandmarks:
+    """One scene's landmarks as built by build_scene. Labels are 0..K-1 here; `offset` makes them the
+    map's global labels (offset + 1 .. offset + K)."""
+    scene: str
+    sd: SceneData
+    up: np.ndarray  # (3,) the scene's up direction
+    up_method: str
+    labels: np.ndarray  # (F,) landmark of each filtered point
+    fidx: np.ndarray  # (F,) filtered points, indices into sd
+    kept: np.ndarray  # (F,) bool, kept by the pruning
+    kidx: np.ndarray  # (M,) kept points, indices into sd (sorted)
+    desc: np.ndarray  # (M, D) their descriptors
+    vrf: np.ndarray  # (K,) VRF of each landmark, index into sd's images
+    vrf_fields: list[tuple]  # (model, size, params, qvec, tvec) of each VRF
+    counts: np.ndarray  # (I, K) filtered points of each landmark each image observes
+    num_landmarks: int
+    requested: int  # landmarks asked for (fewer may form)
+    trials: list[dict]  # `--landmarks auto`: one record per landmark count tried
+    radii_used: np.ndarray  # (K,) pruning radius of each landmark (px)
+    cov_f: np.ndarray  # (K,) share of the filtered points the VRF observes
+    cov_k: np.ndarray  # (K,) ... of the kept points
+    in_view_k: np.ndarray  # (K,) share of the kept points inside the VRF's view
+    support_k: np.ndarray  # (I,) most kept points of a single landmark each image observes
+    n_obs: int  # observations in the reference model
+    offset: int = 0
+
+
+def build_scene(scene: str, rec: pycolmap.Reconstruction, ff: h5py.File, cfg: LandmarkConfig) -> SceneLandmarks:
     """Filter, cluster, choose VRFs, prune and describe one scene. Labels here are 0..K-1."""
     sd = scene_arrays(rec)
     P, I = len(sd.xyz), len(sd.image_names)
@@ -142,9 +171,7 @@ def build_scene(scene: str, rec: pycolmap.Reconstruction, ff: h5py.File, cfg: La
     if isinstance(cfg.num_landmarks, str):
         if cfg.num_landmarks != "auto":
             raise PramError(f"--landmarks must be a number or 'auto', got {cfg.num_landmarks!r}")
-        n_req, labels, trials = choose_num_landmarks(
-            xy, f_obs_point, f_obs_image, I, cfg.auto_min_support, cfg.auto_support_share, cfg.auto_min_landmarks,
-            cfg.auto_max_landmarks, cfg.clustering, cfg.birch_threshold, cfg.seed, cfg.birch_weighted)
+        n_req, labels, trials = choose_num_landmarks(xy, f_obs_point, f_obs_image, I, cfg)
     else:
         n_req = int(cfg.num_landmarks)
         labels = cluster_points(xy, n_req, cfg.clustering, cfg.birch_threshold, cfg.seed, cfg.birch_weighted)
@@ -198,12 +225,11 @@ def build_scene(scene: str, rec: pycolmap.Reconstruction, ff: h5py.File, cfg: La
             in_view_k[lab] = make_projector(sd.cameras[v], sd.R[v], sd.t[v])(sd.xyz[pts])[1].mean()
 
     vrf_f = [_vrf_fields(sd.cameras[v], sd.R[v], sd.t[v]) for v in vrf]
-    n_obs = len(sd.obs_point)
-    return dict(
+    return SceneLandmarks(
         scene=scene, sd=sd, up=up, up_method=up_method, labels=labels, fidx=fidx, kept=kept, kidx=kidx,
         desc=desc, vrf=vrf, vrf_fields=vrf_f, counts=counts, num_landmarks=K, requested=n_req, trials=trials,
-        radii_used=radii_used, cov_f=cov_f, cov_k=cov_k, in_view_k=in_view_k, support_k=support_k, n_obs=n_obs,
-        xy=xy)
+        radii_used=radii_used, cov_f=cov_f, cov_k=cov_k, in_view_k=in_view_k, support_k=support_k,
+        n_obs=len(sd.obs_point))
 
 
 def build_landmark_map(models: dict[str, pycolmap.Reconstruction], features_path: Path, work: Path,
@@ -212,7 +238,7 @@ def build_landmark_map(models: dict[str, pycolmap.Reconstruction], features_path
     map_stats.json, landmarks.html and landmarks_topdown.png. Returns the statistics."""
     if not models:
         raise PramError("no reference model to build a landmark map from")
-    features_path, work = Path(features_path), Path(work)
+    features_path, work = Path(features_path), WorkDir(work)
     if not features_path.is_file():
         raise PramError(f"features file not found: {features_path}")
     t0 = time.perf_counter()
@@ -223,37 +249,37 @@ def build_landmark_map(models: dict[str, pycolmap.Reconstruction], features_path
         for scene in scenes:
             results.append(build_scene(scene, models[scene], ff, cfg))
             r = results[-1]
-            logger.info("scene %s: %d points, %d filtered, %d kept, %d landmarks (up: %s)", scene, len(r["sd"].xyz),
-                        len(r["fidx"]), len(r["kidx"]), r["num_landmarks"], r["up_method"])
+            logger.info("scene %s: %d points, %d filtered, %d kept, %d landmarks (up: %s)", scene, len(r.sd.xyz),
+                        len(r.fidx), len(r.kidx), r.num_landmarks, r.up_method)
         # a hierarchical map keeps every keypoint of a reference image, not only those with a 3D point
         all_keypoints = sum(int(_feature_group(ff, n, scene)["keypoints"].shape[0])
-                            for scene, r in zip(scenes, results) for n in r["sd"].image_names)
+                            for scene, r in zip(scenes, results) for n in r.sd.image_names)
 
     # globally unique labels 1..L in scene order
     offset = 0
     xyz, desc, plab, lscene, covis = [], [], [], [], []
     vrf_model, vrf_size, vrf_params, vrf_q, vrf_t, vrf_names = [], [], [], [], [], []
     for s, r in enumerate(results):
-        K = r["num_landmarks"]
-        r["offset"] = offset
-        xyz.append(r["sd"].xyz[r["kidx"]])
-        desc.append(r["desc"])
-        plab.append(r["labels"][r["kept"]] + 1 + offset)
+        K = r.num_landmarks
+        r.offset = offset
+        xyz.append(r.sd.xyz[r.kidx])
+        desc.append(r.desc)
+        plab.append(r.labels[r.kept] + 1 + offset)
         lscene.append(np.full(K, s, np.int32))
-        c = covisibility(r["counts"], cfg.covisibility_min_points)
+        c = covisibility(r.counts, cfg.covisibility_min_points)
         c[:, :2] += offset
         covis.append(c)
-        for v, (model, size, params, q, t) in zip(r["vrf"], r["vrf_fields"]):
+        for v, (model, size, params, q, t) in zip(r.vrf, r.vrf_fields):
             vrf_model.append(model)
             vrf_size.append(size)
             vrf_params.append(params)
             vrf_q.append(q)
             vrf_t.append(t)
-            vrf_names.append(r["sd"].image_names[v])
+            vrf_names.append(r.sd.image_names[v])
         offset += K
     dim = desc[0].shape[1]
     cfg_dict = dataclasses.asdict(cfg)
-    cfg_dict["landmarks_per_scene"] = {r["scene"]: r["num_landmarks"] for r in results}
+    cfg_dict["landmarks_per_scene"] = {r.scene: r.num_landmarks for r in results}
     m = LandmarkMap(
         map_id="", feature_name=feature_name, descriptor_dim=dim, scene_names=scenes,
         xyz=np.concatenate(xyz), descriptors=np.concatenate(desc).astype(np.float16),
@@ -263,59 +289,59 @@ def build_landmark_map(models: dict[str, pycolmap.Reconstruction], features_path
         covisibility=np.concatenate(covis), config=cfg_dict, vrf_image_names=vrf_names)
     m.map_id = compute_map_id(m)
     m.landmarks_id = compute_landmarks_id(feature_name, {
-        r["scene"]: (r["sd"].point_ids[r["fidx"]], r["labels"] + 1 + r["offset"]) for r in results})
-    work.mkdir(parents=True, exist_ok=True)
-    save_map(m, work / "map.h5")
-    _write_point_labels(work / "point_labels.h5", results)
+        r.scene: (r.sd.point_ids[r.fidx], r.labels + 1 + r.offset) for r in results})
+    work.root.mkdir(parents=True, exist_ok=True)
+    save_map(m, work.map)
+    _write_point_labels(work.point_labels, results)
 
-    stats = _stats(m, results, work / "map.h5", full_dim or dim, all_keypoints)
+    stats = _stats(m, results, work.map, full_dim or dim, all_keypoints)
     stats["seconds"] = time.perf_counter() - t0
     try:
         from .viz import write_landmarks_html, write_topdown_png
-        write_landmarks_html(work / "landmarks.html", m)
-        write_topdown_png(work / "landmarks_topdown.png", m, [r["up"] for r in results],
-                          removed=[r["sd"].xyz[r["fidx"][~r["kept"]]] for r in results])
+        write_landmarks_html(work.landmarks_html, m)
+        write_topdown_png(work.landmarks_png, m, [r.up for r in results],
+                          removed=[r.sd.xyz[r.fidx[~r.kept]] for r in results])
     except ImportError as e:  # plotly / matplotlib missing: the map is still usable
         logger.warning("landmark pictures skipped: %s", e)
-    write_json(work / "map_stats.json", stats)
+    write_json(work.map_stats, stats)
     return stats
 
 
-def _write_point_labels(path: Path, results: list[dict]) -> None:
+def _write_point_labels(path: Path, results: list[SceneLandmarks]) -> None:
     with atomic_path(path) as tmp:
         with h5py.File(tmp, "w") as f:
             for r in results:
-                g = f.create_group(r["scene"])
-                g.create_dataset("point3D_ids", data=r["sd"].point_ids[r["fidx"]].astype(np.int64))
-                g.create_dataset("labels", data=(r["labels"] + 1 + r["offset"]).astype(np.int32))
-                g.create_dataset("kept", data=r["kept"])
+                g = f.create_group(r.scene)
+                g.create_dataset("point3D_ids", data=r.sd.point_ids[r.fidx].astype(np.int64))
+                g.create_dataset("labels", data=(r.labels + 1 + r.offset).astype(np.int32))
+                g.create_dataset("kept", data=r.kept)
 
 
-def _stats(m: LandmarkMap, results: list[dict], map_path: Path, full_dim: int, num_keypoints: int) -> dict:
-    n_obs = sum(r["n_obs"] for r in results)
-    n_pts = sum(len(r["sd"].xyz) for r in results)
-    n_img = sum(len(r["sd"].image_names) for r in results)
+def _stats(m: LandmarkMap, results: list[SceneLandmarks], map_path: Path, full_dim: int, num_keypoints: int) -> dict:
+    n_obs = sum(r.n_obs for r in results)
+    n_pts = sum(len(r.sd.xyz) for r in results)
+    n_img = sum(len(r.sd.image_names) for r in results)
     hier = hierarchical_map_bytes(num_keypoints, n_obs, n_pts, n_img, full_dim)
     hier_all = hierarchical_map_bytes(num_keypoints, n_obs, n_pts, n_img, full_dim, all_descriptors=True)
     map_bytes = map_file_bytes(map_path)
     per_scene = {}
     for r in results:
-        per_scene[r["scene"]] = {
-            "landmarks": r["num_landmarks"], "landmarks_requested": r["requested"],
-            "images": len(r["sd"].image_names), "points3d_reconstructed": len(r["sd"].xyz),
-            "points3d_filtered": len(r["fidx"]), "points3d_kept": len(r["kidx"]),
-            "up": r["up"].tolist(), "up_method": r["up_method"],
-            "vrf_coverage_filtered_min": float(r["cov_f"].min()), "vrf_coverage_kept_min": float(r["cov_k"].min()),
-            "vrf_coverage_kept_median": float(np.median(r["cov_k"])),
-            "vrf_in_view_kept_min": float(r["in_view_k"].min()),
-            "vrf_in_view_kept_median": float(np.median(r["in_view_k"])),
-            "images_with_support_64": float(np.mean(r["support_k"] >= 64)),
-            "prune_radius_px_min": float(r["radii_used"].min()),
-            "prune_radius_px_median": float(np.median(r["radii_used"])),
-            "prune_radius_px_max": float(r["radii_used"].max()),
-            "auto_trials": r["trials"],
+        per_scene[r.scene] = {
+            "landmarks": r.num_landmarks, "landmarks_requested": r.requested,
+            "images": len(r.sd.image_names), "points3d_reconstructed": len(r.sd.xyz),
+            "points3d_filtered": len(r.fidx), "points3d_kept": len(r.kidx),
+            "up": r.up.tolist(), "up_method": r.up_method,
+            "vrf_coverage_filtered_min": float(r.cov_f.min()), "vrf_coverage_kept_min": float(r.cov_k.min()),
+            "vrf_coverage_kept_median": float(np.median(r.cov_k)),
+            "vrf_in_view_kept_min": float(r.in_view_k.min()),
+            "vrf_in_view_kept_median": float(np.median(r.in_view_k)),
+            "images_with_support_64": float(np.mean(r.support_k >= 64)),
+            "prune_radius_px_min": float(r.radii_used.min()),
+            "prune_radius_px_median": float(np.median(r.radii_used)),
+            "prune_radius_px_max": float(r.radii_used.max()),
+            "auto_trials": r.trials,
         }
-    filtered = sum(len(r["fidx"]) for r in results)
+    filtered = sum(len(r.fidx) for r in results)
     kept = m.num_points
     return {
         "landmarks": m.num_landmarks, "vrfs": int(len(m.vrf_qvec)), "points3d_reconstructed": n_pts,
@@ -327,8 +353,8 @@ def _stats(m: LandmarkMap, results: list[dict], map_path: Path, full_dim: int, n
         "ratio_all_descriptors": map_bytes / hier_all["total"] if hier_all["total"] else None,
         "pruned_share": 1 - kept / filtered if filtered else 0.0,
         # over every landmark of every scene: the share of its kept points its VRF observes / has in view
-        "vrf_coverage_kept_min": min(float(r["cov_k"].min()) for r in results),
-        "vrf_in_view_kept_min": min(float(r["in_view_k"].min()) for r in results),
+        "vrf_coverage_kept_min": min(float(r.cov_k.min()) for r in results),
+        "vrf_in_view_kept_min": min(float(r.in_view_k.min()) for r in results),
         "map_id": m.map_id, "landmarks_id": m.landmarks_id, "feature_name": m.feature_name, "descriptor_dim": m.descriptor_dim,
         "reference_images": n_img, "scenes": per_scene,
     }

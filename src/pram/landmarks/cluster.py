@@ -8,6 +8,7 @@ import numpy as np
 from sklearn.cluster import Birch, KMeans
 
 from .. import PramError
+from ..config import LandmarkConfig
 
 logger = logging.getLogger("pram")
 
@@ -122,16 +123,19 @@ def image_support(labels: np.ndarray, obs_point: np.ndarray, obs_image: np.ndarr
 
 
 def choose_num_landmarks(xy: np.ndarray, obs_point: np.ndarray, obs_image: np.ndarray, num_images: int,
-                         min_support: int = 256, support_share: float = 0.9, min_landmarks: int = 4,
-                         max_landmarks: int = 512, method: str = "birch", birch_threshold: float | None = None,
-                         seed: int = 0, weighted: bool = True) -> tuple[int, np.ndarray, list[dict]]:
+                         cfg: LandmarkConfig | None = None) -> tuple[int, np.ndarray, list[dict]]:
     """`--landmarks auto` (docs/landmarks.md): the largest landmark count N (candidates on a sqrt(2)
-    grid in [min_landmarks, max_landmarks]) for which the share of reference images that observe
-    >= min_support points of a single landmark is still >= support_share x that share for N = 1.
+    grid in [cfg.auto_min_landmarks, cfg.auto_max_landmarks]) for which the share of reference images
+    that observe >= cfg.auto_min_support points of a single landmark is still >= cfg.auto_support_share
+    x that share for N = 1 (clustering by cfg.clustering, cfg.birch_threshold, cfg.seed, cfg.birch_weighted).
 
     obs_point / obs_image: one entry per observation (index into xy, index of the image).
     Returns (N, its labels 0..N-1, one record per candidate tried). With BIRCH one CF-tree serves all
     candidates, so finer counts refine coarser ones and the support falls monotonically."""
+    cfg = cfg or LandmarkConfig()
+    min_support, support_share = cfg.auto_min_support, cfg.auto_support_share
+    min_landmarks, max_landmarks = cfg.auto_min_landmarks, cfg.auto_max_landmarks
+    method, birch_threshold, seed, weighted = cfg.clustering, cfg.birch_threshold, cfg.seed, cfg.birch_weighted
     P = len(xy)
     hi = max(min_landmarks, min(max_landmarks, P // max(min_support, 1)))
     cands = _candidate_counts(min_landmarks, hi)

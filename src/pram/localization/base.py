@@ -66,7 +66,7 @@ class LocalizationResult:
     features: Features | None = field(default=None, repr=False)  # the query's keypoints + descriptors
     labels: np.ndarray | None = field(default=None, repr=False)  # (N,) landmark per keypoint, 0 = rejected
     label_confidence: np.ndarray | None = field(default=None, repr=False)  # (N,) its probability
-    attempts: list[CandidateAttempt] = field(default_factory=list, repr=False)
+    attempts: list[CandidateAttempt] = field(default_factory=list, repr=False)  # the candidates tried, in order
     # the verified landmark's matches (keypoint index, map point index) and their inliers
     verification_matches: np.ndarray | None = field(default=None, repr=False)  # (M, 2)
     verification_inliers: np.ndarray | None = field(default=None, repr=False)  # (M,) bool

@@ -184,11 +184,9 @@ class Localizer(BaseLocalizer):
         for lab, _, _ in cand.ranked:
             members = self.covisible[lab] if cfg.match_covisible_keypoints else np.array([lab])
             query_sets[lab] = cand.kept[np.isin(cand.labels, members)]
-        ranked = cand.ranked
         if cfg.match_covisible_keypoints:
-            ranked = [c for c in ranked if len(query_sets[c[0]]) >= min_kpts][: cfg.num_candidates]
-        res.candidates = [c[0] for c in ranked]
-        res.attempts = [CandidateAttempt(lab, conf, len(query_sets[lab])) for lab, conf, _ in ranked]
+            cand.ranked = [c for c in cand.ranked if len(query_sets[c[0]]) >= min_kpts][: cfg.num_candidates]
+        res.candidates = [c[0] for c in cand.ranked]
         return cand, query_sets, min_kpts
 
     def verify(self, query: Features, camera: Camera, cand: Candidates, query_sets: dict[int, np.ndarray],
@@ -197,10 +195,11 @@ class Localizer(BaseLocalizer):
         with >= lambda_i inliers."""
         cfg, tm = self.cfg, res.timings_ms
         matcher = self.landmark_matcher(query.descriptors.shape[1])
-        for attempt in res.attempts:
-            lab = attempt.label
-            res.candidates_tried += 1
+        for lab, conf, _ in cand.ranked:
             q_idx = query_sets[lab]
+            attempt = CandidateAttempt(lab, conf, len(q_idx))
+            res.attempts.append(attempt)
+            res.candidates_tried += 1
             view = self.views[lab]
             t0 = time.perf_counter()
             m = matcher.match(query.subset(q_idx), view)

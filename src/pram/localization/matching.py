@@ -79,7 +79,7 @@ class LandmarkMatcher:
             self.mode = "matcher"
         elif self.map_dim > 0:
             self.mode = "nn"
-        elif getattr(matcher, "name", "") in ("lighterglue", "lightglue"):
+        elif getattr(matcher, "learned", False):
             self.mode = "positions"
         else:
             raise PramError("the map stores no descriptors (descriptor_dim 0): position-only matching needs a "
