@@ -457,3 +457,21 @@ def test_result_holds_what_the_localizer_saw(scene):
     failed = loc.localize_features(Features(np.zeros((0, 2), np.float32), np.zeros(0, np.float32),
                                             np.zeros((0, 64), np.float32), (W, H)), CAM)
     assert not failed.success and failed.confidence == 0 and failed.reason == "no keypoints"
+
+
+def test_second_chance_accepts_a_pose_its_covisible_landmarks_confirm(scene):
+    m, R, t, feats, labels = scene
+    prob = one_hot_probs(labels, m.num_landmarks)
+    n_own = max(np.bincount(labels)[1:])  # no landmark alone can reach lambda_i below
+    strict = dict(min_inliers=int(n_own) + 40, min_candidate_keypoints=8)
+    paper = make_localizer(m, feats, prob, covisible_verification_ratio=0.0, **strict).localize_features(feats, CAM)
+    assert not paper.success and "no landmark passed verification" in paper.reason
+    r = make_localizer(m, feats, prob, **strict).localize_features(feats, CAM)
+    assert r.success and r.verified_by_covisible and r.refined and r.num_inliers >= strict["min_inliers"]
+    assert r.initial_inliers < strict["min_inliers"]
+    dt, dr = pose_error(r.R, r.t, R, t)
+    assert dt < 0.02 and dr < 0.2
+    # a candidate too far below lambda_i is not refined at all
+    far = make_localizer(m, feats, prob, covisible_verification_ratio=0.5, min_inliers=4 * int(n_own),
+                         min_candidate_keypoints=8).localize_features(feats, CAM)
+    assert not far.success and not far.verified_by_covisible

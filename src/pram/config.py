@@ -151,6 +151,10 @@ class LocalizerConfig:
     outlier_threshold: float = 0.9  # lambda_s: drop keypoints with label-0 confidence above it
     num_candidates: int = 20  # lambda_c
     min_inliers: int = 64  # lambda_i
+    # When no candidate reaches lambda_i inliers, the best one with at least this share of lambda_i is
+    # refined with its co-visible landmarks and accepted if the refined pose has lambda_i inliers
+    # (Localizer.second_chance; docs/benchmarks.md). 0: the paper's rule only.
+    covisible_verification_ratio: float = 0.5
     # A landmark predicted for fewer query keypoints can never give min_inliers inliers, so it does
     # not take one of the num_candidates slots. None: min_inliers.
     min_candidate_keypoints: int | None = None

@@ -15,9 +15,10 @@ from tqdm import tqdm
 
 from . import PramError
 from .config import ReconstructionConfig
-from .datasets.layout import Camera, Pose, write_colmap_text_model
+from .datasets.layout import write_colmap_text_model
 from .features.base import Features, Matcher
 from .features.io import read_features_group
+from .geometry import Camera, Pose
 
 logger = logging.getLogger("pram")
 pycolmap.logging.minloglevel = 2  # COLMAP's INFO/WARNING chatter goes nowhere; errors still show

@@ -58,6 +58,7 @@ class LocalizationResult:
     candidates_tried: int = 0
     initial_inliers: int = 0  # of the verified pose, before the refinement
     refined: bool = False  # the refined pose replaced the initial one
+    verified_by_covisible: bool = False  # accepted by the co-visible check (LocalizerConfig.covisible_verification_ratio)
     # In [0, 1], for a caller to threshold: 0 on failure; min(1, inliers / (2 lambda_i)) times the
     # inlier ratio of the final matches (a pose with twice the inliers verification asks for, all of
     # its matches inliers, scores 1).
@@ -70,6 +71,7 @@ class LocalizationResult:
     # the verified landmark's matches (keypoint index, map point index) and their inliers
     verification_matches: np.ndarray | None = field(default=None, repr=False)  # (M, 2)
     verification_inliers: np.ndarray | None = field(default=None, repr=False)  # (M,) bool
+    initial_pose: Pose | None = field(default=None, repr=False)  # the verified pose, before refinement
     # the final pose's 2D-3D matches and inlier mask
     matches: np.ndarray | None = field(default=None, repr=False)  # (K, 2)
     inliers: np.ndarray | None = field(default=None, repr=False)  # (K,) bool
@@ -89,7 +91,7 @@ class LocalizationResult:
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready summary (the arrays of what the localizer saw are left out)."""
         skip = {"features", "labels", "label_confidence", "attempts", "verification_matches",
-                "verification_inliers", "matches", "inliers"}
+                "verification_inliers", "initial_pose", "matches", "inliers"}
         d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name not in skip}
         d["timings_ms"] = dict(self.timings_ms)
         d["candidates"] = [int(c) for c in self.candidates]

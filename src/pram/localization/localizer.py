@@ -26,7 +26,7 @@ import numpy as np
 from .. import PramError
 from ..config import LocalizerConfig, PramConfig
 from ..features.base import Features
-from ..geometry import Camera
+from ..geometry import Camera, Pose
 from .base import (STAGES, BaseLocalizer, CandidateAttempt, LocalizationResult, check_camera,  # noqa: F401
                    pose_confidence, query_image, zero_timings)
 from .matching import LandmarkMatcher, landmark_views
@@ -154,15 +154,32 @@ class Localizer(BaseLocalizer):
             return done("all keypoints rejected as outliers")
         if not res.candidates:
             return done(f"no landmark predicted for at least {min_kpts} keypoints")
-        verified = self.verify(query, camera, cand, query_sets, res)
-        if verified is None:
-            tried = [a for a in res.attempts if a.num_inliers > 0]
-            best = max(tried, key=lambda a: a.num_inliers) if tried else None
-            extra = (f" (best: landmark {best.label} with {best.num_inliers} inliers < {self.cfg.min_inliers})"
-                     if best else "")
-            return done(f"no landmark passed verification{extra}")
-        self.refine(query, camera, cand, verified, res)
-        return done()
+        verified, best = self.verify(query, camera, cand, query_sets, res)
+        if verified is not None:
+            self.refine(query, camera, cand, verified, res)
+            return done()
+        if best is not None and self.second_chance(query, camera, cand, best, res):
+            return done()
+        extra = (f" (best: landmark {best.label} with {best.pose.num_inliers} inliers < {self.cfg.min_inliers})"
+                 if best is not None else "")
+        return done(f"no landmark passed verification{extra}")
+
+    def second_chance(self, query: Features, camera: Camera, cand: Candidates, best: Verified,
+                      res: LocalizationResult) -> bool:
+        """When no candidate reaches lambda_i inliers on its own, the best one (with at least
+        covisible_verification_ratio x lambda_i) is checked against its co-visible landmarks instead:
+        its pose is refined with their points and accepted when the refined pose has >= lambda_i
+        inliers. A compact landmark seen from far rarely has lambda_i matches, but a right pose is
+        confirmed by the points around it, a wrong one is not."""
+        cfg = self.cfg
+        if (cfg.covisible_verification_ratio <= 0 or not cfg.refine
+                or best.pose.num_inliers < cfg.covisible_verification_ratio * cfg.min_inliers):
+            return False
+        ok = self.refine(query, camera, cand, best, res, require_inliers=cfg.min_inliers)
+        if ok:
+            res.verification_matches, res.verification_inliers = best.matches, best.pose.inliers
+            res.verified_by_covisible = True
+        return ok
 
     def rank(self, prob: np.ndarray, res: LocalizationResult
              ) -> tuple[Candidates, dict[int, np.ndarray], int]:
@@ -190,11 +207,12 @@ class Localizer(BaseLocalizer):
         return cand, query_sets, min_kpts
 
     def verify(self, query: Features, camera: Camera, cand: Candidates, query_sets: dict[int, np.ndarray],
-               res: LocalizationResult) -> Verified | None:
+               res: LocalizationResult) -> tuple[Verified | None, Verified | None]:
         """Step 5, progressive verification: the first candidate whose landmark-wise matches give a pose
-        with >= lambda_i inliers."""
+        with >= lambda_i inliers. Returns (it or None, the failed candidate with most inliers or None)."""
         cfg, tm = self.cfg, res.timings_ms
         matcher = self.landmark_matcher(query.descriptors.shape[1])
+        best: Verified | None = None
         for lab, conf, _ in cand.ranked:
             q_idx = query_sets[lab]
             attempt = CandidateAttempt(lab, conf, len(q_idx))
@@ -215,18 +233,23 @@ class Localizer(BaseLocalizer):
             attempt.num_inliers = est.num_inliers if est is not None else 0
             logger.debug("landmark %d: %d keypoints, %d matches, %d inliers", lab, len(q_idx), len(m),
                          attempt.num_inliers)
-            if est is not None and est.num_inliers >= cfg.min_inliers:
+            if est is None:
+                continue
+            if est.num_inliers >= cfg.min_inliers:
                 res.verification_matches, res.verification_inliers = pairs, est.inliers
-                return Verified(lab, est, pairs)
-        return None
+                return Verified(lab, est, pairs), best
+            if best is None or est.num_inliers > best.pose.num_inliers:
+                best = Verified(lab, est, pairs)
+        return None, best
 
     def refine(self, query: Features, camera: Camera, cand: Candidates, verified: Verified,
-               res: LocalizationResult) -> None:
+               res: LocalizationResult, require_inliers: int | None = None) -> bool:
         """Step 6: the points of the landmarks co-visible with the verified one, matched by projection
-        with its pose; the refined pose replaces the initial one when it has at least as many inliers."""
+        with its pose; the refined pose replaces the initial one when it has at least as many inliers.
+        require_inliers: accept only a refined pose with that many inliers (else leave `res` failed and
+        return False)."""
         cfg = self.cfg
         est = verified.pose
-        res.initial_inliers = est.num_inliers
         final, final_matches = est, verified.matches
         if cfg.refine:
             t0 = time.perf_counter()
@@ -242,8 +265,13 @@ class Localizer(BaseLocalizer):
                 kp_ids = ref_kp[ref.keypoint_ids]
             res.timings_ms["refinement"] = (time.perf_counter() - t0) * 1000
             if ref.pose is not None and ref.pose.num_inliers >= est.num_inliers:
-                final, res.refined = ref.pose, True
+                final = ref.pose
                 final_matches = np.stack([kp_ids, pts[ref.point_ids]], 1).astype(np.int64)
+        if require_inliers is not None and (final is est or final.num_inliers < require_inliers):
+            return False
+        res.refined = final is not est
+        res.initial_inliers = est.num_inliers
+        res.initial_pose = Pose(est.R, est.t)
         lab = verified.label
         res.success = True
         res.R, res.t = final.R, final.t
@@ -253,3 +281,4 @@ class Localizer(BaseLocalizer):
         res.landmark = int(lab)
         scene_idx = int(self.map.landmark_scene[lab - 1])
         res.scene = self.map.scene_names[scene_idx] if 0 <= scene_idx < len(self.map.scene_names) else None
+        return True

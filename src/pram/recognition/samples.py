@@ -180,7 +180,7 @@ def build_views(samples: Sequence[Sample], locate: Callable[[str], Path], extrac
                 ) -> list[Sample]:
     """`copies` augmented views per sample, features extracted once and cached in cache_path
     (group '<tag>/<k>/<name>'); an interrupted build resumes."""
-    from ..datasets.layout import read_image
+    from ..io_utils import read_image
     views: list[Sample] = []
     if copies <= 0 or not samples:
         return views
