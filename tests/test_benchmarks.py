@@ -1,4 +1,4 @@
-"""benchmarks/compare.py, ablation.py and labelling.py end to end on a tiny generated scene."""
+"""benchmarks/compare.py, ablation.py, labelling.py and misses.py end to end on a tiny generated scene."""
 from __future__ import annotations
 
 import importlib.util
@@ -90,3 +90,15 @@ def test_labelling_checks_the_precision_labels_on_a_tiny_run(tiny_scene, tmp_pat
     # a wider radius labels more keypoints; with exact GT poses a tight one agrees better
     assert rows[1]["zero_share"] <= rows[0]["zero_share"]
     assert rows[0]["agreement"] > rows[1]["agreement"]
+
+    # benchmarks/misses.py on the same run: every query gets a cause or none, consistent with its error
+    misses = _script("misses")
+    result = misses.analyse(work, [str(tiny_scene)])
+    assert result["queries"] == 3 and len(result["rows"]) == 3
+    for r in result["rows"]:
+        assert r["cause"] in (None, *misses.CAUSES)
+        assert (r["cause"] is None) == misses.within(r["error"])
+        assert len(r["candidate_matches"]) == len(r["candidates"])
+        assert all(0 <= c["correct"] <= c["matches"] for c in r["candidate_matches"])
+    assert sum(len(v) for v in result["causes"].values()) == sum(r["cause"] is not None for r in result["rows"])
+    assert "| cause | misses | queries |" in misses.table(result)
