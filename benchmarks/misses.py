@@ -1,6 +1,7 @@
 """Why PRAM misses: the cause of every query that falls outside (5 cm, 5 deg). EVALUATION ONLY.
 
-    python benchmarks/misses.py WORK DATASET [DATASET...] [--out misses.md] [--json misses.json]
+    python benchmarks/misses.py WORK DATASET [DATASET...] [--set SECTION.KEY=VALUE ...] [--out misses.md]
+        [--json misses.json]
 
 Each query is localized once with WORK's Localizer (single image, as `pram localize`); ground truth is
 used only here, after the fact:
@@ -64,7 +65,8 @@ def analyse_query(loc, points, ds, q: str, scene: str | None, seen_keypoints: in
     res = loc.localize(ds.read_image(q), cam)
     row = {"query": ds.prefix + q, "success": res.success, "reason": res.reason,
            "keypoints": res.num_keypoints, "kept": res.num_kept_keypoints, "candidates": list(res.candidates),
-           "landmark": res.landmark, "inliers": res.num_inliers, "initial_inliers": res.initial_inliers}
+           "landmark": res.landmark, "inliers": res.num_inliers, "initial_inliers": res.initial_inliers,
+           "verified_by_covisible": res.verified_by_covisible, "total_ms": res.timings_ms["total"]}
     err = pose_error(res.R, res.t, gt.R, gt.t) if res.success else None
     ini = pose_error(res.initial_pose.R, res.initial_pose.t, gt.R, gt.t) if res.initial_pose is not None else None
     row["error"], row["initial_error"] = err, ini
@@ -103,13 +105,29 @@ def analyse_query(loc, points, ds, q: str, scene: str | None, seen_keypoints: in
     return row
 
 
-def analyse(work: Path, dataset_args: list[str], seen_keypoints: int = 32, correct_px: float = 10.0) -> dict:
+def parse_overrides(items: list[str]) -> dict[str, dict]:
+    """["localizer.min_inliers=32", ...] -> {"localizer": {"min_inliers": 32}} (values as JSON, else text)."""
+    out: dict[str, dict] = {}
+    for item in items:
+        key, _, value = item.partition("=")
+        section, _, name = key.partition(".")
+        try:
+            out.setdefault(section, {})[name] = json.loads(value)
+        except ValueError:
+            out.setdefault(section, {})[name] = value
+    return out
+
+
+def analyse(work: Path, dataset_args: list[str], seen_keypoints: int = 32, correct_px: float = 10.0,
+            overrides: dict[str, dict] | None = None) -> dict:
     from tqdm import tqdm
     from pram.datasets.layout import load_datasets
     from pram.localization import Localizer
     from pram.recognition.precision import labelled_points
     datasets = load_datasets(dataset_args)
-    loc = Localizer.from_work(work)
+    from pram.work import WorkDir
+    cfg = WorkDir(work).config()
+    loc = Localizer.from_work(work, cfg.updated(overrides) if overrides else cfg)
     points = labelled_points(work)
     rows = []
     for ds in datasets:
@@ -118,12 +136,17 @@ def analyse(work: Path, dataset_args: list[str], seen_keypoints: int = 32, corre
             rows.append(analyse_query(loc, points, ds, q, scene, seen_keypoints, correct_px))
     return {"work": str(work), "datasets": [ds.name for ds in datasets], "queries": len(rows),
             "recall_5cm_5deg": float(np.mean([r["cause"] is None for r in rows])) if rows else 0.0,
+            "recall_25cm_2deg": float(np.mean([within(r["error"], 0.25, 2.0) for r in rows])) if rows else 0.0,
+            "median_ms": float(np.median([r["total_ms"] for r in rows])) if rows else 0.0,
+            "verified_by_covisible": sum(r["verified_by_covisible"] for r in rows),
             "causes": {c: [r["query"] for r in rows if r["cause"] == c] for c in CAUSES}, "rows": rows}
 
 
 def table(result: dict) -> str:
     lines = [f"{', '.join(result['datasets'])}: {result['queries']} queries, recall (5 cm, 5 deg) "
-             f"{result['recall_5cm_5deg']:.2f}", "", "| cause | misses | queries |", "|---|---|---|"]
+             f"{result['recall_5cm_5deg']:.2f}, (25 cm, 2 deg) {result['recall_25cm_2deg']:.2f}, median "
+             f"{result['median_ms']:.0f} ms per query, {result['verified_by_covisible']} verified by the "
+             "co-visible check", "", "| cause | misses | queries |", "|---|---|---|"]
     for c in CAUSES:
         qs = result["causes"][c]
         lines.append(f"| {c} | {len(qs)} | {', '.join(q.rsplit('/', 1)[-1] for q in qs[:8])}"
@@ -137,10 +160,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("datasets", nargs="+")
     p.add_argument("--seen-keypoints", type=int, default=32)
     p.add_argument("--correct-px", type=float, default=10.0)
+    p.add_argument("--set", nargs="*", default=[], metavar="SECTION.KEY=VALUE",
+                   help="configuration overrides, e.g. localizer.covisible_verification_ratio=0")
     p.add_argument("--out", type=Path, default=None, help="also write the table here (markdown)")
     p.add_argument("--json", type=Path, default=None, help="per-query rows")
     args = p.parse_args(argv)
-    result = analyse(args.work, args.datasets, args.seen_keypoints, args.correct_px)
+    result = analyse(args.work, args.datasets, args.seen_keypoints, args.correct_px, parse_overrides(args.set))
     text = table(result)
     print(text)
     if args.out:
