@@ -26,8 +26,13 @@ logger = logging.getLogger("pram")
 CHECKPOINT_FORMAT = "pram-recognizer"
 CHECKPOINT_VERSION = 1
 
-# predict on a model in training mode switches it to eval for the call: one caller at a time
-_MODE_LOCK = threading.Lock()
+# predict never changes the module's mode (another thread may be using it): it turns dropout off for
+# the calling thread only
+_THREAD = threading.local()
+
+
+def _dropout_on(module: nn.Module) -> bool:
+    return module.training and not getattr(_THREAD, "predicting", False)
 
 
 def recognizer_config(preset: str, descriptor_dim: int, num_classes: int, **overrides: Any) -> RecognizerConfig:
@@ -81,11 +86,11 @@ class Block(nn.Module):
         b, n, c = x.shape
         q, k, v = self.qkv(self.norm1(x)).view(b, n, 3, self.num_heads, c // self.num_heads).permute(2, 0, 3, 1, 4)
         attn_mask = None if mask is None else mask[:, None, None, :]  # True = attend
-        a = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask,
-                                           dropout_p=self.dropout if self.training else 0.0)
+        train = _dropout_on(self)
+        a = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask, dropout_p=self.dropout if train else 0.0)
         a = a.transpose(1, 2).reshape(b, n, c)
-        x = x + F.dropout(self.proj(a), self.dropout, self.training)
-        return x + F.dropout(self.mlp(self.norm2(x)), self.dropout, self.training)
+        x = x + F.dropout(self.proj(a), self.dropout, train)
+        return x + F.dropout(self.mlp(self.norm2(x)), self.dropout, train)
 
 
 class Recognizer(nn.Module):
@@ -126,18 +131,14 @@ class Recognizer(nn.Module):
         if descriptors.shape[1] != self.config.descriptor_dim:
             raise PramError(f"recognizer expects {self.config.descriptor_dim}-d descriptors, "
                             f"got {descriptors.shape[1]}-d")
-        if self.training:
-            with _MODE_LOCK:
-                self.eval()
-                try:
-                    return self._probabilities(keypoints, descriptors, image_size)
-                finally:
-                    self.train()
-        return self._probabilities(keypoints, descriptors, image_size)
+        _THREAD.predicting = True  # as in eval mode, without changing the mode (thread-safe)
+        try:
+            return self._probabilities(keypoints, descriptors, image_size)
+        finally:
+            _THREAD.predicting = False
 
     def _probabilities(self, keypoints: np.ndarray, descriptors: np.ndarray, image_size: tuple[int, int]
                        ) -> np.ndarray:
-        # reads the module state only: safe from several threads on a model in eval mode
         dev = next(self.parameters()).device
         kp = torch.as_tensor(np.asarray(keypoints, np.float32), device=dev)[None]
         de = torch.as_tensor(np.asarray(descriptors, np.float32), device=dev)[None]
