@@ -54,7 +54,7 @@ def run_group(group: list[Path], work: Path, max_minutes: float, features: str |
     from pram.run import run_pram
     if (work / "compare.json").is_file() and not rerun:
         return json.loads((work / "compare.json").read_text())
-    pram = run_pram([str(p) for p in group], work, features=features, max_minutes=max_minutes)
+    pram = run_pram([str(p) for p in group], work, features=features, max_minutes=max_minutes, force=True)
     hm = run_baseline([str(p) for p in group], work, features=features)
     out = {"pram": pram, "hierarchical": hm}
     (work / "compare.json").write_text(json.dumps(out, indent=1, default=str))

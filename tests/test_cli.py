@@ -31,7 +31,7 @@ def test_corrupt_image_one_line_error_and_work_kept(capsys, tmp_path):
     (work / "sfm").mkdir(parents=True)
     (work / "sfm" / "images.bin").write_bytes(b"earlier model")
     (work / "map.h5").write_bytes(b"earlier map")
-    code, out, err = run_cli(capsys, "map", str(ds), "--out", str(work), "--features", "sift")
+    code, out, err = run_cli(capsys, "map", str(ds), "--out", str(work), "--features", "sift", "--force")
     assert code == 1
     assert "cannot read image" in err and "img002.png" in err
     assert err.strip().count("\n") == 0

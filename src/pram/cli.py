@@ -12,6 +12,56 @@ from . import PramError, __version__
 logger = logging.getLogger("pram")
 
 
+EXIT_INPUT, EXIT_USAGE, EXIT_INTERNAL, EXIT_INTERRUPT, EXIT_TERMINATED, EXIT_PIPE = 1, 2, 3, 130, 143, 141
+
+
+class Terminated(BaseException):
+    """SIGTERM, raised in the main thread so that temporary files are cleaned up on the way out."""
+
+
+def _on_sigterm(signum, frame):
+    raise Terminated()
+
+
+def install_signal_handlers() -> None:
+    """Python's handlers for SIGTERM (and SIGINT), installed after pycolmap, whose native handler prints
+    a stack dump on SIGTERM."""
+    import signal
+    try:
+        import pycolmap  # noqa: F401 - installs its handlers at import: ours must come after
+    except ImportError:
+        pass
+    signal.signal(signal.SIGTERM, _on_sigterm)
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+
+
+def _minutes(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not v >= 0 or v == float("inf"):
+        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text!r}")
+    return v
+
+
+def _steps(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {text!r}")
+    return v
+
+
+def _positive(text: str) -> int:
+    v = _steps(text)
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {text!r}")
+    return v
+
+
 def _config(args, datasets=None):
     from .config import PramConfig
     from .pipeline import config_for
@@ -91,8 +141,13 @@ def print_metrics(m: dict) -> None:
 def cmd_map(args) -> int:
     from .datasets.layout import load_datasets
     from .pipeline import map_datasets
+    from .validation import check_map_target, keep_previous, validate_datasets
+    check_map_target(args.out, args.force)
     datasets = load_datasets(args.datasets)
+    validate_datasets(datasets)
     cfg = _config(args, datasets)
+    if args.force:
+        keep_previous(Path(args.out) / "map.h5")
     summary = map_datasets(datasets, Path(args.out), cfg)
     print_map_summary(summary)
     print(f"map written to {Path(args.out) / 'map.h5'}")
@@ -101,16 +156,31 @@ def cmd_map(args) -> int:
 
 def cmd_train(args) -> int:
     from .recognition.train import train_recognizer
-    s = train_recognizer(Path(args.work), preset=args.preset, max_minutes=args.max_minutes)
+    from .mapping import WorkInfo
+    WorkInfo.load(Path(args.work))  # a WORK folder, before any work
+    s = train_recognizer(Path(args.work), preset=args.preset, max_minutes=args.max_minutes,
+                         max_steps=args.max_steps, force=args.force)
     _print_table([(k, str(v)) for k, v in s.items() if not isinstance(v, (dict, list))], title="training:")
     return 0
 
 
 def cmd_localize(args) -> int:
     from .pipeline import items_from_list, localize_items
+    from .validation import check_output_file, work_inputs
+    check_output_file(args.out, [*work_inputs(args.work), args.queries])
     items = items_from_list(Path(args.queries), Path(args.images))
+    present = [it for it in items if Path(it[1]).is_file()]
+    if not present:
+        raise PramError(f"none of the {len(items)} query images is in {args.images} (first: {items[0][1]})")
+    if len(present) < len(items):
+        logger.warning("%d of %d query images are missing from %s", len(items) - len(present), len(items),
+                       args.images)
     out = localize_items(Path(args.work), items, Path(args.out))
     ok = sum(r.success for r in out["results"].values())
+    unread = [n for n, r in out["results"].items() if not r.success and r.reason and "image" in r.reason
+              and ("not found" in r.reason or "cannot read" in r.reason)]
+    if len(unread) == len(items):
+        raise PramError(f"none of the {len(items)} query images could be read (first: {unread[0]})")
     print(f"localized {ok} / {len(items)} queries -> {args.out}")
     _print_table([(k, f"{v:.0f} ms") for k, v in out["timing_ms"].items()], title="median time per query:")
     return 0
@@ -119,38 +189,53 @@ def cmd_localize(args) -> int:
 def cmd_evaluate(args) -> int:
     from .evaluation import evaluate_pose_file
     from .io_utils import write_json
+    from .validation import check_output_file
+    if args.json:
+        gt = Path(args.gt)
+        check_output_file(args.json, [args.poses, args.queries, gt / "images.txt", gt / "cameras.txt"], "--json")
     m = evaluate_pose_file(Path(args.poses), Path(args.gt), Path(args.queries))
     m["method"] = "pram"
-    print_metrics(m)
-    if args.json:
+    if args.json:  # before printing: a closed stdout must not lose the file
         write_json(args.json, m)
+    print_metrics(m)
     return 0
 
 
 def cmd_run(args) -> int:
     from .run import run_pram
+    from .validation import check_map_target, check_output_file, work_inputs
+    check_map_target(args.out, args.force)
+    if args.json:
+        check_output_file(args.json, work_inputs(args.out), "--json")
     m = run_pram(args.datasets, Path(args.out), features=args.features, landmarks=args.landmarks,
-                 preset=args.preset, max_minutes=args.max_minutes, report=args.report)
-    print_metrics(m)
+                 preset=args.preset, max_minutes=args.max_minutes, report=args.report,
+                 max_steps=args.max_steps, force=args.force, preset_name=args.preset_name)
     if args.json:
         from .io_utils import write_json
         write_json(args.json, m)
+    print_metrics(m)
     return 0
 
 
 def cmd_baseline(args) -> int:
     from .baseline.run import run_baseline
+    from .validation import check_output_dir, check_output_file, work_inputs
+    check_output_dir(args.out)
+    if args.json:
+        check_output_file(args.json, work_inputs(args.out), "--json")
     m = run_baseline(args.datasets, Path(args.out), features=args.features)
-    print_metrics(m)
     if args.json:
         from .io_utils import write_json
         write_json(args.json, m)
+    print_metrics(m)
     return 0
 
 
 def cmd_demo(args) -> int:
     from .demo.run import run_demo
-    m = run_demo(Path(args.out), seed=args.seed, max_minutes=args.max_minutes)
+    from .validation import check_map_target
+    check_map_target(args.out, args.force)
+    m = run_demo(Path(args.out), seed=args.seed, max_minutes=args.max_minutes, force=args.force)
     print_metrics(m)
     print(f"report: {Path(args.out) / 'report.html'}")
     return 0
@@ -176,8 +261,16 @@ def build_parser() -> argparse.ArgumentParser:
         sp.add_argument("--features", choices=["xfeat", "aliked", "sift"], default=None,
                         help="local features (default xfeat + LighterGlue)")
 
+    def train_limits(sp):
+        sp.add_argument("--max-steps", type=_steps, default=None,
+                        help="train exactly this many steps (reproducible: same WORK and seed, same model); "
+                             "default: stop on a validation plateau")
+        sp.add_argument("--max-minutes", type=_minutes, default=15.0,
+                        help="training time cap (a run it stops is not reproducible)")
+
     def preset(sp):
-        sp.add_argument("--dataset-preset", dest="preset_name", default=None,
+        from .config import DATASET_PRESETS
+        sp.add_argument("--dataset-preset", dest="preset_name", default=None, choices=sorted(DATASET_PRESETS),
                         help="dataset preset (7scenes, 12scenes, cambridge, aachen, indoor); "
                              "default: from the dataset's pram.json")
 
@@ -187,12 +280,17 @@ def build_parser() -> argparse.ArgumentParser:
     feats(sp)
     preset(sp)
     sp.add_argument("--landmarks", default=None, help="landmarks per scene: a number or 'auto'")
+    sp.add_argument("--force", action="store_true",
+                    help="rebuild a WORK that holds a finished map (the old one is kept as map.h5.prev)")
     sp.set_defaults(func=cmd_map)
 
     sp = sub.add_parser("train", help="train the landmark recognizer of a map")
     sp.add_argument("work")
     sp.add_argument("--preset", choices=["cpu", "paper"], default="cpu")
-    sp.add_argument("--max-minutes", type=float, default=15.0)
+    train_limits(sp)
+    sp.add_argument("--force", action="store_true",
+                    help="start afresh from a checkpoint of another preset and replace recognizer.pt even by "
+                         "a worse model (the old ones are kept as *.prev)")
     sp.set_defaults(func=cmd_train)
 
     sp = sub.add_parser("localize", help="localize query images")
@@ -214,10 +312,12 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--out", required=True)
     sp.add_argument("--json", default=None)
     feats(sp)
+    preset(sp)
     sp.add_argument("--landmarks", default=None)
     sp.add_argument("--preset", choices=["cpu", "paper"], default="cpu", help="recognizer preset")
-    sp.add_argument("--max-minutes", type=float, default=15.0, help="training time budget")
+    train_limits(sp)
     sp.add_argument("--report", action="store_true", help="also write WORK/report.html")
+    sp.add_argument("--force", action="store_true", help="rebuild a WORK that holds a finished map")
     sp.set_defaults(func=cmd_run)
 
     sp = sub.add_parser("baseline", help="hierarchical baseline (retrieval + 2D-2D matching)")
@@ -230,8 +330,9 @@ def build_parser() -> argparse.ArgumentParser:
     sp = sub.add_parser("demo", help="self-contained demo on a generated scene")
     sp.add_argument("--out", default="pram-demo")
     sp.add_argument("--seed", type=int, default=0)
-    sp.add_argument("--max-minutes", type=float, default=8.0,
+    sp.add_argument("--max-minutes", type=_minutes, default=8.0,
                     help="training time cap (the demo trains 1500 steps, about 2.5 min on 2 free cores)")
+    sp.add_argument("--force", action="store_true", help="replace an earlier demo in --out")
     sp.set_defaults(func=cmd_demo)
 
     sp = sub.add_parser("data", help="dataset tools")
@@ -242,30 +343,45 @@ def build_parser() -> argparse.ArgumentParser:
     dp.add_argument("--out", required=True)
     dp.add_argument("--copy", action="store_true", help="copy images instead of symlinking")
     dp.add_argument("--scenes", nargs="+", default=None, help="convert only these scenes")
-    dp.add_argument("--mapping-stride", type=int, default=1, help="keep every N-th mapping image")
-    dp.add_argument("--query-stride", type=int, default=1, help="keep every N-th query")
+    dp.add_argument("--mapping-stride", type=_positive, default=1, help="keep every N-th mapping image")
+    dp.add_argument("--query-stride", type=_positive, default=1, help="keep every N-th query")
     dp.set_defaults(func=cmd_data_prepare)
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Exit codes: 0 done, 1 bad input (one line `pram: error: ...`), 2 bad usage (argparse), 3 internal
+    error (a bug: please report it), 130 interrupted (Ctrl-C), 143 terminated (SIGTERM), 141 stdout
+    closed (`pram ... | head`)."""
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(levelname)s %(name)s: %(message)s")
+    install_signal_handlers()
     try:
         return int(args.func(args) or 0)
     except PramError as e:
         print(f"pram: error: {e}", file=sys.stderr)
-        return 1
+        return EXIT_INPUT
     except KeyboardInterrupt:
         print("pram: interrupted", file=sys.stderr)
-        return 130
+        return EXIT_INTERRUPT
+    except Terminated:
+        print("pram: terminated", file=sys.stderr)
+        return EXIT_TERMINATED
+    except BrokenPipeError:
+        # the reader of stdout went away: nothing more to say, and Python's exit flush must not fail
+        try:
+            devnull = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(devnull, sys.stdout.fileno())
+        except (OSError, ValueError):
+            pass
+        return EXIT_PIPE
     except Exception as e:  # noqa: BLE001 - one line for users, the traceback with --debug
         if args.debug or os.environ.get("PRAM_DEBUG"):
             raise
         print(f"pram: internal error: {type(e).__name__}: {e} (run with --debug for the traceback)",
               file=sys.stderr)
-        return 2
+        return EXIT_INTERNAL
 
 
 if __name__ == "__main__":

@@ -107,11 +107,14 @@ RECOGNIZER_PRESETS: dict[str, dict[str, Any]] = {
 
 @dataclass
 class TrainConfig:
-    # Paper: Adam, batch 32 on GPU. On CPU the run is time-boxed: the learning rate follows a warmup +
-    # cosine schedule over the time budget (or max_steps, whichever ends first).
+    # Paper: Adam, batch 32 on GPU. Everything that shapes the weights counts steps, not seconds, so the
+    # same WORK and seed give the same recognizer on an idle or a busy machine (pram.recognition.train):
+    # with max_steps a warmup + cosine over those steps; without, a constant rate cut at each
+    # validation plateau, stopping at the plateau after the last cut. max_minutes is only a cap.
     lr: float = 3e-3
     weight_decay: float = 0.01  # AdamW; 0 gives the paper's plain Adam
-    warmup_fraction: float = 0.05
+    warmup_fraction: float = 0.05  # of max_steps (cosine schedule)
+    warmup_steps: int = 300  # plateau schedule (no max_steps)
     final_lr_fraction: float = 0.02
     grad_clip: float = 1.0
     label_smoothing: float = 0.0
@@ -130,10 +133,16 @@ class TrainConfig:
     # precision@1 0.548, recall 0.70; 4 copies 0.566-0.569, 0.72 in two runs; 17 s more extraction)
     num_augmented: int = 4
     num_validation_views: int = 40  # held-out augmented views (never trained on) for model selection
-    max_minutes: float = 15.0
-    max_steps: int = 200_000
-    eval_every_s: float = 120.0
-    checkpoint_every_s: float = 60.0
+    max_minutes: float = 15.0  # a cap: a run it stops is not reproducible
+    max_steps: int | None = None  # None: stop on a validation plateau
+    eval_every_steps: int = 500  # validation on the held-out views (model selection, plateau)
+    # plateau: this many validations in a row without a gain of plateau_min_delta in precision cut the
+    # learning rate by plateau_lr_factor; the plateau after plateau_max_cuts cuts ends the run
+    plateau_patience: int = 3
+    plateau_min_delta: float = 0.002
+    plateau_lr_factor: float = 0.3
+    plateau_max_cuts: int = 2
+    checkpoint_every_s: float = 60.0  # recognizer_last.pt for resuming (does not change the weights)
     seed: int = 0
 
 
@@ -259,6 +268,7 @@ def preset_config(name: str | None = None) -> PramConfig:
     cfg = PramConfig()
     if name:
         if name not in DATASET_PRESETS:
-            raise ValueError(f"unknown preset {name!r}; choose from {sorted(DATASET_PRESETS)}")
+            from . import PramError
+            raise PramError(f"unknown dataset preset {name!r}; choose from {', '.join(sorted(DATASET_PRESETS))}")
         cfg = cfg.updated(DATASET_PRESETS[name])
     return cfg

@@ -10,6 +10,7 @@ from . import PramError
 from .datasets.layout import Pose, read_colmap_text_model
 from .geometry import pose_error
 from .io_utils import atomic_path
+from .validation import check_pose_values
 
 RECALL_KEYS = {(0.05, 5.0): "0.05m_5deg", (0.25, 2.0): "0.25m_2deg", (0.5, 5.0): "0.5m_5deg", (5.0, 10.0): "5m_10deg"}
 
@@ -42,8 +43,9 @@ def read_poses(path: Path | str) -> dict[str, Pose]:
             v = [float(x) for x in p[1:]]
         except ValueError:
             raise PramError(f"{path}:{i}: non-numeric pose values") from None
-        if not np.all(np.isfinite(v)) or np.linalg.norm(v[:4]) < 1e-8:
-            raise PramError(f"{path}:{i}: invalid pose")
+        check_pose_values(v[:4], v[4:], f"{path}:{i}")
+        if p[0] in out:
+            raise PramError(f"{path}:{i}: a second pose for {p[0]} (one line per query)")
         out[p[0]] = Pose.from_qt(v[:4], v[4:])
     return out
 
@@ -52,7 +54,11 @@ def read_query_list(path: Path | str) -> list[str]:
     path = Path(path)
     if not path.is_file():
         raise PramError(f"query list not found: {path}")
-    return [ln.split()[0] for ln in path.read_text().splitlines() if ln.strip() and not ln.startswith("#")]
+    names = [ln.split()[0] for ln in path.read_text().splitlines() if ln.strip() and not ln.startswith("#")]
+    if len(set(names)) != len(names):
+        dup = sorted({n for n in names if names.count(n) > 1})
+        raise PramError(f"{path}: query listed twice: {', '.join(dup[:3])}")
+    return names
 
 
 def pose_errors(estimates: dict[str, Pose], gt: dict[str, Pose], queries: Sequence[str]) -> dict[str, tuple[float, float]]:

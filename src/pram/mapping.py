@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import logging
 import os
+import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -84,6 +85,49 @@ def _feature_files(work: Path, signature: str) -> tuple[Path, Path]:
     return partial
 
 
+def _has_stale(features_path: Path, sources: dict[str, Path]) -> bool:
+    from .features.io import stale_names
+    try:
+        with h5py.File(features_path, "r") as f:
+            return bool(stale_names(f, sources))
+    except OSError:
+        return False
+
+
+def _sign(features_path: Path, signature: str) -> None:
+    try:
+        with h5py.File(features_path, "a") as f:
+            f.attrs["signature"] = signature
+    except OSError:  # a run killed while writing it: the partial file is only a cache
+        logger.warning("%s is damaged (an interrupted run?); extracting again", features_path)
+        features_path.unlink()
+        with h5py.File(features_path, "a") as f:
+            f.attrs["signature"] = signature
+
+
+def _drop_matches_of(matches_path: Path, names: set[str]) -> None:
+    """Matches of images whose features were extracted again refer to the old keypoints."""
+    try:
+        with h5py.File(matches_path, "a") as fm:
+            for key in [k for k in fm if fm[k].attrs.get("name0") in names or fm[k].attrs.get("name1") in names]:
+                del fm[key]
+    except OSError:
+        matches_path.unlink(missing_ok=True)
+
+
+def _read_mapping_image(ds: PosedDataset, name: str):
+    img = ds.read_image(name)
+    cam = ds.cameras.get(name)
+    if cam is not None and (img.shape[1], img.shape[0]) != (int(cam.width), int(cam.height)):
+        raise PramError(f"{ds.image_path(name)} is {img.shape[1]}x{img.shape[0]} but its camera in gt/cameras.txt "
+                        f"is {cam.width}x{cam.height}")
+    return img
+
+
+def images_without_points(rec: pycolmap.Reconstruction) -> list[str]:
+    return sorted(im.name for im in rec.images.values() if im.num_points3D == 0)
+
+
 def build_reference_models(datasets: Sequence[PosedDataset], work: Path, cfg: PramConfig) -> dict:
     """Extract features, match and reconstruct every scene. WORK/sfm is replaced only on success."""
     work = Path(work)
@@ -93,11 +137,20 @@ def build_reference_models(datasets: Sequence[PosedDataset], work: Path, cfg: Pr
     matcher = get_matcher(cfg.features.name, cfg.matcher)
     signature = repr((sorted(cfg.features.__dict__.items()), sorted(cfg.matcher.__dict__.items())))
     features_path, matches_path = _feature_files(work, signature)
+    sources = {ds.prefix + n: ds.image_path(n) for ds in datasets for n in ds.mapping}
+    if features_path == work / "features.h5" and _has_stale(features_path, sources):
+        # images changed since the finished WORK's features: work on copies, replaced only on success
+        partial = work / "features.partial.h5", work / "matches.partial.h5"
+        for src, dst in zip((features_path, matches_path), partial):
+            if src.exists():
+                shutil.copy2(src, dst)
+        features_path, matches_path = partial
+    _sign(features_path, signature)  # at the start, so that a killed run resumes its extraction
     t0 = time.perf_counter()
-    images = [(ds.prefix + n, (lambda d=ds, n=n: d.read_image(n))) for ds in datasets for n in ds.mapping]
-    fsum = extract_images(extractor, images, features_path, desc="features")
-    with h5py.File(features_path, "a") as f:
-        f.attrs["signature"] = signature
+    images = [(ds.prefix + n, (lambda d=ds, n=n: _read_mapping_image(d, n))) for ds in datasets for n in ds.mapping]
+    fsum = extract_images(extractor, images, features_path, desc="features", sources=sources)
+    if fsum["reextracted"] and matches_path.exists():
+        _drop_matches_of(matches_path, set(fsum["reextracted"]))
     timings["features"] = time.perf_counter() - t0
 
     scene_pairs = {}
@@ -133,8 +186,18 @@ def build_reference_models(datasets: Sequence[PosedDataset], work: Path, cfg: Pr
             else:
                 rec = sfm_unknown_poses(names, cams, feats, matches_path, scene_pairs[ds.name], out_dir,
                                         cfg.reconstruction, paths)
+            empty = images_without_points(rec)
+            if rec.num_points3D() == 0:
+                fewest = sorted(names, key=lambda n: len(feats[n].keypoints))[:3]
+                raise PramError(f"{ds.name}: the reference model has no 3D points (no image pair kept enough "
+                                "verified matches); fewest keypoints: "
+                                + ", ".join(f"{n} ({len(feats[n].keypoints)})" for n in fewest))
+            if empty:
+                logger.warning("%s: %d images see no 3D point (constant colour, mis-sized or unlike the others?): %s",
+                               ds.name, len(empty), ", ".join(empty[:5]))
             rec.write(str(out_dir))
             s = model_summary(rec)
+            s["images_without_points"] = empty
             s["images"] = len(names)
             s["pairs"] = len(scene_pairs[ds.name])
             s["method"] = "triangulation (known poses)" if ds.has_mapping_poses else "incremental SfM"

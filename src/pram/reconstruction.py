@@ -26,9 +26,10 @@ pycolmap.logging.minloglevel = 2  # COLMAP's INFO/WARNING chatter goes nowhere; 
 
 def _link_images(tmp: Path, image_paths: dict[str, Path]) -> Path:
     """A folder where each model image name resolves to its file (names may carry a scene prefix)."""
+    from .validation import check_image_name
     root = tmp / "images"
     for name, src in image_paths.items():
-        dst = root / name
+        dst = root / check_image_name(name, "reference model")  # never a link outside tmp
         dst.parent.mkdir(parents=True, exist_ok=True)
         if not dst.exists():
             dst.symlink_to(Path(src).resolve())

@@ -74,13 +74,18 @@ def localize_and_evaluate(work: Path, datasets: Sequence[PosedDataset], cfg: Pra
 
 def run_pram(dataset_args: Sequence[str | Path], work: Path, features: str | None = None,
              landmarks: str | None = None, preset: str = "cpu", max_minutes: float = 15.0,
-             report: bool = False, cfg: PramConfig | None = None, skip_existing: bool = True) -> dict:
+             report: bool = False, cfg: PramConfig | None = None, skip_existing: bool = True,
+             max_steps: int | None = None, force: bool = False, preset_name: str | None = None) -> dict:
+    """force: rebuild a WORK that holds a finished map (kept as map.h5.prev) and train afresh."""
     from .pipeline import config_for, map_datasets
     from .recognition.train import train_recognizer
+    from .validation import check_map_target, keep_previous, validate_datasets
 
+    check_map_target(work, force)
     datasets = load_datasets(dataset_args)
+    validate_datasets(datasets)
     if cfg is None:
-        cfg = config_for(datasets)
+        cfg = config_for(datasets, preset_name)
         over: dict = {}
         if features:
             over["features"] = {"name": features}
@@ -88,11 +93,14 @@ def run_pram(dataset_args: Sequence[str | Path], work: Path, features: str | Non
             over["landmarks"] = {"num_landmarks": landmarks if landmarks == "auto" else int(landmarks)}
         cfg = cfg.updated(over) if over else cfg
     work = Path(work)
+    if force:
+        keep_previous(work / "map.h5")
     t0 = time.perf_counter()
     map_summary = map_datasets(datasets, work, cfg)
     t_map = time.perf_counter() - t0
     t0 = time.perf_counter()
-    train_summary = train_recognizer(work, preset=preset, max_minutes=max_minutes, config=cfg.train)
+    train_summary = train_recognizer(work, preset=preset, max_minutes=max_minutes, config=cfg.train,
+                                     max_steps=max_steps, force=force)
     t_train = time.perf_counter() - t0
     metrics, results, loc = localize_and_evaluate(work, datasets, cfg)
     st = map_summary["map_stats"]

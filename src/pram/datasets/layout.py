@@ -18,6 +18,7 @@ import numpy as np
 
 from .. import PramError
 from ..geometry import qvec_to_rotmat, rotmat_to_qvec
+from ..validation import check_camera_values, check_image_name, check_pose_values
 
 # Camera models the pipeline handles, with their parameter counts (COLMAP names).
 SUPPORTED_MODELS = {
@@ -34,13 +35,7 @@ class Camera:
 
     def __post_init__(self) -> None:
         self.params = np.asarray(self.params, dtype=np.float64)
-        if self.model not in SUPPORTED_MODELS:
-            raise PramError(f"unsupported camera model {self.model!r} (supported: {', '.join(SUPPORTED_MODELS)})")
-        if len(self.params) != SUPPORTED_MODELS[self.model]:
-            raise PramError(
-                f"camera model {self.model} needs {SUPPORTED_MODELS[self.model]} parameters, got {len(self.params)}")
-        if self.width <= 0 or self.height <= 0 or not np.all(np.isfinite(self.params)):
-            raise PramError(f"invalid camera {self.model} {self.width}x{self.height} {self.params.tolist()}")
+        check_camera_values(self.model, self.width, self.height, self.params)
 
     @property
     def K(self) -> np.ndarray:
@@ -135,6 +130,8 @@ def _read_list(path: Path) -> list[str]:
         raise PramError(f"missing list file: {path}")
     names = [ln.strip() for ln in path.read_text().splitlines()]
     names = [n for n in names if n and not n.startswith("#")]
+    for n in names:
+        check_image_name(n, str(path))
     dup = _duplicates(names)
     if dup:
         raise PramError(f"duplicate image names in {path}: {', '.join(dup[:3])}")
@@ -162,7 +159,7 @@ def read_queries_with_intrinsics(path: Path | str) -> dict[str, Camera]:
         parts = ln.split()
         if len(parts) < 4:
             raise PramError(f"{path}:{i}: expected 'name MODEL W H params...', got {ln!r}")
-        name, model = parts[0], parts[1]
+        name, model = check_image_name(parts[0], f"{path}:{i}"), parts[1]
         try:
             w, h = int(parts[2]), int(parts[3])
             params = [float(x) for x in parts[4:]]
@@ -196,6 +193,7 @@ def read_colmap_text_model(gt_dir: Path) -> tuple[dict[str, Camera], dict[str, P
             raise PramError(f"{cam_file}:{i}: {e}") from None
     cameras: dict[str, Camera] = {}
     poses: dict[str, Pose] = {}
+    ids: set[int] = set()
     lines = img_file.read_text().splitlines()
     i = 0
     while i < len(lines):
@@ -204,23 +202,45 @@ def read_colmap_text_model(gt_dir: Path) -> tuple[dict[str, Camera], dict[str, P
         if not ln.strip() or ln.startswith("#"):
             continue
         p = ln.split()
-        if len(p) < 10:
-            raise PramError(f"{img_file}:{i}: malformed image line")
-        try:
-            q = [float(x) for x in p[1:5]]
-            t = [float(x) for x in p[5:8]]
-            cid = int(p[8])
-        except ValueError:
-            raise PramError(f"{img_file}:{i}: malformed image line") from None
-        name = " ".join(p[9:])
-        if name in poses:
-            raise PramError(f"{img_file}: duplicate image name {name}")
+        if not _is_image_line(p):
+            raise PramError(f"{img_file}:{i}: malformed image line "
+                            "(expected 'IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME')")
+        q = [float(x) for x in p[1:5]]
+        t = [float(x) for x in p[5:8]]
+        cid = int(p[8])
+        name = check_image_name(" ".join(p[9:]), f"{img_file}:{i}")
+        if name in poses or int(p[0]) in ids:
+            raise PramError(f"{img_file}:{i}: duplicate image {name if name in poses else 'id ' + p[0]}")
         if cid not in cam_by_id:
             raise PramError(f"{img_file}:{i}: image {name} uses unknown camera {cid}")
+        check_pose_values(q, t, f"{img_file}:{i}: image {name}")
+        ids.add(int(p[0]))
         cameras[name] = cam_by_id[cid]
         poses[name] = Pose.from_qt(q, t)
-        i += 1  # the POINTS2D line follows every image line
+        # COLMAP follows every image line by its POINTS2D line (empty when the model has no points);
+        # some writers leave the empty ones out: the next line is consumed only if it is not an image.
+        if i < len(lines) and not lines[i].startswith("#") and not _is_image_line(lines[i].split()):
+            i += 1
     return cameras, poses
+
+
+def _is_image_line(p: list[str]) -> bool:
+    """IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME; a POINTS2D line (X Y POINT3D_ID triples) has no
+    integer ids at these places or a numeric last token where the name is."""
+    if len(p) < 10:
+        return False
+    try:
+        int(p[0]), int(p[8])
+        [float(x) for x in p[1:8]]
+    except ValueError:
+        return False
+    if len(p) % 3 == 0:
+        try:
+            [float(x) for x in p[9:]]
+            return False  # all numbers: a POINTS2D line
+        except ValueError:
+            pass
+    return True
 
 
 def load_dataset(root: Path | str, check_images: bool = True) -> PosedDataset:
@@ -241,6 +261,11 @@ def load_dataset(root: Path | str, check_images: bool = True) -> PosedDataset:
     poses: dict[str, Pose] = {}
     if (root / "gt").is_dir() and (root / "gt" / "images.txt").is_file():
         cameras, poses = read_colmap_text_model(root / "gt")
+    unposed = [n for n in mapping if n not in poses]
+    if poses and unposed and len(unposed) < len(mapping):
+        raise PramError(f"{root}: mapping image{'s' if len(unposed) > 1 else ''} without a pose in gt/images.txt: "
+                        f"{', '.join(unposed[:3])}{' ...' if len(unposed) > 3 else ''} (give every mapping image "
+                        "a pose, or none for SfM)")
     qfile = root / "queries_with_intrinsics.txt"
     if qfile.is_file():
         for n, c in read_queries_with_intrinsics(qfile).items():
@@ -295,6 +320,8 @@ def _atomic_write_text(path: Path, text: str) -> None:
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
     with os.fdopen(fd, "w") as f:
         f.write(text)
+    from ..io_utils import default_file_mode
+    os.chmod(tmp, default_file_mode())
     os.replace(tmp, path)
 
 

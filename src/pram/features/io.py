@@ -48,10 +48,33 @@ def list_feature_names(path: Path | str) -> list[str]:
     return names
 
 
+def source_stamp(path: Path | str) -> str:
+    """Size and modification time of an image file: features cached under its name are reused only
+    while the file is unchanged."""
+    st = Path(path).stat()
+    return f"{st.st_size}:{st.st_mtime_ns}"
+
+
+def stale_names(f: h5py.File, sources: dict[str, Path | str]) -> list[str]:
+    """Names in f whose image changed since their features were extracted (or carry no stamp)."""
+    out = []
+    for n, src in sources.items():
+        if n in f and "image_size" in f[n]:
+            try:
+                stamp = source_stamp(src)
+            except OSError:
+                continue  # a missing image is reported when it is read
+            if f[n].attrs.get("source_stamp") != stamp:
+                out.append(n)
+    return out
+
+
 def extract_images(extractor: Extractor, images: Sequence[tuple[str, Callable[[], np.ndarray]]],
-                   out_path: Path | str, overwrite: bool = False, desc: str = "features") -> dict:
+                   out_path: Path | str, overwrite: bool = False, desc: str = "features",
+                   sources: dict[str, Path | str] | None = None) -> dict:
     """Extract features of (name, loader) pairs into out_path. Images already in the file are skipped,
-    so an interrupted run resumes. Returns a summary (extracted, skipped, seconds per image)."""
+    so an interrupted run resumes, unless `sources` (name -> image file) shows the file changed since.
+    Returns a summary (extracted, skipped, seconds per image, the names extracted again)."""
     out_path = Path(out_path)
     out_path.parent.mkdir(parents=True, exist_ok=True)
     mode = "w" if overwrite or not out_path.exists() else "a"
@@ -64,14 +87,20 @@ def extract_images(extractor: Extractor, images: Sequence[tuple[str, Callable[[]
             raise PramError(f"{out_path} holds {f.attrs['features']} features, not {extractor.name}")
         f.attrs["features"] = extractor.name
         f.attrs["descriptor_dim"] = extractor.descriptor_dim
-        todo = [(n, load) for n, load in images if n not in f or "image_size" not in f[n]]
+        stale = set(stale_names(f, sources or {}))
+        if stale:
+            logger.info("features: %d images changed since their features were extracted", len(stale))
+        todo = [(n, load) for n, load in images if n not in f or "image_size" not in f[n] or n in stale]
         t0 = time.perf_counter()
         for name, load in tqdm(todo, desc=desc, unit="img", disable=not todo):
+            stamp = source_stamp(sources[name]) if sources and name in sources else None
             feats = extractor.extract(load())
             write_features(f, name, feats)
+            if stamp is not None:
+                f[name].attrs["source_stamp"] = stamp
             f.flush()
         dt = time.perf_counter() - t0
-    summary = {"extracted": len(todo), "skipped": len(images) - len(todo),
+    summary = {"extracted": len(todo), "skipped": len(images) - len(todo), "reextracted": sorted(stale),
                "seconds_per_image": dt / len(todo) if todo else 0.0, "seconds": dt}
     logger.info("features: %d extracted, %d already there", summary["extracted"], summary["skipped"])
     return summary

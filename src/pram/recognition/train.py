@@ -1,9 +1,15 @@
-"""Training the recognizer: `pram train WORK [--preset cpu|paper] [--max-minutes M]`.
+"""Training the recognizer: `pram train WORK [--preset cpu|paper] [--max-steps N] [--max-minutes M]`.
 
-The run is time-boxed: the learning rate warms up and then follows a cosine over the time budget
-(or max_steps, whichever ends first), so a short CPU run still ends at a small learning rate.
+Everything that shapes the weights is counted in steps, never in seconds, so that the same WORK and
+seed give the same recognizer on an idle or a busy machine: with max_steps the learning rate warms up
+and follows a cosine over those steps; without, it stays at its peak after the warmup and is cut
+when the precision on the held-out views stops rising (a plateau), and training stops at the plateau
+after the last cut. Validation runs every eval_every_steps. max_minutes is only a cap (a run it stops
+is not reproducible, and says so).
 WORK/recognizer_last.pt holds everything to resume (weights, optimizer, step, elapsed time, history);
-WORK/recognizer.pt is the best model by precision on held-out augmented reference views.
+WORK/recognizer.pt is the best model by precision on held-out augmented reference views. It is only
+replaced by a model that is better on those views than the one already there (or with force), and
+the one it replaces is kept as recognizer.pt.prev.
 """
 from __future__ import annotations
 
@@ -95,19 +101,39 @@ def _load_map_meta(work: Path, landmark_map: Any) -> tuple[str, int]:
     return str(key), int(landmark_map.num_landmarks)
 
 
+def _existing_precision(best_path: Path, map_id: str, data: TrainingData) -> float | None:
+    """Validation precision of the recognizer already in WORK, None if there is none for this map."""
+    from .model import load_recognizer
+    if not best_path.is_file():
+        return None
+    try:
+        model = load_recognizer(best_path, map_id, device="cpu")
+    except PramError as e:
+        logger.info("recognizer: %s is not comparable (%s)", best_path, e)
+        return None
+    return evaluate_samples(model, data.validation)["precision"]
+
+
 def train_recognizer(work: Path | str, preset: str = "cpu", max_minutes: float | None = None, *,
                      config: TrainConfig | None = None, model_overrides: dict[str, Any] | None = None,
                      resume: bool = True, data: TrainingData | None = None, landmark_map: Any = None,
                      num_threads: int | None = None, device: str | torch.device | None = None,
-                     progress: bool = True, on_eval: Any = None) -> dict[str, Any]:
+                     progress: bool = True, on_eval: Any = None, max_steps: int | None = None,
+                     force: bool = False) -> dict[str, Any]:
     """Train (or resume training) the recognizer of the map in WORK. Returns a summary dict that is also
     written to WORK/training_summary.json. `data` / `landmark_map` may be given directly (tests).
     on_eval(model, eval_record): optional hook run after each validation (experiments); its time is
-    not counted in the training time."""
+    not counted in the training time. force: start afresh even from a checkpoint of another model
+    configuration, and replace recognizer.pt by this run's best even if it is worse."""
+    from ..validation import check_minutes, keep_previous
     work = Path(work)
     cfg = dataclasses.replace(config or TrainConfig())
     if max_minutes is not None:
-        cfg.max_minutes = float(max_minutes)
+        cfg.max_minutes = check_minutes(max_minutes)
+    if max_steps is not None:
+        cfg.max_steps = int(max_steps)
+    if cfg.max_steps is not None and cfg.max_steps < 0:
+        raise PramError(f"--max-steps must be >= 0, got {cfg.max_steps}")
     if num_threads:
         torch.set_num_threads(num_threads)
     device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
@@ -125,7 +151,8 @@ def train_recognizer(work: Path | str, preset: str = "cpu", max_minutes: float |
     model = Recognizer(mcfg).to(device)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     gen = torch.Generator().manual_seed(cfg.seed)
-    state = {"step": 0, "elapsed_s": 0.0, "best_precision": -1.0, "history": [], "evals": []}
+    state = {"step": 0, "elapsed_s": 0.0, "best_precision": -1.0, "history": [], "evals": [],
+             "lr_scale": 1.0, "lr_cuts": 0, "since_best": 0, "plateau_best": -1.0}
 
     last_path, best_path = work / LAST_NAME, work / BEST_NAME
     if resume and last_path.is_file():
@@ -133,14 +160,27 @@ def train_recognizer(work: Path | str, preset: str = "cpu", max_minutes: float |
             ck = torch.load(last_path, map_location="cpu", weights_only=False)
         except Exception as e:
             raise PramError(f"cannot resume from {last_path} ({type(e).__name__}); delete it to start afresh") from None
-        if isinstance(ck, dict) and ck.get("map_id") == map_id and ck.get("config") == dataclasses.asdict(mcfg):
+        same_map = isinstance(ck, dict) and ck.get("map_id") == map_id
+        if same_map and ck.get("config") == dataclasses.asdict(mcfg):
             model.load_state_dict(ck["state_dict"])
             opt.load_state_dict(ck["optimizer"])
             gen.set_state(ck["generator"])
-            state = ck["state"]
+            if "torch_rng" in ck:
+                torch.set_rng_state(ck["torch_rng"])
+            state = {**state, **ck["state"]}
             logger.info("recognizer: resuming at step %d (%.1f min)", state["step"], state["elapsed_s"] / 60)
+        elif same_map and not force:
+            raise PramError(f"{last_path} was trained with another model configuration (preset "
+                            f"{ck.get('preset', 'unknown') if isinstance(ck, dict) else 'unknown'}); give --force to "
+                            f"start afresh (the old checkpoints are kept as *.prev)")
         else:
-            logger.warning("recognizer: %s belongs to another map or model config; starting afresh", last_path)
+            logger.warning("recognizer: %s belongs to another map or model config; starting afresh "
+                           "(kept as %s.prev)", last_path, LAST_NAME)
+            keep_previous(last_path)
+    # the recognizer already there sets the bar a new one must pass to replace it
+    existing = None if force else _existing_precision(best_path, map_id, data)
+    bar_precision = -1.0 if existing is None else existing
+    replaced = {"done": False}
 
     sampler = BatchSampler(data.train, device)
     if state["step"] == 0:  # start the head at the class priors: no steps spent learning them
@@ -152,12 +192,16 @@ def train_recognizer(work: Path | str, preset: str = "cpu", max_minutes: float |
     logger.info("recognizer: %s preset, %d parameters, %d training / %d validation samples",
                 preset, n_params, len(data.train), len(data.validation))
 
-    def progress_of(step: int, elapsed: float) -> float:
-        return max(elapsed / budget_s if budget_s > 0 else 1.0, step / max(cfg.max_steps, 1))
+    def lr_now(step: int) -> float:
+        if cfg.max_steps is not None:  # cosine over the step budget
+            return cfg.lr * lr_factor(step / max(cfg.max_steps, 1), cfg.warmup_fraction, cfg.final_lr_fraction)
+        warm = min(max(step / max(cfg.warmup_steps, 1), 0.01), 1.0)
+        return cfg.lr * warm * state["lr_scale"]
 
     def save_last() -> None:
-        ck = {"map_id": map_id, "config": dataclasses.asdict(mcfg), "train_config": dataclasses.asdict(cfg),
-              "state_dict": model.state_dict(), "optimizer": opt.state_dict(), "generator": gen.get_state(),
+        ck = {"map_id": map_id, "preset": preset, "config": dataclasses.asdict(mcfg),
+              "train_config": dataclasses.asdict(cfg), "state_dict": model.state_dict(),
+              "optimizer": opt.state_dict(), "generator": gen.get_state(), "torch_rng": torch.get_rng_state(),
               "state": state}
         with atomic_path(last_path) as tmp:
             torch.save(ck, tmp)
@@ -167,10 +211,19 @@ def train_recognizer(work: Path | str, preset: str = "cpu", max_minutes: float |
         r = evaluate_samples(model, data.validation)
         model.train()
         state["evals"].append({"step": state["step"], "minutes": state["elapsed_s"] / 60, **r})
-        if r["precision"] > state["best_precision"]:
+        run_best = r["precision"] > state["best_precision"]
+        if run_best:
             state["best_precision"] = r["precision"]
+        if run_best and r["precision"] > bar_precision:
+            if not replaced["done"]:
+                keep_previous(best_path)
+                replaced["done"] = True
             save_recognizer(best_path, model, map_id, step=state["step"], validation=r,
-                            train_config=dataclasses.asdict(cfg))
+                            minutes=state["elapsed_s"] / 60, train_config=dataclasses.asdict(cfg))
+        if r["precision"] > state["plateau_best"] + cfg.plateau_min_delta:
+            state["plateau_best"], state["since_best"] = r["precision"], 0
+        else:
+            state["since_best"] += 1
         if on_eval is not None:
             t0 = time.perf_counter()
             model.eval()
@@ -179,16 +232,37 @@ def train_recognizer(work: Path | str, preset: str = "cpu", max_minutes: float |
             return time.perf_counter() - t0
         return 0.0
 
+    def plateau_stop() -> bool:
+        """Without a step budget: cut the learning rate at a plateau; stop at the one after the last cut."""
+        if cfg.max_steps is not None or state["since_best"] < cfg.plateau_patience:
+            return False
+        if state["lr_cuts"] >= cfg.plateau_max_cuts:
+            return True
+        state["lr_cuts"] += 1
+        state["lr_scale"] *= cfg.plateau_lr_factor
+        state["since_best"] = 0
+        logger.info("recognizer: validation plateau at step %d; learning rate x%.2g", state["step"],
+                    state["lr_scale"])
+        return False
+
     model.train()
     t_start = time.perf_counter() - state["elapsed_s"]
-    last_ckpt = last_eval = state["elapsed_s"]
+    last_ckpt = state["elapsed_s"]
     ema_loss = ema_prec = None
-    # the budget is time, so the bar counts seconds of it; the step count goes into the postfix
-    bar = tqdm(total=int(budget_s), initial=min(int(state["elapsed_s"]), int(budget_s)), desc="train recognizer",
-               unit="s", disable=not progress)
-    while state["step"] < cfg.max_steps and state["elapsed_s"] < budget_s:
-        lr = cfg.lr * lr_factor(progress_of(state["step"], state["elapsed_s"]), cfg.warmup_fraction,
-                                cfg.final_lr_fraction)
+    stopped_by = None
+    total = cfg.max_steps if cfg.max_steps is not None else None
+    bar = tqdm(total=total, initial=state["step"], desc="train recognizer", unit="step", disable=not progress)
+    while True:
+        if cfg.max_steps is not None and state["step"] >= cfg.max_steps:
+            stopped_by = "max_steps"
+            break
+        if state.get("stopped_by") == "plateau" and cfg.max_steps is None:
+            stopped_by = "plateau"  # a finished plateau run resumed: nothing more to do
+            break
+        if state["elapsed_s"] >= budget_s:
+            stopped_by = "max_minutes"
+            break
+        lr = lr_now(state["step"])
         for g in opt.param_groups:
             g["lr"] = lr
         b = sampler.batch(gen, cfg.batch_size, cfg.min_keypoints, cfg.max_keypoints, cfg.jitter_px,
@@ -210,34 +284,47 @@ def train_recognizer(work: Path | str, preset: str = "cpu", max_minutes: float |
         state["step"] += 1
         state["elapsed_s"] = time.perf_counter() - t_start
         state["history"].append((state["step"], state["elapsed_s"] / 60, loss_v, prec, lr))
-        done_s = min(int(state["elapsed_s"]), int(budget_s))
-        if done_s > bar.n:
-            bar.update(done_s - bar.n)
-            bar.set_postfix(step=state["step"], loss=f"{ema_loss:.3f}", prec=f"{ema_prec:.3f}", lr=f"{lr:.1e}")
-        if state["elapsed_s"] - last_eval >= cfg.eval_every_s:
+        bar.update(1)
+        if state["step"] % 20 == 0:
+            bar.set_postfix(loss=f"{ema_loss:.3f}", prec=f"{ema_prec:.3f}", lr=f"{lr:.1e}")
+        if state["step"] % cfg.eval_every_steps == 0:
             t_start += run_eval()
-            last_eval = state["elapsed_s"] = time.perf_counter() - t_start
-        if state["elapsed_s"] - last_ckpt >= cfg.checkpoint_every_s:
+            state["elapsed_s"] = time.perf_counter() - t_start
+            if plateau_stop():
+                stopped_by = "plateau"
+                break
+        if state["elapsed_s"] - last_ckpt >= cfg.checkpoint_every_s:  # saving does not change the weights
             save_last()
             last_ckpt = state["elapsed_s"]
     bar.close()
+    state["stopped_by"] = stopped_by
+    if stopped_by == "max_minutes":
+        logger.warning("recognizer: stopped by the %.3g-minute cap at step %d; the same seed on another machine "
+                       "gives another model (give --max-steps for a reproducible run)", cfg.max_minutes, state["step"])
     if not state["evals"] or state["evals"][-1]["step"] != state["step"]:
         t_start += run_eval()
     state["elapsed_s"] = time.perf_counter() - t_start
     save_last()
     write_training_curves(work / CURVES_NAME, state)
     best = max(state["evals"], key=lambda e: e["precision"])
+    kept = existing is not None and not replaced["done"]
+    if kept:
+        logger.warning("recognizer: this run's best (%.3f) is no better than the recognizer already in %s "
+                       "(%.3f); kept it", best["precision"], work, existing)
     summary = {"preset": preset, "map_id": map_id, "steps": state["step"],
-               "train_minutes": state["elapsed_s"] / 60, "data_seconds": t_data,
-               "parameters": n_params, "recognizer_bytes": best_path.stat().st_size,
+               "train_minutes": state["elapsed_s"] / 60, "data_seconds": t_data, "stopped_by": stopped_by,
+               "reproducible": stopped_by != "max_minutes",
+               "parameters": n_params, "recognizer_bytes": best_path.stat().st_size if best_path.exists() else 0,
                "train_samples": len(data.train), "validation_samples": len(data.validation),
-               "best_step": best["step"], "validation_precision": best["precision"],
+               "best_step": best["step"], "validation_precision": existing if kept else best["precision"],
+               "run_validation_precision": best["precision"],
                "validation_precision_labelled": best["precision_labelled"],
+               "kept_existing_recognizer": kept,
                "final_train_loss": ema_loss, "final_train_precision": ema_prec,
                "recognizer": str(best_path), "curves": str(work / CURVES_NAME)}
     write_json(work / "training_summary.json", summary)
-    logger.info("recognizer: %d steps in %.1f min, validation precision %.3f", state["step"],
-                summary["train_minutes"], summary["validation_precision"])
+    logger.info("recognizer: %d steps in %.1f min (stopped by %s), validation precision %.3f", state["step"],
+                summary["train_minutes"], stopped_by, summary["validation_precision"])
     return summary
 
 
