@@ -358,7 +358,9 @@ def main(argv: list[str] | None = None) -> int:
                         format="%(levelname)s %(name)s: %(message)s")
     install_signal_handlers()
     try:
-        return int(args.func(args) or 0)
+        code = int(args.func(args) or 0)
+        sys.stdout.flush()  # here, so that a closed pipe is seen now and not at interpreter exit
+        return code
     except PramError as e:
         print(f"pram: error: {e}", file=sys.stderr)
         return EXIT_INPUT

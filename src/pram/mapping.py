@@ -179,19 +179,22 @@ def build_reference_models(datasets: Sequence[PosedDataset], work: Path, cfg: Pr
             cams = {ds.prefix + n: c for n, c in ds.cameras.items()}
             out_dir = sfm_tmp if len(datasets) == 1 else sfm_tmp / ds.name
             paths = {ds.prefix + n: ds.image_path(n) for n in ds.mapping}
-            if ds.has_mapping_poses:
-                poses = {ds.prefix + n: ds.poses[n] for n in ds.mapping}
-                rec = triangulate_known_poses(names, cams, poses, feats, matches_path, scene_pairs[ds.name],
-                                              out_dir, cfg.reconstruction, paths)
-            else:
-                rec = sfm_unknown_poses(names, cams, feats, matches_path, scene_pairs[ds.name], out_dir,
-                                        cfg.reconstruction, paths)
+            fewest = ", ".join(f"{n} ({len(feats[n].keypoints)})"
+                               for n in sorted(names, key=lambda n: len(feats[n].keypoints))[:3])
+            try:
+                if ds.has_mapping_poses:
+                    poses = {ds.prefix + n: ds.poses[n] for n in ds.mapping}
+                    rec = triangulate_known_poses(names, cams, poses, feats, matches_path, scene_pairs[ds.name],
+                                                  out_dir, cfg.reconstruction, paths)
+                else:
+                    rec = sfm_unknown_poses(names, cams, feats, matches_path, scene_pairs[ds.name], out_dir,
+                                            cfg.reconstruction, paths)
+            except PramError as e:
+                raise PramError(f"{ds.name}: {e}; images with the fewest keypoints: {fewest}") from None
             empty = images_without_points(rec)
             if rec.num_points3D() == 0:
-                fewest = sorted(names, key=lambda n: len(feats[n].keypoints))[:3]
                 raise PramError(f"{ds.name}: the reference model has no 3D points (no image pair kept enough "
-                                "verified matches); fewest keypoints: "
-                                + ", ".join(f"{n} ({len(feats[n].keypoints)})" for n in fewest))
+                                f"verified matches); images with the fewest keypoints: {fewest}")
             if empty:
                 logger.warning("%s: %d images see no 3D point (constant colour, mis-sized or unlike the others?): %s",
                                ds.name, len(empty), ", ".join(empty[:5]))

@@ -9,7 +9,7 @@ from __future__ import annotations
 import math
 import os
 import shutil
-from pathlib import Path, PurePosixPath
+from pathlib import Path
 from typing import Iterable, Sequence
 
 import numpy as np
@@ -37,8 +37,7 @@ def check_image_name(name: str, where: str = "") -> str:
         raise PramError(f"{at}image name {name!r} contains a control character or a backslash")
     if name.startswith("/") or (len(name) > 1 and name[1] == ":"):
         raise PramError(f"{at}image name {name!r} is an absolute path; names are relative to the image folder")
-    parts = PurePosixPath(name).parts
-    if any(p in ("..", ".") for p in parts) or name.endswith("/"):
+    if any(p in ("..", ".", "") for p in name.split("/")):
         raise PramError(f"{at}image name {name!r} leaves or aliases its image folder ('..' or '.')")
     return name
 
