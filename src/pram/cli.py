@@ -175,6 +175,12 @@ def cmd_localize(args) -> int:
     if len(present) < len(items):
         logger.warning("%d of %d query images are missing from %s", len(items) - len(present), len(items),
                        args.images)
+    from .validation import image_size_of
+    for name, path, cam in present:  # before the model is loaded
+        size = image_size_of(path)
+        if size is not None and size != (int(cam.width), int(cam.height)):
+            raise PramError(f"query {name}: intrinsics in {args.queries} are for {cam.width}x{cam.height}, "
+                            f"the image is {size[0]}x{size[1]}")
     out = localize_items(Path(args.work), items, Path(args.out))
     ok = sum(r.success for r in out["results"].values())
     unread = [n for n, r in out["results"].items() if not r.success and r.reason and "image" in r.reason
