@@ -40,12 +40,20 @@ def digests(work: Path) -> dict[str, str]:
 
 
 def pram(*argv, timeout: float = CASE_TIMEOUT_S, term_after: float | None = None, sig=signal.SIGTERM,
-         stdout_closed: bool = False) -> tuple[int, str]:
+         stdout_closed: bool = False, term_when: Callable[[], bool] | None = None) -> tuple[int, str]:
+    """Run `python -m pram ARGV`; with term_after / term_when, send `sig` after that many seconds / once
+    term_when() holds (polled for at most a minute)."""
     env = {**os.environ, "PYTHONPATH": str(ROOT / "src") + os.pathsep + os.environ.get("PYTHONPATH", "")}
     p = subprocess.Popen([sys.executable, "-m", "pram", *map(str, argv)], stdout=subprocess.PIPE,
                          stderr=subprocess.PIPE, env=env)
     if stdout_closed:
         p.stdout.close()
+    if term_when is not None:
+        t0 = time.monotonic()
+        while p.poll() is None and not term_when() and time.monotonic() - t0 < 60:
+            time.sleep(0.05)
+        if p.poll() is None:
+            p.send_signal(sig)
     if term_after is not None:
         try:
             p.wait(timeout=term_after)
@@ -331,10 +339,11 @@ def cases() -> list[Case]:
 
     def term_map(b):
         out = b.fresh("s3") / "W"
-        r = pram("map", b.scene, "--out", out, "--features", "sift", term_after=7)
-        b.s3 = pram("map", b.scene, "--out", out, "--features", "sift")  # resumes
+        r = pram("map", b.scene, "--out", out, "--features", "sift",
+                 term_when=lambda: (out / "features.partial.h5").is_file())  # during extraction
+        b.s3 = pram("map", b.scene, "--out", out, "--features", "sift", "--force")  # resumes its extraction
         return r
-    add("signals", "SIGTERM during pram map, then map again", term_map,
+    add("signals", "SIGTERM during extraction in pram map, then map again", term_map,
         lambda b, code, err: code in (0, 143) and "Traceback" not in err and b.s3[0] == 0)
     return C
 

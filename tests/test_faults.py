@@ -6,6 +6,7 @@ import dataclasses
 import hashlib
 import json
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -23,6 +24,7 @@ from pram.cli import main
 from pram.datasets.layout import Camera, load_dataset, read_colmap_text_model
 from helpers import tiny_dataset
 
+PROGRESS = re.compile(r"\d+%\||\d+/\d+ \[|\?\w+/s\]")  # a tqdm bar
 SRC = Path(__file__).resolve().parents[1] / "src"
 FINISHED = ("map.h5", "recognizer.pt", "recognizer_last.pt", "features.h5", "matches.h5", "datasets.json",
             "sfm/images.bin", "sfm/points3D.bin")
@@ -35,9 +37,12 @@ def run_cli(capsys, *argv):
     except SystemExit as e:  # argparse
         code = e.code
     out = capsys.readouterr()
-    lines = [ln for ln in out.err.replace("\r", "\n").splitlines() if ln.strip() and "/s]" not in ln
-             and "?img" not in ln and "?pair" not in ln and "?step" not in ln and "?landmark" not in ln]
-    return code, out.out, "\n".join(lines)
+    return code, out.out, "\n".join(error_lines(out.err))
+
+
+def error_lines(err: str) -> list[str]:
+    """stderr without tqdm progress bars."""
+    return [ln for ln in err.replace("\r", "\n").splitlines() if ln.strip() and not PROGRESS.search(ln)]
 
 
 def digests(work: Path) -> dict[str, str]:
@@ -419,7 +424,7 @@ def test_sigterm_exits_143_without_a_native_dump(work_copy):
     p.send_signal(signal.SIGTERM)
     out, err = p.communicate(timeout=60)
     err = err.decode()
-    lines = [ln for ln in err.replace("\r", "\n").splitlines() if ln.strip() and "/s]" not in ln and "?" not in ln]
+    lines = error_lines(err)
     assert p.returncode == 143, err[-2000:]
     assert "pram: terminated" in err and "SIGTERM" not in err and "Traceback" not in err
     assert len(lines) <= 3, lines

@@ -359,11 +359,13 @@ def main(argv: list[str] | None = None) -> int:
     """Exit codes: 0 done, 1 bad input (one line `pram: error: ...`), 2 bad usage (argparse), 3 internal
     error (a bug: please report it), 130 interrupted (Ctrl-C), 143 terminated (SIGTERM), 141 stdout
     closed (`pram ... | head`)."""
+    import signal
+    signal.signal(signal.SIGTERM, _on_sigterm)  # at once; again after pycolmap's import below
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(levelname)s %(name)s: %(message)s")
-    install_signal_handlers()
     try:
+        install_signal_handlers()
         code = int(args.func(args) or 0)
         sys.stdout.flush()  # here, so that a closed pipe is seen now and not at interpreter exit
         return code
@@ -371,10 +373,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"pram: error: {e}", file=sys.stderr)
         return EXIT_INPUT
     except KeyboardInterrupt:
-        print("pram: interrupted", file=sys.stderr)
+        print("\npram: interrupted", file=sys.stderr)  # on its own line after a progress bar
         return EXIT_INTERRUPT
     except Terminated:
-        print("pram: terminated", file=sys.stderr)
+        print("\npram: terminated", file=sys.stderr)
         return EXIT_TERMINATED
     except BrokenPipeError:
         # the reader of stdout went away: nothing more to say, and Python's exit flush must not fail

@@ -47,13 +47,6 @@ def check_image_names(names: Iterable[str], where: str = "") -> None:
         check_image_name(n, where)
 
 
-def image_path_inside(folder: Path | str, name: str, where: str = "") -> Path:
-    """folder/name for a checked name: never a path outside folder (lexically; symlinked images inside
-    a dataset are allowed, as `pram data prepare` makes them)."""
-    check_image_name(name, where)
-    return Path(folder) / name
-
-
 def check_camera_values(model: str, width: int, height: int, params: Sequence[float], where: str = "") -> None:
     """Sizes positive, parameters finite, focal lengths positive, a known model (see layout.SUPPORTED_MODELS)."""
     from .datasets.layout import SUPPORTED_MODELS
