@@ -262,6 +262,8 @@ def cases() -> list[Case]:
     add("finished", "map D --out FINISHED_WORK", lambda b: pram("map", b.scene, "--out", b.work))
     add("finished", "map D --out FINISHED_WORK --features sift",
         lambda b: pram("map", b.scene, "--out", b.work, "--features", "sift"))
+    add("finished", "baseline D --out FINISHED_WORK --features xfeat (the WORK is SIFT)",
+        lambda b: pram("baseline", b.scene, "--out", b.work, "--features", "xfeat"))
     add("finished", "run D --out FINISHED_WORK", lambda b: pram("run", b.scene, "--out", b.work, "--max-steps", "1"))
 
     def train_fresh(b):

@@ -483,3 +483,10 @@ def test_default_training_stops_on_a_plateau(tmp_path):
     assert s["stopped_by"] == "plateau" and s["reproducible"] and s["steps"] % 10 == 0
     ck = torch.load(tmp_path / "recognizer_last.pt", weights_only=False)
     assert ck["state"]["lr_cuts"] == 1 and ck["state"]["step"] == s["steps"]
+
+
+def test_baseline_never_rebuilds_a_finished_pram_work(capsys, trained_work, scene):
+    before = digests(trained_work)
+    code, _, err = run_cli(capsys, "baseline", scene, "--out", trained_work, "--features", "xfeat")
+    one_line_error(code, err, "finished map")
+    assert digests(trained_work) == before
