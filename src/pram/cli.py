@@ -63,6 +63,7 @@ def _positive(text: str) -> int:
 
 
 def _config(args, datasets=None):
+    """The job's configuration: the dataset preset, then the command line's overrides (parsed only here)."""
     from .config import PramConfig
     from .pipeline import config_for
     cfg = config_for(datasets, getattr(args, "preset_name", None)) if datasets else PramConfig()
@@ -156,8 +157,8 @@ def cmd_map(args) -> int:
 
 def cmd_train(args) -> int:
     from .recognition.train import train_recognizer
-    from .mapping import WorkInfo
-    WorkInfo.load(Path(args.work))  # a WORK folder, before any work
+    from .work import WorkDir
+    WorkDir(args.work).info()  # a WORK folder, before any work
     s = train_recognizer(Path(args.work), preset=args.preset, max_minutes=args.max_minutes,
                          max_steps=args.max_steps, force=args.force)
     _print_table([(k, str(v)) for k, v in s.items() if not isinstance(v, (dict, list))], title="training:")
@@ -165,8 +166,8 @@ def cmd_train(args) -> int:
 
 
 def cmd_localize(args) -> int:
-    from .pipeline import items_from_list, localize_items
-    from .validation import check_output_file, work_inputs
+    from .pipeline import items_from_list, localize_work
+    from .validation import check_output_file, image_size_of, work_inputs
     check_output_file(args.out, [*work_inputs(args.work), args.queries])
     items = items_from_list(Path(args.queries), Path(args.images))
     present = [it for it in items if Path(it[1]).is_file()]
@@ -175,20 +176,18 @@ def cmd_localize(args) -> int:
     if len(present) < len(items):
         logger.warning("%d of %d query images are missing from %s", len(items) - len(present), len(items),
                        args.images)
-    from .validation import image_size_of
     for name, path, cam in present:  # before the model is loaded
         size = image_size_of(path)
         if size is not None and size != (int(cam.width), int(cam.height)):
             raise PramError(f"query {name}: intrinsics in {args.queries} are for {cam.width}x{cam.height}, "
                             f"the image is {size[0]}x{size[1]}")
-    out = localize_items(Path(args.work), items, Path(args.out))
-    ok = sum(r.success for r in out["results"].values())
-    unread = [n for n, r in out["results"].items() if not r.success and r.reason and "image" in r.reason
+    run = localize_work(Path(args.work), items, Path(args.out))
+    unread = [n for n, r in run.results.items() if not r.success and r.reason and "image" in r.reason
               and ("not found" in r.reason or "cannot read" in r.reason)]
     if len(unread) == len(items):
         raise PramError(f"none of the {len(items)} query images could be read (first: {unread[0]})")
-    print(f"localized {ok} / {len(items)} queries -> {args.out}")
-    _print_table([(k, f"{v:.0f} ms") for k, v in out["timing_ms"].items()], title="median time per query:")
+    print(f"localized {run.num_localized} / {len(items)} queries -> {args.out}")
+    _print_table([(k, f"{v:.0f} ms") for k, v in run.timing_ms.items()], title="median time per query:")
     return 0
 
 
@@ -208,14 +207,15 @@ def cmd_evaluate(args) -> int:
 
 
 def cmd_run(args) -> int:
-    from .run import run_pram
+    from .datasets.layout import load_datasets
+    from .pipeline import run_pram
     from .validation import check_map_target, check_output_file, work_inputs
     check_map_target(args.out, args.force)
     if args.json:
         check_output_file(args.json, work_inputs(args.out), "--json")
-    m = run_pram(args.datasets, Path(args.out), features=args.features, landmarks=args.landmarks,
-                 preset=args.preset, max_minutes=args.max_minutes, report=args.report,
-                 max_steps=args.max_steps, force=args.force, preset_name=args.preset_name)
+    datasets = load_datasets(args.datasets)
+    m = run_pram(datasets, Path(args.out), _config(args, datasets), preset=args.preset,
+                 max_minutes=args.max_minutes, max_steps=args.max_steps, report=args.report, force=args.force)
     if args.json:
         from .io_utils import write_json
         write_json(args.json, m)

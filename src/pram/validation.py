@@ -49,7 +49,7 @@ def check_image_names(names: Iterable[str], where: str = "") -> None:
 
 def check_camera_values(model: str, width: int, height: int, params: Sequence[float], where: str = "") -> None:
     """Sizes positive, parameters finite, focal lengths positive, a known model (see layout.SUPPORTED_MODELS)."""
-    from .datasets.layout import SUPPORTED_MODELS
+    from .geometry import SUPPORTED_MODELS
     at = f"{where}: " if where else ""
     if model not in SUPPORTED_MODELS:
         raise PramError(f"{at}unsupported camera model {model!r} (supported: {', '.join(SUPPORTED_MODELS)})")
@@ -175,8 +175,11 @@ def check_output_dir(path: Path | str, what: str = "--out") -> Path:
 
 
 def work_inputs(work: Path | str) -> list[Path]:
-    work = Path(work)
-    return [work / n for n in WORK_INPUTS] + [work / "sfm" / n for n in ("images.bin", "cameras.bin", "points3D.bin")]
+    """Every file of WORK a command may read (pram.work.WorkDir.inputs and the rest)."""
+    from .work import WorkDir
+    w = Path(work)
+    return [*WorkDir(w).inputs(), *(w / n for n in WORK_INPUTS),
+            *(w / "sfm" / n for n in ("images.bin", "cameras.bin", "points3D.bin"))]
 
 
 def check_map_target(work: Path | str, force: bool) -> None:

@@ -22,7 +22,7 @@ def demo_config() -> PramConfig:
 
 def run_demo(out: Path, seed: int = 0, max_minutes: float = 8.0, num_mapping: int = 30,
              num_queries: int = 15, force: bool = False) -> dict:
-    from ..run import run_pram
+    from ..pipeline import run_pram
     from ..validation import check_map_target
     out = Path(out)
     check_map_target(out, force)  # before the scene is generated into it
