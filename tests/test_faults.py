@@ -454,22 +454,33 @@ def test_no_3d_points_names_the_images(capsys, tmp_path):
 # Reproducible training (issue 16, part 3)
 
 
-def test_same_seed_and_steps_give_identical_weights(tmp_path):
+def test_same_seed_and_steps_give_identical_weights(tmp_path, monkeypatch):
     from test_recognition import TINY, fast_config, synthetic_data, tiny_map
-    from pram.recognition.train import train_recognizer
+    from pram.recognition import samples, train
     torch.set_num_threads(1)
-    weights = []
-    for i, delay in enumerate((0.0, 0.002)):  # the second machine is "busy": slower steps
-        cfg = fast_config(max_steps=40, eval_every_steps=10)
-        hook = (lambda m, e, d=delay: time.sleep(d * 50)) if delay else None
-        s = train_recognizer(tmp_path / f"r{i}", config=cfg, model_overrides=TINY, data=synthetic_data(),
-                             landmark_map=tiny_map(), progress=False, on_eval=hook)
+    real_batch = samples.BatchSampler.batch
+    weights, best = [], []
+    for i, slow_steps in enumerate((0, 10)):
+        calls = {"n": 0}
+
+        def batch(self, *a, **k):  # a busy machine: the first steps take 0.3 s each
+            calls["n"] += 1
+            if calls["n"] <= slow_steps:
+                time.sleep(0.3)
+            return real_batch(self, *a, **k)
+        monkeypatch.setattr(train.BatchSampler, "batch", batch)
+        # a clock-driven schedule would be 60 % through a 5 s budget after the slow steps, not 25 %
+        cfg = fast_config(max_steps=40, eval_every_steps=10, max_minutes=5 / 60)
+        s = train.train_recognizer(tmp_path / f"r{i}", config=cfg, model_overrides=TINY, data=synthetic_data(),
+                                   landmark_map=tiny_map(), progress=False)
         assert s["steps"] == 40 and s["stopped_by"] == "max_steps" and s["reproducible"]
-        ck = torch.load(tmp_path / f"r{i}" / "recognizer_last.pt", weights_only=False)
-        weights.append(ck["state_dict"])
+        weights.append(torch.load(tmp_path / f"r{i}" / "recognizer_last.pt", weights_only=False)["state_dict"])
+        best.append(torch.load(tmp_path / f"r{i}" / "recognizer.pt", weights_only=False))
     assert weights[0].keys() == weights[1].keys()
     for k in weights[0]:
         assert torch.equal(weights[0][k], weights[1][k]), k
+    assert best[0]["step"] == best[1]["step"]
+    assert all(torch.equal(best[0]["state_dict"][k], best[1]["state_dict"][k]) for k in best[0]["state_dict"])
 
 
 def test_default_training_stops_on_a_plateau(tmp_path):
