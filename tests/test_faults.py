@@ -487,11 +487,11 @@ def test_default_training_stops_on_a_plateau(tmp_path):
     from test_recognition import TINY, fast_config, synthetic_data, tiny_map
     from pram.recognition.train import train_recognizer
     torch.set_num_threads(1)
-    cfg = fast_config(max_steps=None, eval_every_steps=10, plateau_patience=2, plateau_max_cuts=1,
-                      warmup_steps=5, max_minutes=2.0)
+    cfg = fast_config(max_steps=None, horizon_steps=5000, eval_every_steps=10, plateau_patience=2,
+                      plateau_max_cuts=1, max_minutes=2.0)
     s = train_recognizer(tmp_path, config=cfg, model_overrides=TINY, data=synthetic_data(),
                          landmark_map=tiny_map(), progress=False)
-    assert s["stopped_by"] == "plateau" and s["reproducible"] and s["steps"] % 10 == 0
+    assert s["stopped_by"] == "plateau" and s["reproducible"] and s["steps"] % 10 == 0 and s["steps"] < 5000
     ck = torch.load(tmp_path / "recognizer_last.pt", weights_only=False)
     assert ck["state"]["lr_cuts"] == 1 and ck["state"]["step"] == s["steps"]
 

@@ -270,10 +270,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     def train_limits(sp):
         sp.add_argument("--max-steps", type=_steps, default=None,
-                        help="train exactly this many steps (reproducible: same WORK and seed, same model); "
-                             "default: stop on a validation plateau")
-        sp.add_argument("--max-minutes", type=_minutes, default=15.0,
-                        help="training time cap (a run it stops is not reproducible)")
+                        help="train exactly this many steps; default: 10,000 steps or fewer when the validation "
+                             "precision stops rising (either way the same WORK and seed give the same model)")
+        sp.add_argument("--max-minutes", type=_minutes, default=None,
+                        help="training time cap, 30 by default (a run it stops is not reproducible)")
 
     def preset(sp):
         from .config import DATASET_PRESETS

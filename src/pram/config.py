@@ -118,12 +118,11 @@ RECOGNIZER_PRESETS: dict[str, dict[str, Any]] = {
 class TrainConfig:
     # Paper: Adam, batch 32 on GPU. Everything that shapes the weights counts steps, not seconds, so the
     # same WORK and seed give the same recognizer on an idle or a busy machine (pram.recognition.train):
-    # with max_steps a warmup + cosine over those steps; without, a constant rate cut at each
-    # validation plateau, stopping at the plateau after the last cut. max_minutes is only a cap.
+    # a warmup + cosine over max_steps, or without it over horizon_steps, which a validation plateau
+    # ends earlier. max_minutes is only a cap.
     lr: float = 3e-3
     weight_decay: float = 0.01  # AdamW; 0 gives the paper's plain Adam
-    warmup_fraction: float = 0.05  # of max_steps (cosine schedule)
-    warmup_steps: int = 300  # plateau schedule (no max_steps)
+    warmup_fraction: float = 0.05  # of the step budget
     final_lr_fraction: float = 0.02
     grad_clip: float = 1.0
     label_smoothing: float = 0.0
@@ -142,11 +141,16 @@ class TrainConfig:
     # precision@1 0.548, recall 0.70; 4 copies 0.566-0.569, 0.72 in two runs; 17 s more extraction)
     num_augmented: int = 4
     num_validation_views: int = 40  # held-out augmented views (never trained on) for model selection
-    max_minutes: float = 15.0  # a cap: a run it stops is not reproducible
-    max_steps: int | None = None  # None: stop on a validation plateau
+    # A cap: a run it stops is not reproducible. Twice the horizon's time on 2 free cores, so that a
+    # machine busy enough to halve the step rate still gives the same recognizer.
+    max_minutes: float = 30.0
+    max_steps: int | None = None  # exactly this many steps; None: horizon_steps or a plateau
+    # The step budget of a default run: 7Scenes ran 9,861-10,354 steps in the 15 CPU minutes an earlier
+    # time-boxed schedule gave it (docs/benchmarks.md), so a free machine takes about as long as before.
+    horizon_steps: int = 10_000
     eval_every_steps: int = 500  # validation on the held-out views (model selection, plateau)
-    # plateau: this many validations in a row without a gain of plateau_min_delta in precision cut the
-    # learning rate by plateau_lr_factor; the plateau after plateau_max_cuts cuts ends the run
+    # default run: this many validations in a row without a gain of plateau_min_delta in precision cut
+    # the learning rate by plateau_lr_factor; the plateau after plateau_max_cuts cuts ends the run
     plateau_patience: int = 3
     plateau_min_delta: float = 0.002
     plateau_lr_factor: float = 0.3

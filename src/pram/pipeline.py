@@ -159,7 +159,7 @@ def localize_and_evaluate(work: Path | str, datasets: Sequence[PosedDataset], cf
 
 # run -----------------------------------------------------------------------------------------
 def run_pram(datasets: Sequence[PosedDataset] | Sequence[str | Path], work: Path | str, cfg: PramConfig | None = None,
-             preset: str = "cpu", max_minutes: float | None = 15.0, max_steps: int | None = None,
+             preset: str = "cpu", max_minutes: float | None = None, max_steps: int | None = None,
              report: bool = False, force: bool = False) -> dict:
     """`pram run`: map + train + localize + evaluate; writes WORK/metrics.json (and WORK/report.html).
     A WORK that holds a finished map is only rebuilt with force (the old map kept as map.h5.prev)."""

@@ -1,11 +1,10 @@
 """Training the recognizer: `pram train WORK [--preset cpu|paper] [--max-steps N] [--max-minutes M]`.
 
 Everything that shapes the weights is counted in steps, never in seconds, so that the same WORK and
-seed give the same recognizer on an idle or a busy machine: with max_steps the learning rate warms up
-and follows a cosine over those steps; without, it stays at its peak after the warmup and is cut
-when the precision on the held-out views stops rising (a plateau), and training stops at the plateau
-after the last cut. Validation runs every eval_every_steps. max_minutes is only a cap (a run it stops
-is not reproducible, and says so).
+seed give the same recognizer on an idle or a busy machine. The learning rate warms up and follows a
+cosine over max_steps, or, without max_steps, over horizon_steps; in that default the precision on
+the held-out views is checked every eval_every_steps, a plateau cuts the rate, and the plateau after
+the last cut ends the run. max_minutes is only a cap: a run it stops is not reproducible, and says so.
 WORK/recognizer_last.pt holds everything to resume (weights, optimizer, step, elapsed time, history);
 WORK/recognizer.pt is the best model by precision on held-out augmented reference views. It is only
 replaced by a model that is better on those views than the one already there (or with force), and
@@ -192,11 +191,12 @@ def train_recognizer(work: Path | str, preset: str = "cpu", max_minutes: float |
     logger.info("recognizer: %s preset, %d parameters, %d training / %d validation samples",
                 preset, n_params, len(data.train), len(data.validation))
 
+    total_steps = cfg.max_steps if cfg.max_steps is not None else cfg.horizon_steps
+
     def lr_now(step: int) -> float:
-        if cfg.max_steps is not None:  # cosine over the step budget
-            return cfg.lr * lr_factor(step / max(cfg.max_steps, 1), cfg.warmup_fraction, cfg.final_lr_fraction)
-        warm = min(max(step / max(cfg.warmup_steps, 1), 0.01), 1.0)
-        return cfg.lr * warm * state["lr_scale"]
+        """Warmup + cosine over the step budget (times the plateau cuts of a default run)."""
+        f = lr_factor(step / max(total_steps, 1), cfg.warmup_fraction, cfg.final_lr_fraction)
+        return cfg.lr * f * state["lr_scale"]
 
     def save_last() -> None:
         ck = {"map_id": map_id, "preset": preset, "config": dataclasses.asdict(mcfg),
@@ -250,11 +250,10 @@ def train_recognizer(work: Path | str, preset: str = "cpu", max_minutes: float |
     last_ckpt = state["elapsed_s"]
     ema_loss = ema_prec = None
     stopped_by = None
-    total = cfg.max_steps if cfg.max_steps is not None else None
-    bar = tqdm(total=total, initial=state["step"], desc="train recognizer", unit="step", disable=not progress)
+    bar = tqdm(total=total_steps, initial=min(state["step"], total_steps), desc="train recognizer", unit="step", disable=not progress)
     while True:
-        if cfg.max_steps is not None and state["step"] >= cfg.max_steps:
-            stopped_by = "max_steps"
+        if state["step"] >= total_steps:
+            stopped_by = "max_steps" if cfg.max_steps is not None else "horizon"
             break
         if state.get("stopped_by") == "plateau" and cfg.max_steps is None:
             stopped_by = "plateau"  # a finished plateau run resumed: nothing more to do
