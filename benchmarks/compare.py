@@ -59,7 +59,7 @@ def run_group(group: list[Path], work: Path, max_minutes: float, features: str |
     cfg = config_for(datasets)
     if features:
         cfg = cfg.updated({"features": {"name": features}})
-    pram = run_pram(datasets, work, cfg, max_minutes=max_minutes)
+    pram = run_pram(datasets, work, cfg, max_minutes=max_minutes, force=True)
     hm = run_baseline([str(p) for p in group], work, features=features)
     out = {"pram": pram, "hierarchical": hm}
     (work / "compare.json").write_text(json.dumps(out, indent=1, default=str))

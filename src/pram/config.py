@@ -116,11 +116,13 @@ RECOGNIZER_PRESETS: dict[str, dict[str, Any]] = {
 
 @dataclass
 class TrainConfig:
-    # Paper: Adam, batch 32 on GPU. On CPU the run is time-boxed: the learning rate follows a warmup +
-    # cosine schedule over the time budget (or max_steps, whichever ends first).
+    # Paper: Adam, batch 32 on GPU. Everything that shapes the weights counts steps, not seconds, so the
+    # same WORK and seed give the same recognizer on an idle or a busy machine (pram.recognition.train):
+    # a warmup + cosine over max_steps, or without it over horizon_steps, which a validation plateau
+    # ends earlier. max_minutes is only a cap.
     lr: float = 3e-3
     weight_decay: float = 0.01  # AdamW; 0 gives the paper's plain Adam
-    warmup_fraction: float = 0.05
+    warmup_fraction: float = 0.05  # of the step budget
     final_lr_fraction: float = 0.02
     grad_clip: float = 1.0
     label_smoothing: float = 0.0
@@ -139,10 +141,21 @@ class TrainConfig:
     # precision@1 0.548, recall 0.70; 4 copies 0.566-0.569, 0.72 in two runs; 17 s more extraction)
     num_augmented: int = 4
     num_validation_views: int = 40  # held-out augmented views (never trained on) for model selection
-    max_minutes: float = 15.0
-    max_steps: int = 200_000
-    eval_every_s: float = 120.0
-    checkpoint_every_s: float = 60.0
+    # A cap: a run it stops is not reproducible. Twice the horizon's time on 2 free cores, so that a
+    # machine busy enough to halve the step rate still gives the same recognizer.
+    max_minutes: float = 30.0
+    max_steps: int | None = None  # exactly this many steps; None: horizon_steps or a plateau
+    # The step budget of a default run: 7Scenes ran 9,861-10,354 steps in the 15 CPU minutes an earlier
+    # time-boxed schedule gave it (docs/benchmarks.md), so a free machine takes about as long as before.
+    horizon_steps: int = 10_000
+    eval_every_steps: int = 500  # validation on the held-out views (model selection, plateau)
+    # default run: this many validations in a row without a gain of plateau_min_delta in precision cut
+    # the learning rate by plateau_lr_factor; the plateau after plateau_max_cuts cuts ends the run
+    plateau_patience: int = 3
+    plateau_min_delta: float = 0.002
+    plateau_lr_factor: float = 0.3
+    plateau_max_cuts: int = 2
+    checkpoint_every_s: float = 60.0  # recognizer_last.pt for resuming (does not change the weights)
     seed: int = 0
 
 
@@ -269,6 +282,7 @@ def _dataclass_from_dict(cls: type, d: Any, where: str) -> Any:
 # Keys earlier versions saved in WORK/datasets.json: (section, key) -> None (retired) or a new path
 _LEGACY_KEYS: dict[tuple[str, str], tuple[str, ...] | None] = {
     ("reconstruction", "min_track_length"): None,
+    ("train", "eval_every_s"): None,  # validation is scheduled by steps (eval_every_steps)
     **{(s, f"ransac_{k}"): ("ransac", k) for s in ("localizer", "baseline")
        for k in ("threshold_px", "max_iterations", "seed")},
 }
@@ -284,7 +298,11 @@ def _migrated(d: dict[str, Any]) -> dict[str, Any]:
             value = sub.pop(key)
             if new is not None:
                 sub.setdefault(new[0], {})[new[1]] = value
+    train = out.get("train")
+    if isinstance(train, dict) and train.get("max_steps") == 200_000:  # the old "no step limit"
+        train["max_steps"] = None
     return out
+
 
 def _untuple(v: Any) -> Any:
     if isinstance(v, list):

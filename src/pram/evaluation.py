@@ -22,7 +22,11 @@ def read_query_list(path: Path | str) -> list[str]:
     path = Path(path)
     if not path.is_file():
         raise PramError(f"query list not found: {path}")
-    return [ln.split()[0] for ln in path.read_text().splitlines() if ln.strip() and not ln.startswith("#")]
+    names = [ln.split()[0] for ln in path.read_text().splitlines() if ln.strip() and not ln.startswith("#")]
+    if len(set(names)) != len(names):
+        dup = sorted({n for n in names if names.count(n) > 1})
+        raise PramError(f"{path}: query listed twice: {', '.join(dup[:3])}")
+    return names
 
 
 def pose_errors(estimates: dict[str, Pose], gt: dict[str, Pose], queries: Sequence[str]) -> dict[str, tuple[float, float]]:

@@ -104,13 +104,8 @@ class Camera:
 
     def __post_init__(self) -> None:
         self.params = np.asarray(self.params, dtype=np.float64)
-        if self.model not in SUPPORTED_MODELS:
-            raise PramError(f"unsupported camera model {self.model!r} (supported: {', '.join(SUPPORTED_MODELS)})")
-        if len(self.params) != SUPPORTED_MODELS[self.model]:
-            raise PramError(
-                f"camera model {self.model} needs {SUPPORTED_MODELS[self.model]} parameters, got {len(self.params)}")
-        if self.width <= 0 or self.height <= 0 or not np.all(np.isfinite(self.params)):
-            raise PramError(f"invalid camera {self.model} {self.width}x{self.height} {self.params.tolist()}")
+        from .validation import check_camera_values  # known model, positive sizes and focal, finite values
+        check_camera_values(self.model, self.width, self.height, self.params)
 
     @property
     def K(self) -> np.ndarray:

@@ -159,23 +159,30 @@ def localize_and_evaluate(work: Path | str, datasets: Sequence[PosedDataset], cf
 
 # run -----------------------------------------------------------------------------------------
 def run_pram(datasets: Sequence[PosedDataset] | Sequence[str | Path], work: Path | str, cfg: PramConfig | None = None,
-             preset: str = "cpu", max_minutes: float | None = 15.0, max_steps: int | None = None,
-             report: bool = False) -> dict:
-    """`pram run`: map + train + localize + evaluate; writes WORK/metrics.json (and WORK/report.html)."""
+             preset: str = "cpu", max_minutes: float | None = None, max_steps: int | None = None,
+             report: bool = False, force: bool = False) -> dict:
+    """`pram run`: map + train + localize + evaluate; writes WORK/metrics.json (and WORK/report.html).
+    A WORK that holds a finished map is only rebuilt with force (the old map kept as map.h5.prev)."""
     from .recognition.train import train_recognizer
+    from .validation import check_map_target, keep_previous, validate_datasets
 
     if not datasets:
         raise PramError("no dataset given")
+    check_map_target(work, force)
     if not isinstance(datasets[0], PosedDataset):
         datasets = load_datasets(datasets)
+    validate_datasets(datasets)
     cfg = cfg or config_for(datasets)
     work = WorkDir(work)
+    if force:
+        keep_previous(work.map)
     t0 = time.perf_counter()
     map_summary = map_datasets(datasets, work.root, cfg)
     t_map = time.perf_counter() - t0
     t0 = time.perf_counter()
     train_cfg = cfg.train if max_steps is None else dataclasses.replace(cfg.train, max_steps=max_steps)
-    train_summary = train_recognizer(work.root, preset=preset, max_minutes=max_minutes, config=train_cfg)
+    train_summary = train_recognizer(work.root, preset=preset, max_minutes=max_minutes, config=train_cfg,
+                                     force=force)
     t_train = time.perf_counter() - t0
     metrics, results, loc = localize_and_evaluate(work.root, datasets, cfg)
     st = map_summary["map_stats"]

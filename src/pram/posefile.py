@@ -9,6 +9,7 @@ import numpy as np
 from . import PramError
 from .geometry import Pose
 from .io_utils import atomic_path
+from .validation import check_pose_values
 
 
 def write_poses(path: Path | str, poses: Mapping[str, Pose]) -> int:
@@ -40,7 +41,8 @@ def read_poses(path: Path | str) -> dict[str, Pose]:
             v = [float(x) for x in p[1:]]
         except ValueError:
             raise PramError(f"{path}:{i}: non-numeric pose values") from None
-        if not np.all(np.isfinite(v)) or np.linalg.norm(v[:4]) < 1e-8:
-            raise PramError(f"{path}:{i}: invalid pose")
+        check_pose_values(v[:4], v[4:], f"{path}:{i}")
+        if p[0] in out:
+            raise PramError(f"{path}:{i}: a second pose for {p[0]} (one line per query)")
         out[p[0]] = Pose.from_qt(v[:4], v[4:])
     return out
