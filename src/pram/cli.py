@@ -143,15 +143,16 @@ def cmd_map(args) -> int:
     from .datasets.layout import load_datasets
     from .pipeline import map_datasets
     from .validation import check_map_target, keep_previous, validate_datasets
+    from .work import WorkDir
     check_map_target(args.out, args.force)
     datasets = load_datasets(args.datasets)
     validate_datasets(datasets)
     cfg = _config(args, datasets)
     if args.force:
-        keep_previous(Path(args.out) / "map.h5")
+        keep_previous(WorkDir(args.out).map)
     summary = map_datasets(datasets, Path(args.out), cfg)
     print_map_summary(summary)
-    print(f"map written to {Path(args.out) / 'map.h5'}")
+    print(f"map written to {WorkDir(args.out).map}")
     return 0
 
 

@@ -10,7 +10,6 @@ from typing import Sequence
 
 import numpy as np
 
-from . import PramError
 
 
 def qvec_to_rotmat(q: np.ndarray) -> np.ndarray:

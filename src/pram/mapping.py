@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Sequence
 
 import h5py
+import pycolmap
 
 from . import PramError
 from .config import PramConfig

@@ -16,13 +16,7 @@ import numpy as np
 
 from . import PramError
 
-# Files of a WORK folder that a command reads: no output may land on one of them.
-WORK_INPUTS = ("map.h5", "recognizer.pt", "recognizer_last.pt", "datasets.json", "features.h5",
-               "matches.h5", "point_labels.h5", "recognizer_views.h5", "map_summary.json",
-               "training_summary.json", "features.partial.h5", "matches.partial.h5")
-# The finished artefacts that are only replaced by --force (or, for the recognizer, a better one).
-FINISHED_MAP = "map.h5"
-PREVIOUS_SUFFIX = ".prev"
+PREVIOUS_SUFFIX = ".prev"  # a replaced finished artefact is kept under its name + this
 
 
 def check_image_name(name: str, where: str = "") -> str:
@@ -175,19 +169,19 @@ def check_output_dir(path: Path | str, what: str = "--out") -> Path:
 
 
 def work_inputs(work: Path | str) -> list[Path]:
-    """Every file of WORK a command may read (pram.work.WorkDir.inputs and the rest)."""
+    """Every file of WORK a command may read."""
     from .work import WorkDir
-    w = Path(work)
-    return [*WorkDir(w).inputs(), *(w / n for n in WORK_INPUTS),
-            *(w / "sfm" / n for n in ("images.bin", "cameras.bin", "points3D.bin"))]
+    return WorkDir(work).inputs()
 
 
 def check_map_target(work: Path | str, force: bool) -> None:
     """`pram map/run --out WORK`: a WORK holding a finished map is only rebuilt with --force."""
+    from .work import WorkDir
     check_output_dir(work)
-    if (Path(work) / FINISHED_MAP).is_file() and not force:
-        raise PramError(f"{work} already holds a finished map ({FINISHED_MAP}); give --force to rebuild it "
-                        f"(the old map is kept as {FINISHED_MAP}{PREVIOUS_SUFFIX}) or choose another --out")
+    finished = WorkDir(work).map
+    if finished.is_file() and not force:
+        raise PramError(f"{work} already holds a finished map ({finished.name}); give --force to rebuild it "
+                        f"(the old map is kept as {finished.name}{PREVIOUS_SUFFIX}) or choose another --out")
 
 
 def keep_previous(path: Path | str) -> Path | None:

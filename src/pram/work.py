@@ -133,9 +133,17 @@ class WorkDir:
         return self.root / "metrics_hierarchical.json"
 
     def inputs(self) -> list[Path]:
-        """Files a finished WORK is made of (an output must never be one of them)."""
-        return [self.datasets_json, self.features, self.matches, self.map, self.point_labels,
-                self.recognizer, self.recognizer_last, self.recognizer_views, self.retrieval]
+        """Files of the WORK a command may read (an output must never be one of them)."""
+        model_files = [d / n for d in self._model_dirs_on_disk() for n in ("images.bin", "cameras.bin", "points3D.bin")]
+        return [self.datasets_json, self.features, self.matches, self.features_partial, self.matches_partial,
+                self.map, self.point_labels, self.map_summary, self.recognizer, self.recognizer_last,
+                self.recognizer_views, self.training_summary, self.retrieval, *model_files]
+
+    def _model_dirs_on_disk(self) -> list[Path]:
+        try:
+            return list(self.scene_model_dirs().values())
+        except PramError:
+            return [self.sfm]
 
     # reference models --------------------------------------------------------------------------
     def model_dir(self, scene: str, num_scenes: int) -> Path:

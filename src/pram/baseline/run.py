@@ -46,7 +46,7 @@ def ensure_reference_map(datasets: Sequence[PosedDataset], work: Path, features:
     if reusable_work(work, datasets, wanted):
         logger.info("baseline: reusing the reference model in %s", work)
     else:
-        if (work / "map.h5").is_file():  # rebuilding would orphan a finished PRAM map
+        if WorkDir(work).map.is_file():  # rebuilding would orphan a finished PRAM map
             raise PramError(f"{work} holds a finished map of other datasets or features; the baseline "
                             "would replace its reference model: choose another --out")
         build_cfg = cfg if cfg is not None else config_for(datasets)

@@ -27,14 +27,12 @@ from tqdm import tqdm
 from .. import PramError
 from ..config import TrainConfig
 from ..io_utils import atomic_path, write_json
+from ..work import WorkDir
 from .model import Recognizer, count_parameters, predicted_labels, recognizer_config, save_recognizer
 from .samples import IGNORE, BatchSampler, Sample, TrainingData, training_data
 
 logger = logging.getLogger("pram")
 
-BEST_NAME = "recognizer.pt"
-LAST_NAME = "recognizer_last.pt"
-CURVES_NAME = "training_curves.png"
 
 
 def loss_weights(labels: torch.Tensor) -> torch.Tensor:
@@ -89,13 +87,11 @@ def evaluate_samples(model: Recognizer, samples: list[Sample]) -> dict[str, floa
 
 def _load_map_meta(work: Path, landmark_map: Any) -> tuple[str, int]:
     if landmark_map is None:
-        path = work / "map.h5"
+        path = WorkDir(work).map
         if not path.is_file():
             raise PramError(f"missing {path}; run `pram map` first")
-        from .. import mapfile
-        if not hasattr(mapfile, "load_map"):
-            raise PramError("pram.mapfile.load_map is not available")
-        landmark_map = mapfile.load_map(path)
+        from ..mapfile import load_map
+        landmark_map = load_map(path)
     key = getattr(landmark_map, "recognizer_key", landmark_map.map_id)  # a LandmarkMap or a stand-in
     return str(key), int(landmark_map.num_landmarks)
 
@@ -153,7 +149,7 @@ def train_recognizer(work: Path | str, preset: str = "cpu", max_minutes: float |
     state = {"step": 0, "elapsed_s": 0.0, "best_precision": -1.0, "history": [], "evals": [],
              "lr_scale": 1.0, "lr_cuts": 0, "since_best": 0, "plateau_best": -1.0}
 
-    last_path, best_path = work / LAST_NAME, work / BEST_NAME
+    last_path, best_path = WorkDir(work).recognizer_last, WorkDir(work).recognizer
     if resume and last_path.is_file():
         try:  # our own file (optimizer and generator state): a full unpickle
             ck = torch.load(last_path, map_location="cpu", weights_only=False)
@@ -174,7 +170,7 @@ def train_recognizer(work: Path | str, preset: str = "cpu", max_minutes: float |
                             f"start afresh (the old checkpoints are kept as *.prev)")
         else:
             logger.warning("recognizer: %s belongs to another map or model config; starting afresh "
-                           "(kept as %s.prev)", last_path, LAST_NAME)
+                           "(kept as %s.prev)", last_path, last_path.name)
             keep_previous(last_path)
     # the recognizer already there sets the bar a new one must pass to replace it
     existing = None if force else _existing_precision(best_path, map_id, data)
@@ -304,7 +300,7 @@ def train_recognizer(work: Path | str, preset: str = "cpu", max_minutes: float |
         t_start += run_eval()
     state["elapsed_s"] = time.perf_counter() - t_start
     save_last()
-    write_training_curves(work / CURVES_NAME, state)
+    write_training_curves(WorkDir(work).training_curves, state)
     best = max(state["evals"], key=lambda e: e["precision"])
     kept = existing is not None and not replaced["done"]
     if kept:
@@ -320,8 +316,8 @@ def train_recognizer(work: Path | str, preset: str = "cpu", max_minutes: float |
                "validation_precision_labelled": best["precision_labelled"],
                "kept_existing_recognizer": kept,
                "final_train_loss": ema_loss, "final_train_precision": ema_prec,
-               "recognizer": str(best_path), "curves": str(work / CURVES_NAME)}
-    write_json(work / "training_summary.json", summary)
+               "recognizer": str(best_path), "curves": str(WorkDir(work).training_curves)}
+    write_json(WorkDir(work).training_summary, summary)
     logger.info("recognizer: %d steps in %.1f min (stopped by %s), validation precision %.3f", state["step"],
                 summary["train_minutes"], stopped_by, summary["validation_precision"])
     return summary
