@@ -165,6 +165,28 @@ def cmd_data_prepare(args) -> int:
     return 0
 
 
+def cmd_serve(args) -> int:
+    from .config import ServeConfig
+    from .service import serve
+    cfg = ServeConfig(host=args.host, port=args.port, workers=args.workers, queue_size=args.queue,
+                      max_upload_mb=args.max_upload_mb, max_pixels=args.max_pixels)
+
+    def ready(url, names):
+        print(f"pram serve: {len(names)} map(s) ({', '.join(names)}) at {url}", flush=True)
+    serve(args.works, cfg, args.token_file, log_level="info" if args.verbose else "warning", on_ready=ready)
+    return 0
+
+
+def cmd_query(args) -> int:
+    from .client import PramClient, pose_line
+    from .service import read_token
+    answer = PramClient(args.url, read_token(args.token_file)).localize(Path(args.image), args.camera, args.map)
+    if not answer.get("success"):
+        raise PramError(f"{Path(args.image).name} not localized: {answer.get('reason')}")
+    print(pose_line(Path(args.image).name, answer))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="pram", description="Visual localization by sparse 3D landmark recognition.")
     p.add_argument("--version", action="version", version=f"pram {__version__}")
@@ -233,6 +255,29 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--max-minutes", type=float, default=8.0,
                     help="training time cap (the demo trains 1500 steps, about 2.5 min on 2 free cores)")
     sp.set_defaults(func=cmd_demo)
+
+    from .config import ServeConfig
+    serve_defaults = ServeConfig()
+    sp = sub.add_parser("serve", help="serve localization over HTTP (POST /v1/localize)")
+    sp.add_argument("works", nargs="+", metavar="WORK")
+    sp.add_argument("--host", default=serve_defaults.host, help="default loopback only")
+    sp.add_argument("--port", type=int, default=serve_defaults.port)
+    sp.add_argument("--token-file", default=None, help="require 'Authorization: Bearer <first line of F>'")
+    sp.add_argument("--workers", type=int, default=serve_defaults.workers,
+                    help="localization threads (default 0: one per core, at most 2)")
+    sp.add_argument("--queue", type=int, default=serve_defaults.queue_size,
+                    help="requests waiting for a worker; past it 503 with Retry-After")
+    sp.add_argument("--max-upload-mb", type=float, default=serve_defaults.max_upload_mb)
+    sp.add_argument("--max-pixels", type=int, default=serve_defaults.max_pixels)
+    sp.set_defaults(func=cmd_serve)
+
+    sp = sub.add_parser("query", help="localize one image with a running pram serve")
+    sp.add_argument("url")
+    sp.add_argument("image")
+    sp.add_argument("--camera", required=True, help="'MODEL W H PARAMS...'")
+    sp.add_argument("--map", default=None)
+    sp.add_argument("--token-file", default=None)
+    sp.set_defaults(func=cmd_query)
 
     sp = sub.add_parser("data", help="dataset tools")
     dsub = sp.add_subparsers(dest="data_command", required=True)

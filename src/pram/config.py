@@ -239,6 +239,18 @@ class PramConfig:
         return PramConfig.from_dict(d)
 
 
+@dataclass
+class ServeConfig:
+    """`pram serve` (not in the paper: sized for a small CPU machine)."""
+    host: str = "127.0.0.1"  # loopback unless asked: the service has no auth without a token file
+    port: int = 8000
+    workers: int = 0  # localization threads; 0: one per core, at most 2 (a localize already uses 2 cores)
+    queue_size: int = 8  # requests waiting for a worker; past it: 503 with Retry-After
+    max_upload_mb: float = 20.0
+    max_pixels: int = 40_000_000  # decoded image area (an 8K photo is 33 MP)
+    graceful_timeout_s: float = 30.0  # SIGTERM: in-flight requests get this long to finish
+
+
 def _untuple(v: Any) -> Any:
     if isinstance(v, list):
         return tuple(_untuple(x) for x in v)

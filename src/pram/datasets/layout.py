@@ -123,10 +123,15 @@ def read_image(path: Path | str) -> np.ndarray:
     path = Path(path)
     if not path.is_file():
         raise PramError(f"image not found: {path}")
-    data = np.fromfile(str(path), dtype=np.uint8)
+    return decode_image(np.fromfile(str(path), dtype=np.uint8), str(path))
+
+
+def decode_image(data: bytes | np.ndarray, source: str = "upload") -> np.ndarray:
+    """RGB uint8 HxWx3 from encoded image bytes (what read_image does after reading the file)."""
+    data = np.frombuffer(data, dtype=np.uint8) if isinstance(data, (bytes, bytearray, memoryview)) else data
     img = cv2.imdecode(data, cv2.IMREAD_COLOR) if data.size else None
     if img is None:
-        raise PramError(f"cannot read image (corrupt or not an image): {path}")
+        raise PramError(f"cannot read image (corrupt or not an image): {source}")
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 
@@ -162,19 +167,27 @@ def read_queries_with_intrinsics(path: Path | str) -> dict[str, Camera]:
         parts = ln.split()
         if len(parts) < 4:
             raise PramError(f"{path}:{i}: expected 'name MODEL W H params...', got {ln!r}")
-        name, model = parts[0], parts[1]
-        try:
-            w, h = int(parts[2]), int(parts[3])
-            params = [float(x) for x in parts[4:]]
-        except ValueError:
-            raise PramError(f"{path}:{i}: non-numeric intrinsics in {ln!r}") from None
+        name = parts[0]
         if name in cams:
             raise PramError(f"{path}:{i}: duplicate query name {name}")
         try:
-            cams[name] = Camera(model, w, h, np.array(params))
+            cams[name] = parse_camera(" ".join(parts[1:]))
         except PramError as e:
             raise PramError(f"{path}:{i}: {e}") from None
     return cams
+
+
+def parse_camera(text: str) -> Camera:
+    """A camera from "MODEL W H PARAMS..." (a queries_with_intrinsics line without its name)."""
+    parts = str(text).split()
+    if len(parts) < 3:
+        raise PramError(f"expected a camera 'MODEL W H PARAMS...', got {text!r}")
+    try:
+        w, h = int(parts[1]), int(parts[2])
+        params = [float(x) for x in parts[3:]]
+    except ValueError:
+        raise PramError(f"non-numeric intrinsics in {text!r}") from None
+    return Camera(parts[0], w, h, np.array(params))
 
 
 def read_colmap_text_model(gt_dir: Path) -> tuple[dict[str, Camera], dict[str, Pose]]:

@@ -1,0 +1,405 @@
+"""The ASGI app of `pram serve` (Starlette): routes, request checks, answers.
+
+Every localization runs on the WorkerPool, never on the event loop. A request is admitted only while
+fewer than workers + queue_size localize requests are in the service (uploading, waiting or
+running); past that it gets 503 with Retry-After before its body is read, so memory stays bounded
+under any offered load.
+"""
+from __future__ import annotations
+
+import asyncio
+import hmac
+import io
+import logging
+import signal
+import threading
+import time
+from contextlib import asynccontextmanager
+from dataclasses import dataclass, field
+from typing import Any, Awaitable, Callable
+
+import numpy as np
+from starlette.applications import Starlette
+from starlette.datastructures import UploadFile
+from starlette.formparsers import MultiPartException, MultiPartParser
+from starlette.requests import ClientDisconnect, Request
+from starlette.responses import HTMLResponse, JSONResponse, Response
+from starlette.routing import Route
+
+from .. import PramError
+from ..config import ServeConfig
+from ..datasets.layout import Camera, decode_image, parse_camera
+from .maps import MapRegistry, ServedMap
+from .metrics import CONTENT_TYPE_LATEST, ServiceMetrics
+from .workers import Overloaded, ShuttingDown, WorkerPool, default_workers
+
+logger = logging.getLogger("pram")
+
+BODY_TIMEOUT_S = 60.0  # a client that takes longer to upload one image is dropped (408)
+
+
+class RequestError(Exception):
+    """An answer other than 200: status, a short machine-readable kind, a one-line message."""
+
+    def __init__(self, status: int, kind: str, message: str, headers: dict[str, str] | None = None):
+        super().__init__(message)
+        self.status, self.kind, self.message, self.headers = status, kind, message, headers or {}
+
+
+@dataclass
+class ServiceState:
+    maps: MapRegistry
+    pool: WorkerPool
+    cfg: ServeConfig
+    token: str | None
+    metrics: ServiceMetrics = field(default_factory=ServiceMetrics)
+    admitted: int = 0  # localize requests in the service (event-loop thread only)
+    closing: bool = False
+    figures: dict[tuple[str, int], str] = field(default_factory=dict)  # (map, generation) -> plotly JSON
+
+
+# ------------------------------------------------------------------------------------------------
+# pieces of a localize request
+
+
+def confidence(result, min_inliers: int) -> float:
+    """The localizer's own confidence when it gives one, else inliers / (inliers + lambda_i): 0 when
+    not localized, 0.5 at the acceptance threshold lambda_i, towards 1 with many more inliers."""
+    own = getattr(result, "confidence", None)
+    if isinstance(own, (int, float)) and np.isfinite(own):
+        return float(own)
+    if not result.success:
+        return 0.0
+    n = float(result.num_inliers)
+    return n / (n + max(int(min_inliers), 1))
+
+
+def result_json(res, served: ServedMap, image_size: tuple[int, int], timings: dict[str, float]) -> dict[str, Any]:
+    ok = bool(res.success)
+    R = np.asarray(res.R, np.float64) if ok else None
+    t = np.asarray(res.t, np.float64).reshape(3) if ok else None
+    return {
+        "success": ok,
+        "map": served.name,
+        "map_generation": served.generation,
+        "scene": res.scene,
+        "landmark": None if res.landmark is None else int(res.landmark),
+        "qvec": None if not ok else [float(v) for v in res.qvec],  # world->camera, w x y z
+        "tvec": None if not ok else [float(v) for v in t],
+        "center": None if not ok else [float(v) for v in -R.T @ t],  # camera centre in the map
+        "num_inliers": int(res.num_inliers),
+        "num_matches": int(res.num_matches),
+        "confidence": confidence(res, served.localizer.cfg.min_inliers),
+        "candidates": [int(c) for c in res.candidates],
+        "image_size": list(image_size),
+        "timings_ms": {**{k: float(v) for k, v in res.timings_ms.items()}, **timings},
+        "reason": None if ok else (res.reason or "not localized"),
+    }
+
+
+def image_pixels(data: bytes) -> int | None:
+    """Width x height from the image header, without decoding (None: not a format PIL reads)."""
+    import warnings
+    from PIL import Image
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+            with Image.open(io.BytesIO(data)) as im:
+                w, h = im.size
+        return int(w) * int(h)
+    except Image.DecompressionBombError:
+        return 1 << 62
+    except Exception:  # noqa: BLE001 - not recognisable: decode_image gives the real answer
+        return None
+
+
+def localize_job(served: ServedMap, data: bytes, camera: Camera, max_pixels: int):
+    """On a worker: decode, check, localize (as `pram localize` does: same decoding, same Localizer)."""
+    t0 = time.perf_counter()
+    try:
+        image = decode_image(data, "the uploaded 'image'")
+    except PramError as e:
+        raise RequestError(400, "bad_image", str(e)) from None
+    h, w = image.shape[:2]
+    if w * h > max_pixels:
+        raise RequestError(413, "too_many_pixels", f"the image is {w}x{h} = {w * h:,} pixels, more than the "
+                                                   f"{max_pixels:,} this service accepts")
+    if (camera.width, camera.height) != (w, h):
+        raise RequestError(400, "camera_mismatch", f"the camera is for {camera.width}x{camera.height} images "
+                                                   f"but the image is {w}x{h}")
+    decode_ms = (time.perf_counter() - t0) * 1000
+    res = served.localize(image, camera)
+    return res, (w, h), decode_ms
+
+
+async def read_body(request: Request, limit: int) -> bytes:
+    declared = request.headers.get("content-length")
+    if declared is not None:
+        try:
+            n = int(declared)
+        except ValueError:
+            raise RequestError(400, "bad_request", "invalid Content-Length header") from None
+        if n > limit:
+            raise RequestError(413, "upload_too_large", f"the upload is {n:,} bytes, more than the "
+                                                        f"{limit:,} this service accepts")
+    chunks, size = [], 0
+
+    async def collect():
+        nonlocal size
+        async for chunk in request.stream():
+            size += len(chunk)
+            if size > limit:
+                raise RequestError(413, "upload_too_large", f"the upload is more than the {limit:,} bytes "
+                                                            f"this service accepts")
+            chunks.append(chunk)
+    try:
+        await asyncio.wait_for(collect(), BODY_TIMEOUT_S)
+    except asyncio.TimeoutError:
+        raise RequestError(408, "upload_timeout", f"the upload took longer than {BODY_TIMEOUT_S:.0f} s") from None
+    return b"".join(chunks)
+
+
+async def parse_form(request: Request, body: bytes) -> dict[str, Any]:
+    ctype = request.headers.get("content-type", "")
+    if not ctype.lower().startswith("multipart/form-data"):
+        raise RequestError(400, "bad_form", "expected a multipart/form-data body with an 'image' file and a "
+                                            "'camera' field")
+
+    async def stream():
+        yield body
+        yield b""
+    try:
+        form = await MultiPartParser(request.headers, stream(), max_files=2, max_fields=8,
+                                     max_part_size=64 * 1024).parse()
+    except MultiPartException as e:
+        raise RequestError(400, "bad_form", f"malformed multipart body: {e.message}") from None
+    out: dict[str, Any] = {}
+    for key, value in form.multi_items():
+        if key in out:
+            raise RequestError(400, "bad_form", f"the field {key!r} is given twice")
+        out[key] = value
+    return out
+
+
+# ------------------------------------------------------------------------------------------------
+# endpoints
+
+
+Handler = Callable[[Request, ServiceState], Awaitable[Response]]
+
+
+def endpoint(name: str, protected: bool = True) -> Callable[[Handler], Callable[[Request], Awaitable[Response]]]:
+    """Auth, error answers and request counting around a handler."""
+    def wrap(fn: Handler):
+        async def run(request: Request) -> Response:
+            state: ServiceState = request.app.state.pram
+            try:
+                if protected and state.token is not None:
+                    check_token(request, state.token)
+                response = await fn(request, state)
+            except RequestError as e:
+                response = error_response(state, e)
+            except ClientDisconnect:
+                response = error_response(state, RequestError(400, "client_disconnected", "the client went away"))
+            except Exception as e:  # noqa: BLE001 - one JSON line for the client, the traceback in the log
+                logger.exception("%s failed", name)
+                response = error_response(state, RequestError(500, "internal", f"{type(e).__name__}: {e}"))
+            state.metrics.requests.labels(name, str(response.status_code)).inc()
+            return response
+        return run
+    return wrap
+
+
+def check_token(request: Request, token: str) -> None:
+    auth = request.headers.get("authorization", "")
+    scheme, _, given = auth.partition(" ")
+    if scheme.lower() != "bearer" or not given:
+        raise RequestError(401, "unauthorized", "this service needs 'Authorization: Bearer <token>'",
+                           {"WWW-Authenticate": "Bearer"})
+    if not hmac.compare_digest(given.strip().encode(), token.encode()):
+        raise RequestError(401, "unauthorized", "wrong bearer token", {"WWW-Authenticate": "Bearer"})
+
+
+def error_response(state: ServiceState, e: RequestError) -> JSONResponse:
+    state.metrics.errors.labels(e.kind).inc()
+    if e.status >= 500:
+        logger.warning("%d %s: %s", e.status, e.kind, e.message)
+    else:
+        logger.info("%d %s: %s", e.status, e.kind, e.message)
+    return JSONResponse({"error": e.kind, "detail": e.message}, status_code=e.status, headers=e.headers)
+
+
+def lookup_map(state: ServiceState, name: str | None) -> ServedMap:
+    try:
+        return state.maps.get(name)
+    except KeyError:
+        raise RequestError(404, "unknown_map", f"unknown map {name!r} (served: "
+                                               f"{', '.join(state.maps.names())})") from None
+
+
+@endpoint("localize")
+async def localize(request: Request, state: ServiceState) -> Response:
+    t0 = time.perf_counter()
+    overloaded = RequestError(503, "overloaded", "the service is at capacity; retry later",
+                              {"Retry-After": str(state.pool.retry_after_s())})
+    if state.closing:
+        raise RequestError(503, "shutting_down", "the service is shutting down", {"Retry-After": "5"})
+    if state.admitted >= state.pool.capacity:
+        raise overloaded
+    state.admitted += 1
+    try:
+        body = await read_body(request, int(state.cfg.max_upload_mb * 1024 * 1024))
+        form = await parse_form(request, body)
+        del body
+        upload = form.get("image")
+        if not isinstance(upload, UploadFile):
+            raise RequestError(400, "missing_image", "missing the 'image' file field")
+        cam_text = form.get("camera")
+        if not isinstance(cam_text, str) or not cam_text.strip():
+            raise RequestError(400, "missing_camera", "missing the 'camera' field ('MODEL W H PARAMS...')")
+        map_name = form.get("map")
+        if map_name is not None and not isinstance(map_name, str):
+            raise RequestError(400, "bad_form", "the 'map' field must be text")
+        served = lookup_map(state, map_name.strip() if map_name and map_name.strip() else None)
+        try:
+            camera = parse_camera(cam_text)
+        except PramError as e:
+            raise RequestError(400, "bad_camera", f"camera: {e}") from None
+        data = await upload.read()
+        await upload.close()
+        if not data:
+            raise RequestError(400, "bad_image", "the uploaded 'image' is empty")
+        pixels = image_pixels(data)
+        if pixels is not None and pixels > state.cfg.max_pixels:
+            raise RequestError(413, "too_many_pixels", f"the image has {pixels:,} pixels, more than the "
+                                                       f"{state.cfg.max_pixels:,} this service accepts")
+        try:
+            fut = state.pool.submit(localize_job, served, data, camera, state.cfg.max_pixels)
+        except Overloaded:
+            raise overloaded from None
+        except ShuttingDown:
+            raise RequestError(503, "shutting_down", "the service is shutting down", {"Retry-After": "5"}) from None
+        del data
+        (res, size, decode_ms), queue_ms = await fut
+    finally:
+        state.admitted -= 1
+    elapsed = time.perf_counter() - t0
+    state.metrics.latency.observe(elapsed)
+    state.metrics.localizations.labels(served.name, "success" if res.success else "failure").inc()
+    return JSONResponse(result_json(res, served, size, {"decode": decode_ms, "queue": queue_ms,
+                                                        "server": elapsed * 1000}))
+
+
+@endpoint("maps")
+async def list_maps(request: Request, state: ServiceState) -> Response:
+    maps = [{**m.info, "generation": m.generation, "loaded_at": m.loaded_at} for m in state.maps.all()]
+    return JSONResponse({"maps": maps, "default": state.maps.default})
+
+
+@endpoint("reload")
+async def reload_map(request: Request, state: ServiceState) -> Response:
+    name = request.path_params["name"]
+    lookup_map(state, name)
+    try:
+        served = await asyncio.to_thread(state.maps.reload, name)
+    except PramError as e:
+        state.metrics.reloads.labels(name, "refused").inc()
+        raise RequestError(422, "reload_refused", f"reload refused, the loaded map keeps serving: {e}") from None
+    state.metrics.reloads.labels(name, "ok").inc()
+    return JSONResponse({"map": {**served.info, "generation": served.generation, "loaded_at": served.loaded_at}})
+
+
+@endpoint("figure")
+async def map_figure(request: Request, state: ServiceState) -> Response:
+    served = lookup_map(state, request.path_params["name"])
+    key = (served.name, served.generation)
+    if key not in state.figures:
+        def build() -> str:
+            from ..landmarks.viz import landmark_figure
+            return landmark_figure(served.localizer.map).to_json()
+        state.figures = {k: v for k, v in state.figures.items() if k[0] != served.name}
+        state.figures[key] = await asyncio.to_thread(build)
+    return Response(state.figures[key], media_type="application/json")
+
+
+@endpoint("healthz", protected=False)
+async def healthz(request: Request, state: ServiceState) -> Response:
+    if state.closing:
+        return JSONResponse({"status": "shutting down"}, status_code=503)
+    return JSONResponse({"status": "ok", "maps": state.maps.names(), "workers": state.pool.num_workers,
+                         "queue_size": state.pool.queue_size})
+
+
+@endpoint("metrics")
+async def metrics(request: Request, state: ServiceState) -> Response:
+    state.metrics.queue_depth.set(state.pool.depth)
+    state.metrics.busy_workers.set(state.pool.running)
+    return Response(state.metrics.render(), media_type=CONTENT_TYPE_LATEST)
+
+
+@endpoint("page", protected=False)
+async def page(request: Request, state: ServiceState) -> Response:
+    from .page import PAGE
+    return HTMLResponse(PAGE)
+
+
+_PLOTLY_JS: list[bytes] = []
+
+
+@endpoint("static", protected=False)
+async def plotly_js(request: Request, state: ServiceState) -> Response:
+    if not _PLOTLY_JS:
+        from plotly.offline import get_plotlyjs
+        _PLOTLY_JS.append(get_plotlyjs().encode())
+    return Response(_PLOTLY_JS[0], media_type="application/javascript",
+                    headers={"Cache-Control": "public, max-age=86400"})
+
+
+# ------------------------------------------------------------------------------------------------
+
+
+def reload_all(state: ServiceState) -> None:
+    """SIGHUP: reload every map; each one that fails keeps its old version."""
+    for name in state.maps.names():
+        try:
+            state.maps.reload(name)
+            state.metrics.reloads.labels(name, "ok").inc()
+        except PramError as e:
+            state.metrics.reloads.labels(name, "refused").inc()
+            logger.warning("SIGHUP reload refused, the loaded map keeps serving: %s", e)
+
+
+def create_app(maps: MapRegistry, cfg: ServeConfig | None = None, token: str | None = None) -> Starlette:
+    cfg = cfg or ServeConfig()
+    pool = WorkerPool(cfg.workers or default_workers(), cfg.queue_size)
+    state = ServiceState(maps, pool, cfg, token)
+
+    @asynccontextmanager
+    async def lifespan(app):
+        loop = asyncio.get_running_loop()
+        hup = False
+        if hasattr(signal, "SIGHUP") and threading.current_thread() is threading.main_thread():
+            loop.add_signal_handler(signal.SIGHUP, lambda: loop.run_in_executor(None, reload_all, state))
+            hup = True
+        try:
+            yield
+        finally:
+            # uvicorn has already stopped listening and let the in-flight requests finish
+            state.closing = True
+            if hup:
+                loop.remove_signal_handler(signal.SIGHUP)
+            await asyncio.to_thread(pool.close, cfg.graceful_timeout_s)
+
+    routes = [
+        Route("/", page, methods=["GET"]),
+        Route("/static/plotly.min.js", plotly_js, methods=["GET"]),
+        Route("/healthz", healthz, methods=["GET"]),
+        Route("/metrics", metrics, methods=["GET"]),
+        Route("/v1/localize", localize, methods=["POST"]),
+        Route("/v1/maps", list_maps, methods=["GET"]),
+        Route("/v1/maps/{name}/figure", map_figure, methods=["GET"]),
+        Route("/v1/maps/{name}/reload", reload_map, methods=["POST"]),
+    ]
+    app = Starlette(routes=routes, lifespan=lifespan)
+    app.state.pram = state
+    return app
