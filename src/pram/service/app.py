@@ -133,29 +133,41 @@ def localize_job(served: ServedMap, data: bytes, camera: Camera, max_pixels: int
 
 
 async def read_body(request: Request, limit: int) -> bytes:
+    """The body, at most `limit` bytes (413 past it). An oversized body is still read and dropped up
+    to 4 x limit, so that a plain client that sends it all before reading gets the 413, not a reset."""
     declared = request.headers.get("content-length")
+    too_large = None
     if declared is not None:
         try:
             n = int(declared)
         except ValueError:
             raise RequestError(400, "bad_request", "invalid Content-Length header") from None
         if n > limit:
-            raise RequestError(413, "upload_too_large", f"the upload is {n:,} bytes, more than the "
-                                                        f"{limit:,} this service accepts")
+            too_large = RequestError(413, "upload_too_large", f"the upload is {n:,} bytes, more than the "
+                                                              f"{limit:,} this service accepts")
+            if n > 4 * limit:
+                raise too_large
     chunks, size = [], 0
 
     async def collect():
-        nonlocal size
+        nonlocal size, too_large
         async for chunk in request.stream():
             size += len(chunk)
-            if size > limit:
-                raise RequestError(413, "upload_too_large", f"the upload is more than the {limit:,} bytes "
-                                                            f"this service accepts")
-            chunks.append(chunk)
+            if size > limit and too_large is None:
+                too_large = RequestError(413, "upload_too_large", f"the upload is more than the {limit:,} "
+                                                                  f"bytes this service accepts")
+            if too_large is not None:
+                chunks.clear()
+                if size > 4 * limit:
+                    break
+            else:
+                chunks.append(chunk)
     try:
         await asyncio.wait_for(collect(), BODY_TIMEOUT_S)
     except asyncio.TimeoutError:
         raise RequestError(408, "upload_timeout", f"the upload took longer than {BODY_TIMEOUT_S:.0f} s") from None
+    if too_large is not None:
+        raise too_large
     return b"".join(chunks)
 
 
