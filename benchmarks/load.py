@@ -1,0 +1,274 @@
+"""Load test of `pram serve` on loopback: sustained load, 4x overload, recovery; bounded in time and count.
+
+    python benchmarks/load.py WORK DATASET [--clients 1 2] [--duration 60] [--max-requests 300]
+
+Starts `pram serve WORK` on a free 127.0.0.1 port, then in one run:
+1. single-image localization of every query of DATASET in this process (Localizer.from_work +
+   read_image + localize, what `pram localize` does per query): the reference poses and latency;
+2. for each --clients N: N closed-loop clients cycling over the queries until --duration seconds or
+   --max-requests requests; every answered pose is compared with the reference (identical floats);
+3. overload: requests arriving open-loop at --overload x the best sustained throughput for
+   --overload-duration seconds (at most --max-requests): the service must shed with 503 + Retry-After;
+4. recovery: one closed-loop client again, no restart.
+Prints a markdown table: throughput, p50 / p95 / p99 latency, errors by kind, pose mismatches and the
+server's RSS at the start and the end of each phase.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import socket
+import subprocess
+import sys
+import threading
+import time
+import urllib.request
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from pram import PramError
+from pram.client import PramClient, ServiceError
+
+
+@dataclass
+class Phase:
+    name: str
+    clients: str
+    latencies_ms: list[float] = field(default_factory=list)  # answered (200) requests
+    errors: Counter = field(default_factory=Counter)
+    requests: int = 0
+    localized: int = 0
+    mismatches: int = 0
+    retry_after_ok: bool = True
+    wall_s: float = 0.0
+    rss_start_mb: float = 0.0
+    rss_end_mb: float = 0.0
+    lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def record(self, name: str, answer: dict | None, error: str | None, ms: float, expected: dict,
+               retry_after: float | None = None) -> None:
+        with self.lock:
+            self.requests += 1
+            if error is not None:
+                self.errors[error] += 1
+                if error == "503 overloaded" and not retry_after:
+                    self.retry_after_ok = False
+                return
+            self.latencies_ms.append(ms)
+            ref = expected[name]
+            same = answer["success"] == ref["success"] and (
+                not ref["success"] or (answer["qvec"] == ref["qvec"] and answer["tvec"] == ref["tvec"]))
+            self.mismatches += not same
+            self.localized += bool(answer["success"])
+
+    def row(self) -> list[str]:
+        lat = np.array(self.latencies_ms) if self.latencies_ms else np.array([np.nan])
+        errs = ", ".join(f"{k}: {v}" for k, v in sorted(self.errors.items())) or "none"
+        return [self.name, self.clients, str(self.requests), f"{len(self.latencies_ms) / self.wall_s:.2f}",
+                f"{np.percentile(lat, 50):.0f}", f"{np.percentile(lat, 95):.0f}", f"{np.percentile(lat, 99):.0f}",
+                errs, str(self.mismatches), f"{self.rss_start_mb:.0f} -> {self.rss_end_mb:.0f}"]
+
+
+HEADER = ["phase", "clients", "requests", "answered / s", "p50 ms", "p95 ms", "p99 ms", "errors by kind",
+          "pose mismatches", "server RSS MB"]
+
+
+def rss_mb(pid: int) -> float:
+    for ln in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if ln.startswith("VmRSS:"):
+            return int(ln.split()[1]) / 1024
+    return float("nan")
+
+
+def queries(dataset: Path) -> list[tuple[str, Path, str]]:
+    out = []
+    for ln in (dataset / "queries_with_intrinsics.txt").read_text().splitlines():
+        if ln.strip() and not ln.startswith("#"):
+            name, cam = ln.split(maxsplit=1)
+            out.append((name, dataset / "images" / name, cam))
+    if not out:
+        raise PramError(f"{dataset} lists no queries")
+    return out
+
+
+def start_server(work: Path, workers: int, queue: int, log: Path) -> tuple[subprocess.Popen, str]:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    cmd = [sys.executable, "-m", "pram", "serve", str(work), "--host", "127.0.0.1", "--port", str(port),
+           "--workers", str(workers), "--queue", str(queue)]
+    proc = subprocess.Popen(cmd, stdout=open(log, "w"), stderr=subprocess.STDOUT)
+    url = f"http://127.0.0.1:{port}"
+    deadline = time.monotonic() + 180
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise PramError(f"pram serve exited with {proc.returncode}: see {log}")
+        try:
+            with urllib.request.urlopen(url + "/healthz", timeout=2):
+                return proc, url
+        except OSError:
+            time.sleep(0.3)
+    proc.terminate()
+    raise PramError("pram serve did not come up in 180 s")
+
+
+def single_image(work: Path, items) -> tuple[dict, list[float]]:
+    from pram.datasets.layout import parse_camera, read_image
+    from pram.localization import Localizer
+    loc = Localizer.from_work(work)
+    loc.localize(read_image(items[0][1]), parse_camera(items[0][2]))  # warm-up, as the server's first request
+    expected, times = {}, []
+    for name, path, cam in items:
+        t0 = time.perf_counter()
+        r = loc.localize(read_image(path), parse_camera(cam))
+        times.append((time.perf_counter() - t0) * 1000)
+        expected[name] = {"success": bool(r.success),
+                          "qvec": [float(v) for v in r.qvec] if r.success else None,
+                          "tvec": [float(v) for v in np.asarray(r.t).reshape(3)] if r.success else None}
+    return expected, times
+
+
+def one_request(client: PramClient, item, phase: Phase, expected: dict) -> None:
+    name, path, cam = item
+    t0 = time.perf_counter()
+    try:
+        answer = client.localize(path, cam)
+        phase.record(name, answer, None, (time.perf_counter() - t0) * 1000, expected)
+    except ServiceError as e:
+        phase.record(name, None, f"{e.status} {e.kind}", 0.0, expected, e.retry_after)
+    except PramError as e:
+        phase.record(name, None, f"connection: {str(e)[:40]}", 0.0, expected)
+
+
+def closed_loop(client, items, clients: int, duration: float, max_requests: int, expected, phase: Phase) -> None:
+    counter = iter(range(max_requests))
+    lock = threading.Lock()
+    end = time.monotonic() + duration
+
+    def run(offset: int) -> None:
+        while time.monotonic() < end:
+            with lock:
+                i = next(counter, None)
+            if i is None:
+                return
+            one_request(client, items[(i + offset) % len(items)], phase, expected)
+    t0 = time.perf_counter()
+    threads = [threading.Thread(target=run, args=(k * 7,)) for k in range(clients)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    phase.wall_s = time.perf_counter() - t0
+
+
+def open_loop(client, items, rate: float, duration: float, max_requests: int, expected, phase: Phase,
+              max_threads: int = 64) -> None:
+    """Arrivals every 1/rate s whatever the answers (a client that waits for nothing)."""
+    active = threading.BoundedSemaphore(max_threads)
+    threads = []
+    t0 = time.perf_counter()
+    for i in range(max_requests):
+        due = t0 + i / rate
+        if due - t0 > duration:
+            break
+        time.sleep(max(0.0, due - time.perf_counter()))
+        if not active.acquire(timeout=30):
+            break
+
+        def run(item=items[i % len(items)]):
+            try:
+                one_request(client, item, phase, expected)
+            finally:
+                active.release()
+        t = threading.Thread(target=run)
+        t.start()
+        threads.append(t)
+    for t in threads:
+        t.join()
+    phase.wall_s = time.perf_counter() - t0
+
+
+def markdown(rows: list[list[str]]) -> str:
+    lines = ["| " + " | ".join(HEADER) + " |", "|" + "---|" * len(HEADER)]
+    lines += ["| " + " | ".join(r) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("work", type=Path)
+    ap.add_argument("dataset", type=Path)
+    ap.add_argument("--clients", type=int, nargs="+", default=[1, 2])
+    ap.add_argument("--workers", type=int, default=0, help="pram serve --workers (0: its default)")
+    ap.add_argument("--queue", type=int, default=8, help="pram serve --queue")
+    ap.add_argument("--duration", type=float, default=60.0, help="seconds per sustained phase, at most")
+    ap.add_argument("--max-requests", type=int, default=300, help="requests per phase, at most")
+    ap.add_argument("--overload", type=float, default=4.0, help="overload arrival rate / sustained throughput")
+    ap.add_argument("--overload-duration", type=float, default=20.0)
+    ap.add_argument("--recovery-requests", type=int, default=20)
+    ap.add_argument("--log", type=Path, default=Path("load-server.log"))
+    args = ap.parse_args()
+
+    items = queries(args.dataset)
+    print(f"{len(items)} queries of {args.dataset}; single-image localization first", file=sys.stderr)
+    expected, single_ms = single_image(args.work, items)
+    single_p50 = float(np.median(single_ms))
+    proc, url = start_server(args.work, args.workers, args.queue, args.log)
+    client = PramClient(url, timeout=120)
+    phases: list[Phase] = []
+    try:
+        for item in items[:3]:  # warm-up, not counted
+            client.localize(item[1], item[2])
+        rss0 = rss_mb(proc.pid)
+        best_rate = 0.0
+        for n in args.clients:
+            p = Phase(f"sustained", str(n), rss_start_mb=rss_mb(proc.pid))
+            closed_loop(client, items, n, args.duration, args.max_requests, expected, p)
+            p.rss_end_mb = rss_mb(proc.pid)
+            phases.append(p)
+            best_rate = max(best_rate, len(p.latencies_ms) / p.wall_s)
+            print(markdown([p.row()]).splitlines()[-1], file=sys.stderr)
+        rate = args.overload * best_rate
+        p = Phase(f"overload {args.overload:g}x", f"open loop {rate:.1f}/s", rss_start_mb=rss_mb(proc.pid))
+        open_loop(client, items, rate, args.overload_duration, args.max_requests, expected, p)
+        p.rss_end_mb = rss_mb(proc.pid)
+        phases.append(p)
+        print(markdown([p.row()]).splitlines()[-1], file=sys.stderr)
+        time.sleep(2.0)
+        p = Phase("recovery", "1", rss_start_mb=rss_mb(proc.pid))
+        closed_loop(client, items, 1, args.duration, args.recovery_requests, expected, p)
+        p.rss_end_mb = rss_mb(proc.pid)
+        phases.append(p)
+        rss1 = rss_mb(proc.pid)
+        metrics = client.metrics()
+    finally:
+        proc.terminate()
+        proc.wait(60)
+
+    print(markdown([p.row() for p in phases]))
+    total = sum(p.requests for p in phases)
+    sustained = [p for p in phases if p.name == "sustained"]
+    print()
+    print(f"single-image localize (this process, Localizer.localize on read_image): p50 {single_p50:.0f} ms, "
+          f"p95 {np.percentile(single_ms, 95):.0f} ms over {len(single_ms)} queries")
+    for p in sustained:
+        print(f"sustained, {p.clients} client(s): p50 {np.median(p.latencies_ms):.0f} ms = "
+              f"{np.median(p.latencies_ms) / single_p50:.2f} x single-image p50; "
+              f"{p.localized} of {len(p.latencies_ms)} answers localized")
+    over = phases[-2]
+    shed = over.errors.get("503 overloaded", 0)
+    print(f"overload: {shed} of {over.requests} requests shed with 503 "
+          f"({'all with' if over.retry_after_ok else 'NOT all with'} Retry-After); "
+          f"recovery: {len(phases[-1].latencies_ms)} of {phases[-1].requests} answered, "
+          f"errors {dict(phases[-1].errors) or 'none'}")
+    print(f"server RSS {rss0:.0f} MB after warm-up -> {rss1:.0f} MB after {total} requests "
+          f"({100 * (rss1 - rss0) / rss0:+.1f} %); pose mismatches {sum(p.mismatches for p in phases)}")
+    depth = [ln for ln in metrics.splitlines() if ln.startswith("pram_errors_total")]
+    print("server /metrics errors: " + ("; ".join(depth) or "none"))
+
+
+if __name__ == "__main__":
+    main()
