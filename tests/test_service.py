@@ -455,12 +455,17 @@ def test_page_localizes_a_dropped_image_and_draws_it_in_the_3d_view(trained, ser
     from test_demo import CHROMIUM_FLAGS, _chromium
     exe = _chromium()
     scene, _ = trained
-    name = "map_002.png"
-    data = (scene / "images" / name).read_bytes()
-    expected = server.client.localize(scene / "images" / name, CAM)
-    assert expected["success"]
+    import cv2
+    # a JPEG: the page gets the image as a data: URL on the command line (at most 128 kB an argument)
+    for name in (scene / "mapping.txt").read_text().split()[:8]:
+        data = cv2.imencode(".jpg", cv2.imread(str(scene / "images" / name)), [cv2.IMWRITE_JPEG_QUALITY, 92])[1]
+        data = data.tobytes()
+        expected = server.client.localize(data, CAM, name=name)
+        if expected["success"]:
+            break
+    assert expected["success"], "the test WORK localizes none of its first mapping images"
     url = server.url + "/?" + urlencode({"token": TOKEN, "camera": CAM, "name": name,
-                                         "image": "data:image/png;base64," + base64.b64encode(data).decode()})
+                                         "image": "data:image/jpeg;base64," + base64.b64encode(data).decode()})
     flags = CHROMIUM_FLAGS + [f"--user-data-dir={tmp_path / 'profile'}", "--enable-logging=stderr", "--v=0"]
     dom = subprocess.run([exe, *flags, "--dump-dom", url], capture_output=True, text=True, timeout=120)
     assert dom.returncode == 0
@@ -470,3 +475,11 @@ def test_page_localizes_a_dropped_image_and_draws_it_in_the_3d_view(trained, ser
     assert line in dom.stdout
     # plotly drew the map's WebGL scene and the query camera's trace is in its legend
     assert "gl-container" in dom.stdout and "query camera" in dom.stdout
+    # and the camera is drawn: magenta (#ff00ff, a colour no landmark has) inside the 3D view
+    shot = tmp_path / "shot.png"
+    r = subprocess.run([exe, *CHROMIUM_FLAGS, f"--user-data-dir={tmp_path / 'profile2'}", "--window-size=1200,1400",
+                        f"--screenshot={shot}", url], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0 and shot.is_file()
+    img = cv2.imread(str(shot)).astype(int)
+    magenta = (img[..., 2] > 200) & (img[..., 0] > 200) & (img[..., 1] < 60)
+    assert magenta.sum() > 20, "the query camera is not drawn in the 3D view"

@@ -67,6 +67,8 @@ def map_info(name: str, work: Path, loc) -> dict[str, Any]:
         "points": int(m.num_points),
         "bytes": int((work / "map.h5").stat().st_size),
         "metric": metric,
+        # the diagonal of the points' 2-98 percentile box, in map units (the page sizes its camera by it)
+        "extent": float(np.linalg.norm(np.subtract(*np.percentile(m.xyz, [98, 2], axis=0)))) if m.num_points else 0.0,
         "example_camera": cam,  # a mapping camera of the map, a hint for clients (e.g. the web page)
     }
 

@@ -52,17 +52,14 @@ function drawPose(ans) {
   // third row of the world->camera rotation: the viewing direction in map coordinates
   const d = [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)];
   const gd = $("view");
-  let span = 1.0;
-  if (gd.data && gd.data.length && gd.data[0].x) {
-    const xs = gd.data[0].x;
-    span = 0.1 * (Math.max(...xs) - Math.min(...xs)) || 1.0;
-  }
+  const m = maps[$("map").value];
+  const span = 0.1 * ((m && m.extent) || 10.0);
   const tip = c.map((v, i) => v + span * d[i]);
   const old = (gd.data || []).map((t, i) => t.name && t.name.startsWith("query camera") ? i : -1).filter(i => i >= 0);
   if (old.length) Plotly.deleteTraces(gd, old);
   Plotly.addTraces(gd, [{type: "scatter3d", mode: "lines+markers", name: "query camera",
     x: [c[0], tip[0]], y: [c[1], tip[1]], z: [c[2], tip[2]],
-    marker: {size: [9, 2], color: "#ff0000"}, line: {width: 8, color: "#ff0000"}}]);
+    marker: {size: [9, 2], color: "#ff00ff"}, line: {width: 8, color: "#ff00ff"}}]);
 }
 
 async function localize(blob, name) {
