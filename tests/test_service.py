@@ -404,6 +404,16 @@ def test_sigterm_lets_in_flight_requests_finish_and_refuses_new_ones(trained, tm
             assert time.monotonic() < deadline
             time.sleep(0.02)
         s.proc.send_signal(signal.SIGTERM)
+        # new connections are refused while the accepted requests are still being answered
+        deadline = time.monotonic() + 5
+        while True:
+            try:
+                socket.create_connection(("127.0.0.1", s.port), timeout=1).close()
+            except ConnectionRefusedError:
+                break
+            assert time.monotonic() < deadline, "still accepting connections 5 s after SIGTERM"
+            time.sleep(0.01)
+        assert len(results) < 3, "the in-flight requests were answered before the listener closed"
         for t in threads:
             t.join(60)
         assert len(results) == 3 and all(isinstance(r, dict) and "success" in r for r in results), results
