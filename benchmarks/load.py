@@ -3,8 +3,9 @@
     python benchmarks/load.py WORK DATASET [--clients 1 2] [--duration 60] [--max-requests 300]
 
 Starts `pram serve WORK` on a free 127.0.0.1 port, then in one run:
-1. single-image localization of every query of DATASET in this process (Localizer.from_work +
-   read_image + localize, what `pram localize` does per query): the reference poses and latency;
+1. the reference poses: every query of DATASET localized in this process (Localizer.from_work +
+   read_image + localize, what `pram localize` does); then, after a warm-up, --paired images
+   localized alternately in this process and by the service (same machine load): the p50 ratio;
 2. for each --clients N: N closed-loop clients cycling over the queries until --duration seconds or
    --max-requests requests; every answered pose is compared with the reference (identical floats);
 3. overload: requests arriving open-loop at --overload x the best sustained throughput for
@@ -115,20 +116,30 @@ def start_server(work: Path, workers: int, queue: int, log: Path) -> tuple[subpr
     raise PramError("pram serve did not come up in 180 s")
 
 
-def single_image(work: Path, items) -> tuple[dict, list[float]]:
+def single_localize(loc, item) -> tuple[dict, float]:
+    """What `pram localize` does for one query: read the image, localize it. (pose, ms)"""
     from pram.datasets.layout import parse_camera, read_image
-    from pram.localization import Localizer
-    loc = Localizer.from_work(work)
-    loc.localize(read_image(items[0][1]), parse_camera(items[0][2]))  # warm-up, as the server's first request
-    expected, times = {}, []
-    for name, path, cam in items:
+    _, path, cam = item
+    t0 = time.perf_counter()
+    r = loc.localize(read_image(path), parse_camera(cam))
+    ms = (time.perf_counter() - t0) * 1000
+    return {"success": bool(r.success), "qvec": [float(v) for v in r.qvec] if r.success else None,
+            "tvec": [float(v) for v in np.asarray(r.t).reshape(3)] if r.success else None}, ms
+
+
+def paired(loc, client, items, count: int, expected: dict) -> tuple[list[float], list[float], int]:
+    """Single-image localization and a service request on the same image, alternated, so that both
+    see the same machine load: (single ms, service ms, pose mismatches)."""
+    single, service, mismatches = [], [], 0
+    for i in range(count):
+        item = items[i % len(items)]
+        ref, ms = single_localize(loc, item)
+        single.append(ms)
         t0 = time.perf_counter()
-        r = loc.localize(read_image(path), parse_camera(cam))
-        times.append((time.perf_counter() - t0) * 1000)
-        expected[name] = {"success": bool(r.success),
-                          "qvec": [float(v) for v in r.qvec] if r.success else None,
-                          "tvec": [float(v) for v in np.asarray(r.t).reshape(3)] if r.success else None}
-    return expected, times
+        a = client.localize(item[1], item[2])
+        service.append((time.perf_counter() - t0) * 1000)
+        mismatches += (a["success"], a["qvec"], a["tvec"]) != (ref["success"], ref["qvec"], ref["tvec"])
+    return single, service, mismatches
 
 
 def one_request(client: PramClient, item, phase: Phase, expected: dict) -> None:
@@ -139,8 +150,8 @@ def one_request(client: PramClient, item, phase: Phase, expected: dict) -> None:
         phase.record(name, answer, None, (time.perf_counter() - t0) * 1000, expected)
     except ServiceError as e:
         phase.record(name, None, f"{e.status} {e.kind}", 0.0, expected, e.retry_after)
-    except PramError as e:
-        phase.record(name, None, f"connection: {str(e)[:40]}", 0.0, expected)
+    except PramError as e:  # "cannot reach URL: reason"
+        phase.record(name, None, "connection: " + str(e).split(client.url + ": ", 1)[-1][:60], 0.0, expected)
 
 
 def closed_loop(client, items, clients: int, duration: float, max_requests: int, expected, phase: Phase) -> None:
@@ -209,23 +220,31 @@ def main() -> None:
     ap.add_argument("--overload", type=float, default=4.0, help="overload arrival rate / sustained throughput")
     ap.add_argument("--overload-duration", type=float, default=20.0)
     ap.add_argument("--recovery-requests", type=int, default=20)
+    ap.add_argument("--paired", type=int, default=30, help="images localized both ways, alternated")
     ap.add_argument("--log", type=Path, default=Path("load-server.log"))
     args = ap.parse_args()
 
+    from pram.localization import Localizer
     items = queries(args.dataset)
-    print(f"{len(items)} queries of {args.dataset}; single-image localization first", file=sys.stderr)
-    expected, single_ms = single_image(args.work, items)
-    single_p50 = float(np.median(single_ms))
+    print(f"{len(items)} queries of {args.dataset}; reference poses first", file=sys.stderr)
+    loc = Localizer.from_work(args.work)
+    single_localize(loc, items[0])  # warm-up
+    expected = {item[0]: single_localize(loc, item)[0] for item in items}
     proc, url = start_server(args.work, args.workers, args.queue, args.log)
     client = PramClient(url, timeout=120)
     phases: list[Phase] = []
     try:
-        for item in items[:3]:  # warm-up, not counted
-            client.localize(item[1], item[2])
+        # warm-up, not counted: every query once, by as many clients as the widest phase (each worker
+        # thread grows its own allocator arena on first use)
+        warm = Phase("warm-up", str(max(args.clients)))
+        closed_loop(client, items, max(args.clients), args.duration, len(items), expected, warm)
+        single_ms, service_ms, paired_mismatches = paired(loc, client, items, min(args.paired, args.max_requests),
+                                                          expected)
+        del loc
         rss0 = rss_mb(proc.pid)
         best_rate = 0.0
         for n in args.clients:
-            p = Phase(f"sustained", str(n), rss_start_mb=rss_mb(proc.pid))
+            p = Phase("sustained", str(n), rss_start_mb=rss_mb(proc.pid))
             closed_loop(client, items, n, args.duration, args.max_requests, expected, p)
             p.rss_end_mb = rss_mb(proc.pid)
             phases.append(p)
@@ -250,25 +269,26 @@ def main() -> None:
 
     print(markdown([p.row() for p in phases]))
     total = sum(p.requests for p in phases)
-    sustained = [p for p in phases if p.name == "sustained"]
     print()
-    print(f"single-image localize (this process, Localizer.localize on read_image): p50 {single_p50:.0f} ms, "
-          f"p95 {np.percentile(single_ms, 95):.0f} ms over {len(single_ms)} queries")
-    for p in sustained:
-        print(f"sustained, {p.clients} client(s): p50 {np.median(p.latencies_ms):.0f} ms = "
-              f"{np.median(p.latencies_ms) / single_p50:.2f} x single-image p50; "
-              f"{p.localized} of {len(p.latencies_ms)} answers localized")
+    s50, v50 = float(np.median(single_ms)), float(np.median(service_ms))
+    print(f"single image vs service, alternated on the same {len(single_ms)} images: single-image localize "
+          f"(read_image + Localizer.localize in this process) p50 {s50:.0f} ms, service round trip p50 "
+          f"{v50:.0f} ms = {v50 / s50:.2f} x; pose mismatches {paired_mismatches}")
+    for p in phases:
+        if p.name == "sustained":
+            print(f"sustained, {p.clients} client(s): p50 {np.median(p.latencies_ms):.0f} ms = "
+                  f"{np.median(p.latencies_ms) / s50:.2f} x single-image p50; "
+                  f"{p.localized} of {len(p.latencies_ms)} answers localized")
     over = phases[-2]
     shed = over.errors.get("503 overloaded", 0)
     print(f"overload: {shed} of {over.requests} requests shed with 503 "
           f"({'all with' if over.retry_after_ok else 'NOT all with'} Retry-After); "
           f"recovery: {len(phases[-1].latencies_ms)} of {phases[-1].requests} answered, "
           f"errors {dict(phases[-1].errors) or 'none'}")
-    print(f"server RSS {rss0:.0f} MB after warm-up -> {rss1:.0f} MB after {total} requests "
+    print(f"server RSS {rss0:.0f} MB after warm-up -> {rss1:.0f} MB after {total} more requests "
           f"({100 * (rss1 - rss0) / rss0:+.1f} %); pose mismatches {sum(p.mismatches for p in phases)}")
-    depth = [ln for ln in metrics.splitlines() if ln.startswith("pram_errors_total")]
-    print("server /metrics errors: " + ("; ".join(depth) or "none"))
-
+    errs = [ln for ln in metrics.splitlines() if ln.startswith("pram_errors_total")]
+    print("server /metrics errors: " + ("; ".join(errs) or "none"))
 
 if __name__ == "__main__":
     main()

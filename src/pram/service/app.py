@@ -171,6 +171,19 @@ async def read_body(request: Request, limit: int) -> bytes:
     return b"".join(chunks)
 
 
+async def discard_body(request: Request, limit: int, timeout_s: float = 5.0) -> None:
+    async def drop():
+        size = 0
+        async for chunk in request.stream():
+            size += len(chunk)
+            if size > 4 * limit:
+                return
+    try:
+        await asyncio.wait_for(drop(), timeout_s)
+    except (asyncio.TimeoutError, ClientDisconnect):
+        pass
+
+
 async def parse_form(request: Request, body: bytes) -> dict[str, Any]:
     ctype = request.headers.get("content-type", "")
     if not ctype.lower().startswith("multipart/form-data"):
@@ -254,9 +267,11 @@ async def localize(request: Request, state: ServiceState) -> Response:
     t0 = time.perf_counter()
     overloaded = RequestError(503, "overloaded", "the service is at capacity; retry later",
                               {"Retry-After": str(state.pool.retry_after_s())})
-    if state.closing:
-        raise RequestError(503, "shutting_down", "the service is shutting down", {"Retry-After": "5"})
-    if state.admitted >= state.pool.capacity:
+    if state.closing or state.admitted >= state.pool.capacity:
+        # read and drop the body (nothing is kept) so a client that sends it all first gets the 503
+        await discard_body(request, int(state.cfg.max_upload_mb * 1024 * 1024))
+        if state.closing:
+            raise RequestError(503, "shutting_down", "the service is shutting down", {"Retry-After": "5"})
         raise overloaded
     state.admitted += 1
     try:
