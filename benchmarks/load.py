@@ -17,7 +17,6 @@ server's RSS at the start and the end of each phase.
 from __future__ import annotations
 
 import argparse
-import os
 import socket
 import subprocess
 import sys

@@ -20,7 +20,7 @@ import pytest
 import pram
 from pram import PramError
 from pram.cli import main
-from pram.client import PramClient, ServiceError, encode_multipart, pose_line
+from pram.client import PramClient, ServiceError, encode_multipart
 
 TOKEN = "test-token-0123456789"
 

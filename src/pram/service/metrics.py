@@ -4,9 +4,9 @@ from __future__ import annotations
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, disable_created_metrics, generate_latest
 from prometheus_client import CONTENT_TYPE_LATEST  # noqa: F401 - re-exported for the app
 
-# localize latency buckets (s): a CPU localization takes 0.05-2 s, overload waits longer
 disable_created_metrics()  # the *_created series only add noise to a small service
 
+# localize latency buckets (s): a CPU localization takes 0.05-2 s, overload waits longer
 LATENCY_BUCKETS = (0.025, 0.05, 0.1, 0.2, 0.3, 0.5, 0.75, 1.0, 1.5, 2.0, 3.0, 5.0, 10.0, 30.0)
 
 

@@ -88,7 +88,9 @@ drop.addEventListener("drop", (e) => {
   e.preventDefault(); drop.classList.remove("over");
   if (e.dataTransfer.files.length) localize(e.dataTransfer.files[0], e.dataTransfer.files[0].name);
 });
-$("file").addEventListener("change", (e) => { if (e.target.files.length) localize(e.target.files[0], e.target.files[0].name); });
+$("file").addEventListener("change", (e) => {
+  if (e.target.files.length) localize(e.target.files[0], e.target.files[0].name);
+});
 $("map").addEventListener("change", () => { $("camera").value = ""; showMap($("map").value); });
 
 (async () => {
