@@ -338,11 +338,14 @@ def test_overload_sheds_with_503_and_recovers(trained, tmp_path):
 def test_reload_swaps_atomically_and_refuses_a_corrupt_map(trained, tmp_path):
     scene, work = trained
     served = copy_work(work, tmp_path / "kitchen")
-    s = Server([served], "--workers", "1", tmp=tmp_path)
+    s = Server([served, work], "--workers", "1", tmp=tmp_path)  # two maps: "kitchen" (the default), "work"
     img = scene / "images" / "map_000.png"
     try:
+        assert [m["name"] for m in s.client.maps()] == ["kitchen", "work"]
         before = s.client.localize(img, CAM)
-        assert before["map_generation"] == 1
+        assert before["map"] == "kitchen" and before["map_generation"] == 1
+        other = s.client.localize(img, CAM, map="work")
+        assert other["map"] == "work" and other["qvec"] == before["qvec"]
         # requests during a reload see the old or the new map, whole: same pose either way
         answers, stop = [], threading.Event()
 
@@ -367,6 +370,7 @@ def test_reload_swaps_atomically_and_refuses_a_corrupt_map(trained, tmp_path):
         assert e.value.status == 422 and e.value.kind == "reload_refused" and "keeps serving" in e.value.detail
         after = s.client.localize(img, CAM)
         assert after["map_generation"] == 2 and after["qvec"] == before["qvec"]
+        assert s.client.localize(img, CAM, map="work")["map_generation"] == 1  # the other map untouched
         with pytest.raises(ServiceError) as e:
             s.client.reload("nope")
         assert e.value.status == 404
@@ -375,7 +379,7 @@ def test_reload_swaps_atomically_and_refuses_a_corrupt_map(trained, tmp_path):
         (served / "map.h5").write_bytes(good)
         s.proc.send_signal(signal.SIGHUP)
         deadline = time.monotonic() + 60
-        while s.client.maps()[0]["generation"] != 3:
+        while [m["generation"] for m in s.client.maps()] != [3, 2]:
             assert time.monotonic() < deadline, "SIGHUP did not reload the map"
             time.sleep(0.2)
         assert s.client.localize(img, CAM)["qvec"] == before["qvec"]
