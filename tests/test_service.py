@@ -448,9 +448,13 @@ def test_serve_and_query_refuse_bad_input_in_one_line(tmp_path, capsys):
 
 
 def test_loopback_detection():
-    from pram.service.server import bind, is_loopback
+    from pram.service.server import bind, exposure_warning, is_loopback
     assert is_loopback("127.0.0.1") and is_loopback("localhost") and is_loopback("::1")
     assert not is_loopback("0.0.0.0") and not is_loopback("192.168.1.4")
+    assert exposure_warning("127.0.0.1", 8000, False) is None
+    assert "reachable from other machines" in exposure_warning("0.0.0.0", 8000, True)
+    assert "without --token-file" in exposure_warning("0.0.0.0", 8000, False)
+    assert "without --token-file" not in exposure_warning("0.0.0.0", 8000, True)
     sock = bind("127.0.0.1", 0)
     try:
         with pytest.raises(PramError, match="cannot listen"):

@@ -36,6 +36,14 @@ def is_loopback(host: str) -> bool:
         return False
 
 
+def exposure_warning(host: str, port: int, has_token: bool) -> str | None:
+    """What to warn about when the service is reachable from beyond this machine (None: loopback)."""
+    if is_loopback(host):
+        return None
+    return (f"pram serve listens on {host}:{port}, reachable from other machines"
+            + ("" if has_token else ", and without --token-file anyone who reaches it can use it"))
+
+
 def bind(host: str, port: int) -> socket.socket:
     """A listening socket (port 0: a free one), or a one-line PramError."""
     family = socket.AF_INET6 if ":" in host else socket.AF_INET
@@ -68,9 +76,9 @@ def serve(works: Sequence[Path | str], cfg: ServeConfig, token_file: Path | str 
     if sock is None:
         sock = bind(cfg.host, cfg.port)
     host, port = sock.getsockname()[:2]
-    if not is_loopback(str(host)):
-        logger.warning("pram serve listens on %s:%d, reachable from other machines%s", host, port,
-                       "" if token else ", and without --token-file anyone who reaches it can use it")
+    warning = exposure_warning(str(host), int(port), token is not None)
+    if warning:
+        logger.warning(warning)
     app = create_app(maps, cfg, token)
     config = uvicorn.Config(app, log_level=log_level, access_log=log_level in ("info", "debug"),
                             lifespan="on", timeout_graceful_shutdown=int(cfg.graceful_timeout_s),
