@@ -220,11 +220,14 @@ def main() -> None:
     ap.add_argument("--overload-duration", type=float, default=20.0)
     ap.add_argument("--recovery-requests", type=int, default=20)
     ap.add_argument("--paired", type=int, default=30, help="images localized both ways, alternated")
+    ap.add_argument("--queries", type=int, default=0, help="use only the first N queries (0: all)")
     ap.add_argument("--log", type=Path, default=Path("load-server.log"))
     args = ap.parse_args()
 
     from pram.localization import Localizer
     items = queries(args.dataset)
+    if args.queries > 0:
+        items = items[: args.queries]
     print(f"{len(items)} queries of {args.dataset}; reference poses first", file=sys.stderr)
     loc = Localizer.from_work(args.work)
     single_localize(loc, items[0])  # warm-up
