@@ -2,7 +2,6 @@
 1), a usage error (exit 2) or is handled right, and a finished WORK's files stay byte-identical."""
 from __future__ import annotations
 
-import dataclasses
 import hashlib
 import json
 import os

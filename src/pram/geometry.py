@@ -10,6 +10,8 @@ from typing import Sequence
 
 import numpy as np
 
+from . import PramError
+
 
 
 def qvec_to_rotmat(q: np.ndarray) -> np.ndarray:
@@ -155,3 +157,16 @@ class Pose:
     def from_rigid3d(cls, rig) -> "Pose":
         m = np.asarray(rig.matrix())
         return cls(m[:, :3].copy(), m[:, 3].copy())
+
+
+def parse_camera(text: str) -> Camera:
+    """A camera from "MODEL W H PARAMS..." (a queries_with_intrinsics line without its name)."""
+    parts = str(text).split()
+    if len(parts) < 3:
+        raise PramError(f"expected a camera 'MODEL W H PARAMS...', got {text!r}")
+    try:
+        w, h = int(parts[1]), int(parts[2])
+        params = [float(x) for x in parts[3:]]
+    except ValueError:
+        raise PramError(f"non-numeric intrinsics in {text!r}") from None
+    return Camera(parts[0], w, h, np.array(params))

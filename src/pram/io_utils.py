@@ -97,14 +97,21 @@ def read_json(path: Path | str) -> Any:
 
 def read_image(path: Path | str):
     """RGB uint8 HxWx3; a one-line PramError for missing or unreadable files."""
-    import cv2
     import numpy as np
     from . import PramError
     path = Path(path)
     if not path.is_file():
         raise PramError(f"image not found: {path}")
-    data = np.fromfile(str(path), dtype=np.uint8)
+    return decode_image(np.fromfile(str(path), dtype=np.uint8), str(path))
+
+
+def decode_image(data, source: str = "upload"):
+    """RGB uint8 HxWx3 from encoded image bytes (what read_image does after reading the file)."""
+    import cv2
+    import numpy as np
+    from . import PramError
+    data = np.frombuffer(data, dtype=np.uint8) if isinstance(data, (bytes, bytearray, memoryview)) else data
     img = cv2.imdecode(data, cv2.IMREAD_COLOR) if data.size else None
     if img is None:
-        raise PramError(f"cannot read image (corrupt or not an image): {path}")
+        raise PramError(f"cannot read image (corrupt or not an image): {source}")
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)

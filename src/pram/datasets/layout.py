@@ -16,8 +16,8 @@ from typing import Iterable, Sequence
 import numpy as np
 
 from .. import PramError
-from ..geometry import SUPPORTED_MODELS, Camera, Pose  # noqa: F401 (the dataset layout's types)
-from ..io_utils import read_image
+from ..geometry import SUPPORTED_MODELS, Camera, Pose, parse_camera  # noqa: F401 (the dataset layout's types)
+from ..io_utils import decode_image, read_image  # noqa: F401
 from ..validation import check_image_name, check_pose_values
 
 @dataclass
@@ -79,16 +79,11 @@ def read_queries_with_intrinsics(path: Path | str) -> dict[str, Camera]:
         parts = ln.split()
         if len(parts) < 4:
             raise PramError(f"{path}:{i}: expected 'name MODEL W H params...', got {ln!r}")
-        name, model = check_image_name(parts[0], f"{path}:{i}"), parts[1]
-        try:
-            w, h = int(parts[2]), int(parts[3])
-            params = [float(x) for x in parts[4:]]
-        except ValueError:
-            raise PramError(f"{path}:{i}: non-numeric intrinsics in {ln!r}") from None
+        name = check_image_name(parts[0], f"{path}:{i}")
         if name in cams:
             raise PramError(f"{path}:{i}: duplicate query name {name}")
         try:
-            cams[name] = Camera(model, w, h, np.array(params))
+            cams[name] = parse_camera(" ".join(parts[1:]))
         except PramError as e:
             raise PramError(f"{path}:{i}: {e}") from None
     return cams
