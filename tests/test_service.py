@@ -36,13 +36,13 @@ def trained(tmp_path_factory):
     queries, enough successes and failures to compare."""
     from pram.config import PramConfig
     from pram.demo.scene import generate_scene
-    from pram.run import run_pram
+    from pram.pipeline import run_pram
     root = tmp_path_factory.mktemp("serve")
     scene = generate_scene(root / "scene", seed=3, num_mapping=24, num_queries=3, width=320, height=240)
     work = root / "work"
-    cfg = PramConfig().updated({"landmarks": {"num_landmarks": 4}, "localizer": {"min_inliers": 20},
-                                "train": {"max_steps": 120}})
-    run_pram([scene], work, features="sift", max_minutes=5, cfg=cfg)
+    cfg = PramConfig().updated({"features": {"name": "sift"}, "landmarks": {"num_landmarks": 4},
+                                "localizer": {"min_inliers": 20}, "train": {"max_steps": 120}})
+    run_pram([scene], work, cfg, max_minutes=5)
     return scene, work
 
 
@@ -424,7 +424,7 @@ def test_sigterm_lets_in_flight_requests_finish_and_refuses_new_ones(trained, tm
         s.proc.wait(60)
         with pytest.raises(PramError, match="cannot reach"):
             s.client.health()
-        assert s.proc.returncode in (0, -signal.SIGTERM)
+        assert s.proc.returncode in (0, 143, -signal.SIGTERM)  # 143: pram's documented SIGTERM exit
         assert "Traceback" not in s.output()
     finally:
         s.stop()
