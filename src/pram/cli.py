@@ -156,6 +156,34 @@ def cmd_demo(args) -> int:
     return 0
 
 
+def cmd_track(args) -> int:
+    from .localization.sequence import (parse_camera, read_frame_list, track_to_files, video_frame_count,
+                                        video_frames)
+    camera = parse_camera(args.camera) if args.camera else None
+    if args.video:
+        if args.images or args.list:
+            raise PramError("give either --video or --images with --list, not both")
+        if camera is None:
+            raise PramError("--video needs --camera 'MODEL W H PARAMS...'")
+        frames = video_frames(Path(args.video), camera, args.step, args.max_frames)
+        n = video_frame_count(args.video)
+        total = None if n is None else -(-n // args.step)
+        if args.max_frames is not None and total is not None:
+            total = min(total, args.max_frames)
+    else:
+        if not (args.images and args.list):
+            raise PramError("give --images DIR and --list ORDERED_LIST (or --video FILE)")
+        frames = read_frame_list(Path(args.list), Path(args.images), camera)[::args.step][:args.max_frames]
+        total = len(frames)
+    s = track_to_files(Path(args.work), frames, Path(args.out), args.json, total=total)
+    _print_table([("frames", str(s["num_frames"])),
+                  ("tracked / relocalized / lost", f"{100 * s['tracked_share']:.0f} / "
+                   f"{100 * s['relocalized_share']:.0f} / {100 * s['lost_share']:.0f} %"),
+                  ("median time per frame", f"{s['median_ms_per_frame']:.0f} ms")], title="tracking:")
+    print(f"{s['num_localized']} poses -> {args.out}")
+    return 0
+
+
 def cmd_data_prepare(args) -> int:
     from .datasets.prepare import prepare_dataset
     out = prepare_dataset(args.kind, Path(args.src), Path(args.out), link_images=not args.copy,
@@ -163,6 +191,16 @@ def cmd_data_prepare(args) -> int:
     for p in out:
         print(f"prepared {p}")
     return 0
+
+
+def _positive_int(v: str) -> int:
+    try:
+        n = int(v)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {v!r}") from None
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {n}")
+    return n
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -201,6 +239,18 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--images", required=True)
     sp.add_argument("--out", required=True)
     sp.set_defaults(func=cmd_localize)
+
+    sp = sub.add_parser("track", help="localize an ordered image sequence or a video frame to frame")
+    sp.add_argument("work")
+    sp.add_argument("--images", default=None, help="folder the names of --list are relative to")
+    sp.add_argument("--list", default=None, help="ordered frames: 'name' or 'name MODEL W H PARAMS...' a line")
+    sp.add_argument("--video", default=None, help="a video file instead of --images/--list (OpenCV)")
+    sp.add_argument("--camera", default=None, help="'MODEL W H PARAMS...' (COLMAP intrinsics of the frames)")
+    sp.add_argument("--out", required=True, help="POSES.txt of the localized frames")
+    sp.add_argument("--json", default=None, help="STATS.json: shares of tracked/relocalized/lost frames, times")
+    sp.add_argument("--step", type=_positive_int, default=1, help="use every N-th frame")
+    sp.add_argument("--max-frames", type=_positive_int, default=None, help="stop after this many frames")
+    sp.set_defaults(func=cmd_track)
 
     sp = sub.add_parser("evaluate", help="compare a pose file with ground truth")
     sp.add_argument("poses")

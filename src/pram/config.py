@@ -177,6 +177,24 @@ class LocalizerConfig:
 
 
 @dataclass
+class TrackerConfig:
+    """Frame-to-frame tracking (pram.localization.tracker): the map points of the landmarks seen in the
+    last frame are projected with a constant-velocity prediction and matched by projection; a frame
+    whose tracked pose fails verification is relocalized with the full Algorithm 1 (LocalizerConfig)."""
+    # Match-by-projection rounds, as refine_radius_px: the first absorbs the prediction's error
+    # (constant velocity misses by a few to tens of pixels on hand-held video), the later ones tighten.
+    radius_px: tuple[float, ...] = (40.0, 20.0, 10.0)
+    descriptor_min_sim: float | None = None  # None: LocalizerConfig.refine_descriptor_min_sim
+    min_inliers: int | None = None  # None: LocalizerConfig.min_inliers (lambda_i)
+    # A tracked pose farther than this from the prediction is a tracking failure, not motion.
+    max_translation_m: float = 0.5
+    max_rotation_deg: float = 20.0
+    # Predict with the motion between the two previous frames when the last was tracked from the one
+    # before (a relocalized frame may follow a cut); otherwise, and with False, the last pose itself.
+    constant_velocity: bool = True
+
+
+@dataclass
 class BaselineConfig:
     """Hierarchical method (hloc-like): VLAD retrieval + 2D-2D matching + PnP (pram.baseline)."""
     num_retrieved: int = 20  # k, as in the paper
