@@ -186,6 +186,27 @@ def test_motion_check_refuses_a_jump(wall):
     assert "jumps" in out[1].reason and "jumps" in out[2].reason
 
 
+def test_look_alike_frame_at_the_prediction_is_not_tracked(wall):
+    """Keypoints exactly where the prediction projects the map points, with descriptors only alike
+    (cosine ~0.65, as repeated texture seen from elsewhere): any pose near the prediction collects
+    matches within the radius, so the descriptor test has to refuse them."""
+    from pram.config import TrackerConfig
+    m, rec, loc = wall
+    frames = sequence(m, rec, [-1.0, -0.95, -0.9], seed=60)
+    R2, t2 = predict_pose([(frames[1][1], frames[1][2]), (frames[2][1], frames[2][2])])
+    f, _ = frame_features(m, R2, t2, seed=61, num_distractors=0)
+    rng = np.random.default_rng(62)
+    alike = f.descriptors + rng.normal(size=f.descriptors.shape) * (1.15 / np.sqrt(64))
+    alike /= np.linalg.norm(alike, axis=1, keepdims=True)
+    sim = np.sum(alike * f.descriptors, 1)
+    assert 0.55 < np.median(sim) < 0.75
+    look_alike = Features(f.keypoints, f.scores, alike.astype(np.float32), (W, H))
+    for cfg, expected in ((TrackerConfig(), "lost"), (TrackerConfig(descriptor_min_sim=0.5), "tracked")):
+        tracker = Tracker(loc, cfg)
+        out = [tracker.track_features(x, CAM) for x in [frames[0][0], frames[1][0], frames[2][0], look_alike]]
+        assert [o.mode for o in out] == ["relocalized", "tracked", "tracked", expected], (cfg, out[-1].reason)
+
+
 def test_frame_without_keypoints_does_not_end_the_track(wall):
     m, rec, loc = wall
     frames = sequence(m, rec, np.linspace(-1.0, -0.2, 7), seed=80)

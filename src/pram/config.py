@@ -182,9 +182,14 @@ class TrackerConfig:
     last frame are projected with a constant-velocity prediction and matched by projection; a frame
     whose tracked pose fails verification is relocalized with the full Algorithm 1 (LocalizerConfig)."""
     # Match-by-projection rounds, as refine_radius_px: the first absorbs the prediction's error
-    # (constant velocity misses by a few to tens of pixels on hand-held video), the later ones tighten.
-    radius_px: tuple[float, ...] = (40.0, 20.0, 10.0)
-    descriptor_min_sim: float | None = None  # None: LocalizerConfig.refine_descriptor_min_sim
+    # (constant velocity misses by a few to tens of pixels on hand-held video), the second tightens.
+    radius_px: tuple[float, ...] = (40.0, 15.0)
+    # Cosine similarity a keypoint needs to its projected point's descriptor. Stricter than the
+    # refinement's 0.5: there the pose is already verified, here the matches are the verification, and
+    # a pose near the prediction collects matches within the radius by construction. Demo room, the
+    # first frame after a cut predicted from the frames before: matches by projection have median
+    # similarity 0.6-0.7 (0.93 at the true pose), and with 0.5 the tracker accepted a pose 170 deg off.
+    descriptor_min_sim: float | None = 0.8  # None: LocalizerConfig.refine_descriptor_min_sim
     min_inliers: int | None = None  # None: LocalizerConfig.min_inliers (lambda_i)
     # A tracked pose farther than this from the prediction is a tracking failure, not motion.
     max_translation_m: float = 0.5
