@@ -184,6 +184,9 @@ class TrackerConfig:
     # Match-by-projection rounds, as refine_radius_px: the first absorbs the prediction's error
     # (constant velocity misses by a few to tens of pixels on hand-held video), the second tightens.
     radius_px: tuple[float, ...] = (40.0, 15.0)
+    # The first round projects only (at most this many of) the previous frame's inlier points, when it
+    # was tracked: an intermediate pose needs no more, and the wide radius is the costly one.
+    max_seed_points: int = 300
     # Cosine similarity a keypoint needs to its projected point's descriptor. Stricter than the
     # refinement's 0.5: there the pose is already verified, here the matches are the verification, and
     # a pose near the prediction collects matches within the radius by construction. Demo room, the

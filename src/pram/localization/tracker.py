@@ -28,8 +28,8 @@ from ..datasets.layout import Camera, read_image
 from ..features.base import Features
 from ..geometry import pose_error, rotmat_to_qvec
 from .localizer import LocalizationResult, Localizer, check_camera, query_image
-from .pose import PoseEstimate
-from .refine import refine_with_covisible
+from .pose import PoseEstimate, estimate_pose
+from .refine import match_by_projection, refine_with_covisible
 
 logger = logging.getLogger("pram")
 
@@ -98,6 +98,7 @@ class Tracker:
         """Forget the track: the next frame is relocalized."""
         self._history: list[tuple[np.ndarray, np.ndarray]] = []  # poses of the last consecutive frames
         self._landmarks: tuple[int, ...] = ()  # landmarks whose points are projected into the next frame
+        self._seed_points = np.zeros(0, np.int64)  # last frame's inlier points (a subset), if it was tracked
 
     @property
     def is_tracking(self) -> bool:
@@ -183,12 +184,23 @@ class Tracker:
         """Pose by projection from the prediction; fills `frame` and returns "" on success, else why not."""
         loc, cfg, lcfg = self.localizer, self.cfg, self.localizer.cfg
         R_pred, t_pred = predict_pose(self._history, cfg.constant_velocity)
+        pose = PoseEstimate(R_pred, t_pred, np.zeros(0, bool))
+        radii = [float(r) for r in np.atleast_1d(cfg.radius_px)]
+        kps, desc = features.keypoints, features.descriptors
+        ransac = (lcfg.ransac_threshold_px, lcfg.min_matches, lcfg.ransac_max_iterations, lcfg.ransac_seed,
+                  lcfg.pose_backend)
+        seeds = self._seed_points
+        if len(seeds) and len(radii) > 1:
+            # the wide first round only needs enough points for an intermediate pose: last frame's inliers
+            kp, pt = match_by_projection(kps, desc, loc.xyz[seeds], loc.point_descriptors[seeds], R_pred, t_pred,
+                                         camera, radii[0], self.min_sim)
+            est = estimate_pose(kps[kp], loc.xyz[seeds[pt]], camera, *ransac)
+            if est is None:
+                return f"tracking found no pose ({len(kp)} matches by projection of last frame's inliers)"
+            pose, radii = est, radii[1:]
         pts = self._points(self._landmarks)
-        prior = PoseEstimate(R_pred, t_pred, np.zeros(0, bool))
-        ref = refine_with_covisible(features.keypoints, features.descriptors, loc.xyz[pts], loc.point_descriptors[pts],
-                                    prior, camera, cfg.radius_px, self.min_sim, lcfg.ransac_threshold_px,
-                                    lcfg.min_matches, lcfg.ransac_max_iterations, lcfg.ransac_seed,
-                                    lcfg.pose_backend)
+        ref = refine_with_covisible(kps, desc, loc.xyz[pts], loc.point_descriptors[pts], pose, camera, radii,
+                                    self.min_sim, *ransac)
         if ref.pose is None:
             return f"tracking found no pose ({ref.num_matches} matches by projection)"
         n_in = ref.pose.num_inliers
@@ -200,7 +212,7 @@ class Tracker:
         frame.mode, frame.R, frame.t = "tracked", ref.pose.R, ref.pose.t
         frame.num_inliers, frame.num_matches = n_in, ref.num_matches
         inlier_points = pts[ref.point_ids[ref.pose.inliers]]
-        self._accept(ref.pose.R, ref.pose.t, self._landmarks_seen(inlier_points))
+        self._accept(ref.pose.R, ref.pose.t, self._landmarks_seen(inlier_points), inlier_points)
         return ""
 
     def _landmarks_seen(self, point_ids: np.ndarray) -> tuple[int, ...]:
@@ -226,9 +238,15 @@ class Tracker:
         self._history = []
         self._accept(res.R, res.t, tuple(int(x) for x in self.localizer.covisible[res.landmark]))
 
-    def _accept(self, R: np.ndarray, t: np.ndarray, landmarks: tuple[int, ...]) -> None:
+    def _accept(self, R: np.ndarray, t: np.ndarray, landmarks: tuple[int, ...],
+                inlier_points: np.ndarray | None = None) -> None:
         self._history = (self._history + [(np.asarray(R, np.float64), np.asarray(t, np.float64).reshape(3))])[-2:]
         self._landmarks = landmarks
+        seeds = np.zeros(0, np.int64) if inlier_points is None else np.asarray(inlier_points, np.int64)
+        n = self.cfg.max_seed_points
+        if len(seeds) > n:  # evenly over the list (deterministic)
+            seeds = seeds[np.linspace(0, len(seeds) - 1, n).round().astype(np.int64)]
+        self._seed_points = seeds
 
 
 def tracking_stats(frames: list[TrackedFrame]) -> dict[str, Any]:
