@@ -22,7 +22,6 @@ within (25 cm, 2 deg) by the tracker too.
 from __future__ import annotations
 
 import argparse
-import json
 import platform
 import sys
 import time
@@ -35,7 +34,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT / "src") not in sys.path:
     sys.path.insert(0, str(ROOT / "src"))
 
-from pram.datasets.layout import Camera, Pose  # noqa: E402
+from pram.datasets.layout import Pose  # noqa: E402
 from pram.evaluation import pose_errors, pose_metrics  # noqa: E402
 
 
@@ -177,7 +176,7 @@ def demo_sequences(demo_work: Path, num_frames: int) -> list[Sequence]:
     gt = {n: p for (n, _, _), p in zip(fa + fb, a + b)}
     half = num_frames // 2
     return [Sequence(f"demo smooth path ({num_frames} frames)", fa, gt),
-            Sequence(f"demo cut (half a path -> the opposite side)", fa[:half] + fb[:num_frames - half], gt, cut=half)]
+            Sequence("demo cut (half a path -> the opposite side)", fa[:half] + fb[:num_frames - half], gt, cut=half)]
 
 
 # ----------------------------------------------------------------------------------------------

@@ -236,7 +236,7 @@ def test_unrecognizable_frame_is_lost_and_next_relocalizes(wall):
 
 def test_track_sequence_reads_images_and_checks_intrinsics(wall, tmp_path):
     from pram import PramError
-    m, rec, loc = wall
+    m, rec, _ = wall
     feats = sequence(m, rec, [0.0, 0.1], seed=95)
 
     class ListExtractor:  # gives the prepared features of the frames in order
@@ -322,6 +322,7 @@ def test_cli_tracks_a_video_end_to_end(capsys, tmp_path):
     import dataclasses
 
     import torch
+
     from pram.mapfile import compute_map_id, save_map
     from pram.recognition.model import Recognizer, recognizer_config, save_recognizer
     m = dataclasses.replace(wall_map(points_per_landmark=50, dim=128), feature_name="sift")
