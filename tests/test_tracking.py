@@ -342,3 +342,43 @@ def test_cli_tracks_a_video_end_to_end(capsys, tmp_path):
     s = json.loads(stats.read_text())
     assert s["num_frames"] == 2 and [f["name"] for f in s["frames"]] == ["frame_000000.png", "frame_000002.png"]
     assert s["lost_share"] == 1.0 and s["tracked_share"] == 0.0 and s["median_ms_per_frame"] > 0
+
+
+def test_tracking_benchmark_table_and_recovery(wall):
+    """benchmarks/tracking.py's comparison on the synthetic wall: both methods, shares, recovery."""
+    import importlib.util
+    import sys
+    from pathlib import Path
+
+    from pram.datasets.layout import Pose
+    spec = importlib.util.spec_from_file_location(
+        "bench_tracking", Path(__file__).resolve().parents[1] / "benchmarks" / "tracking.py")
+    bench = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = bench  # its dataclasses resolve their module
+    spec.loader.exec_module(bench)
+    m, rec, _ = wall
+    frames = sequence(m, rec, list(np.linspace(-3.0, -2.6, 5)) + list(np.linspace(2.0, 2.4, 5)), seed=120)
+    by_image = {}
+
+    class ImageExtractor:  # each frame's image is its index drawn in one pixel
+        name, descriptor_dim = "by-image", 64
+
+        def extract(self, image):
+            return by_image[int(image[0, 0, 0])]
+
+    loc = Localizer(m, rec, ImageExtractor(), NearestNeighborMatcher(ratio_test=0.9), LocalizerConfig())
+    items, gt = [], {}
+    for i, (f, R, t) in enumerate(frames):
+        img = np.zeros((H, W, 3), np.uint8)
+        img[0, 0, 0] = i
+        by_image[i] = f
+        items.append((f"f{i}", img, CAM))
+        gt[f"f{i}"] = Pose(R, t)
+    seq = bench.Sequence("wall with a cut", items, gt, cut=5)
+    rows = bench.summarize(seq, bench.run_sequence(loc, seq, {}))
+    assert rows["single"]["recall"]["0.05m_5deg"] == 1.0 and rows["tracker"]["recall"]["0.05m_5deg"] == 1.0
+    assert rows["tracker"]["tracked_share"] == 0.8 and rows["tracker"]["relocalized_share"] == 0.2
+    r = rows["recovery"]
+    assert r["first_single_localized"] == "f5" and r["tracker_localizes_it"] and r["tracker_mode_there"] == "relocalized"
+    md = bench.table([(seq.name, rows)])
+    assert "| wall with a cut | 10 | single image | 1.00 |" in md and "80 / 20 / 0 %" in md
