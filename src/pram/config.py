@@ -193,7 +193,15 @@ class TrackerConfig:
     # first frame after a cut predicted from the frames before: matches by projection have median
     # similarity 0.6-0.7 (0.93 at the true pose), and with 0.5 the tracker accepted a pose 170 deg off.
     descriptor_min_sim: float | None = 0.8  # None: LocalizerConfig.refine_descriptor_min_sim
+    # After verification, one more round at this radius with LocalizerConfig.refine_descriptor_min_sim
+    # (kept when it has at least as many inliers). 0: none. 7Scenes recall at (5 cm, 5 deg) with 15 px:
+    # queries in order 0.68 -> 0.64, dense run 1.00 -> 0.88, cut run 0.76 -> 0.82, at twice the time.
+    polish_radius_px: float = 0.0
     min_inliers: int | None = None  # None: LocalizerConfig.min_inliers (lambda_i)
+    # A tracked pose with fewer inliers than this share of the last frame's is checked by relocalizing
+    # (Algorithm 1 on the same features; the tracked pose is kept if that fails). 7Scenes, the frame
+    # after a 55-frame gap: tracked 27 cm / 5.5 deg off with 485 inliers after 896; Algorithm 1: 964.
+    min_inlier_ratio: float = 0.6
     # A tracked pose farther than this from the prediction is a tracking failure, not motion.
     max_translation_m: float = 0.5
     max_rotation_deg: float = 20.0

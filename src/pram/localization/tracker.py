@@ -99,6 +99,8 @@ class Tracker:
         self._history: list[tuple[np.ndarray, np.ndarray]] = []  # poses of the last consecutive frames
         self._landmarks: tuple[int, ...] = ()  # landmarks whose points are projected into the next frame
         self._seed_points = np.zeros(0, np.int64)  # last frame's inlier points (a subset), if it was tracked
+        self._last_inliers = 0
+        self._pending: tuple = ()
 
     @property
     def is_tracking(self) -> bool:
@@ -137,10 +139,18 @@ class Tracker:
                     tm["tracking"] = (time.perf_counter() - t0) * 1000
                 else:
                     why = "no previous pose"
-                if frame.mode != "tracked":
+                if frame.mode != "tracked" or why:
+                    # a tracked pose that lost many inliers is checked against Algorithm 1, and kept if
+                    # that fails
+                    kept = (frame.R, frame.t, frame.num_inliers, frame.num_matches, self._pending) \
+                        if frame.mode == "tracked" else None
                     t0 = time.perf_counter()
                     self._relocalize(features, camera, frame, why)
                     tm["relocalization"] = (time.perf_counter() - t0) * 1000
+                    if frame.mode == "lost" and kept is not None:
+                        frame.mode, frame.reason = "tracked", f"{why}; relocalization failed, kept"
+                        frame.R, frame.t, frame.num_inliers, frame.num_matches = kept[:4]
+                        self._accept(*kept[4])
         tm["total"] = (time.perf_counter() - t_start) * 1000
         logger.debug("%s: %s, %d inliers%s", name, frame.mode, frame.num_inliers,
                      f" ({frame.reason})" if frame.reason else "")
@@ -209,10 +219,20 @@ class Tracker:
         dt, dr = pose_error(ref.pose.R, ref.pose.t, R_pred, t_pred)
         if dt > cfg.max_translation_m or dr > cfg.max_rotation_deg:
             return f"tracked pose jumps {dt:.2f} m / {dr:.1f} deg from the prediction"
+        if cfg.polish_radius_px:
+            # the pose is verified: one more round with the refinement's looser descriptor test, as
+            # Algorithm 1's refinement does after its verification
+            pol = refine_with_covisible(kps, desc, loc.xyz[pts], loc.point_descriptors[pts], ref.pose, camera,
+                                        cfg.polish_radius_px, lcfg.refine_descriptor_min_sim, *ransac)
+            if pol.pose is not None and pol.pose.num_inliers >= n_in:
+                ref, n_in = pol, pol.pose.num_inliers
         frame.mode, frame.R, frame.t = "tracked", ref.pose.R, ref.pose.t
         frame.num_inliers, frame.num_matches = n_in, ref.num_matches
         inlier_points = pts[ref.point_ids[ref.pose.inliers]]
-        self._accept(ref.pose.R, ref.pose.t, self._landmarks_seen(inlier_points), inlier_points)
+        self._pending = (ref.pose.R, ref.pose.t, self._landmarks_seen(inlier_points), n_in, inlier_points)
+        if n_in < cfg.min_inlier_ratio * self._last_inliers:
+            return f"tracked inliers fell from {self._last_inliers} to {n_in}"
+        self._accept(*self._pending)
         return ""
 
     def _landmarks_seen(self, point_ids: np.ndarray) -> tuple[int, ...]:
@@ -236,12 +256,13 @@ class Tracker:
         frame.reason = why
         # the motion into a relocalized frame may be a cut, not one to extrapolate
         self._history = []
-        self._accept(res.R, res.t, tuple(int(x) for x in self.localizer.covisible[res.landmark]))
+        self._accept(res.R, res.t, tuple(int(x) for x in self.localizer.covisible[res.landmark]), res.num_inliers)
 
-    def _accept(self, R: np.ndarray, t: np.ndarray, landmarks: tuple[int, ...],
+    def _accept(self, R: np.ndarray, t: np.ndarray, landmarks: tuple[int, ...], num_inliers: int,
                 inlier_points: np.ndarray | None = None) -> None:
         self._history = (self._history + [(np.asarray(R, np.float64), np.asarray(t, np.float64).reshape(3))])[-2:]
         self._landmarks = landmarks
+        self._last_inliers = int(num_inliers)
         seeds = np.zeros(0, np.int64) if inlier_points is None else np.asarray(inlier_points, np.int64)
         n = self.cfg.max_seed_points
         if len(seeds) > n:  # evenly over the list (deterministic)
