@@ -207,6 +207,29 @@ def test_look_alike_frame_at_the_prediction_is_not_tracked(wall):
         assert [o.mode for o in out] == ["relocalized", "tracked", "tracked", expected], (cfg, out[-1].reason)
 
 
+def test_inlier_drop_is_checked_by_relocalization(wall):
+    m, rec, loc = wall
+    frames = sequence(m, rec, [0.5, 0.6, 0.7, 0.8], seed=100)
+    f3 = frames[3][0]
+    few = f3.subset(np.arange(0, len(f3), 3))  # a third of the keypoints: the tracked inliers fall
+    for known, mode, reason in ((True, "relocalized", "tracked inliers fell from"),
+                                (False, "tracked", "relocalization failed, kept")):
+        if known:
+            uv, _ = project_points(m.xyz, frames[3][1], frames[3][2], CAM)
+            near = np.linalg.norm(uv[None, :, :] - few.keypoints[:, None, :], axis=2)
+            lab = np.where(near.min(1) < 3.0, m.point_landmark[near.argmin(1)], 0)
+            rec.register(few, lab)
+        else:
+            rec.known.pop(few.keypoints.tobytes(), None)
+        tracker = Tracker(loc)
+        out = [tracker.track_features(f, CAM) for f in [frames[0][0], frames[1][0], frames[2][0], few]]
+        assert [o.mode for o in out] == ["relocalized", "tracked", "tracked", mode], [o.reason for o in out]
+        assert reason in out[3].reason and out[3].num_inliers < 0.6 * out[2].num_inliers
+        assert pose_error(out[3].R, out[3].t, frames[3][1], frames[3][2])[0] < 0.01
+        nxt = tracker.track_features(frames[3][0], CAM)  # the track goes on from the kept pose
+        assert nxt.mode == "tracked"
+
+
 def test_frame_without_keypoints_does_not_end_the_track(wall):
     m, rec, loc = wall
     frames = sequence(m, rec, np.linspace(-1.0, -0.2, 7), seed=80)

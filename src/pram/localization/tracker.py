@@ -144,6 +144,7 @@ class Tracker:
                     # that fails
                     kept = (frame.R, frame.t, frame.num_inliers, frame.num_matches, self._pending) \
                         if frame.mode == "tracked" else None
+                    frame.mode, frame.R, frame.t, frame.num_inliers, frame.num_matches = "lost", None, None, 0, 0
                     t0 = time.perf_counter()
                     self._relocalize(features, camera, frame, why)
                     tm["relocalization"] = (time.perf_counter() - t0) * 1000
