@@ -157,8 +157,7 @@ def cmd_demo(args) -> int:
 
 
 def cmd_track(args) -> int:
-    from .localization.sequence import (parse_camera, read_frame_list, track_to_files, video_frame_count,
-                                        video_frames)
+    from .localization.sequence import parse_camera, read_frame_list, track_to_files, video_frame_count, video_frames
     camera = parse_camera(args.camera) if args.camera else None
     if args.video:
         if args.images or args.list:
