@@ -402,6 +402,7 @@ def test_tracking_benchmark_table_and_recovery(wall):
     assert rows["single"]["recall"]["0.05m_5deg"] == 1.0 and rows["tracker"]["recall"]["0.05m_5deg"] == 1.0
     assert rows["tracker"]["tracked_share"] == 0.8 and rows["tracker"]["relocalized_share"] == 0.2
     r = rows["recovery"]
-    assert r["first_single_localized"] == "f5" and r["tracker_localizes_it"] and r["tracker_mode_there"] == "relocalized"
+    assert r["first_single_localized"] == "f5" and r["tracker_localizes_it"]
+    assert r["tracker_mode_there"] == "relocalized"
     md = bench.table([(seq.name, rows)])
     assert "| wall with a cut | 10 | single image | 1.00 |" in md and "80 / 20 / 0 %" in md
