@@ -201,6 +201,40 @@ class LocalizerConfig:
 
 
 @dataclass
+class TrackerConfig:
+    """Frame-to-frame tracking (pram.localization.tracker): the map points of the landmarks seen in the
+    last frame are projected with a constant-velocity prediction and matched by projection; a frame
+    whose tracked pose fails verification is relocalized with the full Algorithm 1 (LocalizerConfig)."""
+    # Match-by-projection rounds, as refine_radius_px: the first absorbs the prediction's error
+    # (constant velocity misses by a few to tens of pixels on hand-held video), the second tightens.
+    radius_px: tuple[float, ...] = (40.0, 15.0)
+    # The first round projects only (at most this many of) the previous frame's inlier points, when it
+    # was tracked: an intermediate pose needs no more, and the wide radius is the costly one.
+    max_seed_points: int = 300
+    # Cosine similarity a keypoint needs to its projected point's descriptor. Stricter than the
+    # refinement's 0.5: there the pose is already verified, here the matches are the verification, and
+    # a pose near the prediction collects matches within the radius by construction. Demo room, the
+    # first frame after a cut predicted from the frames before: matches by projection have median
+    # similarity 0.6-0.7 (0.93 at the true pose), and with 0.5 the tracker accepted a pose 170 deg off.
+    descriptor_min_sim: float | None = 0.8  # None: LocalizerConfig.refine_descriptor_min_sim
+    # After verification, one more round at this radius with LocalizerConfig.refine_descriptor_min_sim
+    # (kept when it has at least as many inliers). 0: none. 7Scenes recall at (5 cm, 5 deg) with 15 px:
+    # queries in order 0.68 -> 0.64, dense run 1.00 -> 0.88, cut run 0.76 -> 0.82, at twice the time.
+    polish_radius_px: float = 0.0
+    min_inliers: int | None = None  # None: LocalizerConfig.min_inliers (lambda_i)
+    # A tracked pose with fewer inliers than this share of the last frame's is checked by relocalizing
+    # (Algorithm 1 on the same features; the tracked pose is kept if that fails). 7Scenes, the frame
+    # after a 55-frame gap: tracked 27 cm / 5.5 deg off with 485 inliers after 896; Algorithm 1: 964.
+    min_inlier_ratio: float = 0.6
+    # A tracked pose farther than this from the prediction is a tracking failure, not motion.
+    max_translation_m: float = 0.5
+    max_rotation_deg: float = 20.0
+    # Predict with the motion between the two previous frames when the last was tracked from the one
+    # before (a relocalized frame may follow a cut); otherwise, and with False, the last pose itself.
+    constant_velocity: bool = True
+
+
+@dataclass
 class BaselineConfig:
     """Hierarchical method (hloc-like): VLAD retrieval + 2D-2D matching + PnP (pram.baseline)."""
     num_retrieved: int = 20  # k, as in the paper
