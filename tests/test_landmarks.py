@@ -330,3 +330,24 @@ def test_build_auto_and_bad_input(tmp_path):
     with pytest.raises(PramError):
         build_landmark_map({"s": rec}, tmp_path / "features.h5", tmp_path / "w",
                            LandmarkConfig(num_landmarks="many"), "x")
+
+
+def test_build_with_int8_descriptors_keeps_the_landmarks_and_shrinks_the_map(tmp_path):
+    rng = np.random.default_rng(5)
+    rec, feats = synthetic_scene(tmp_path, rng, prefix="a/", dim=64)
+    write_features(tmp_path / "features.h5", feats)
+    stats = {}
+    for enc in ("float16", "int8"):
+        cfg = LandmarkConfig(num_landmarks=4, descriptor_encoding=enc)
+        stats[enc] = build_landmark_map({"a": rec}, tmp_path / "features.h5", tmp_path / enc, cfg, "synthetic")
+    f16, i8 = stats["float16"], stats["int8"]
+    assert i8["descriptor_encoding"] == "int8" and f16["descriptor_encoding"] == "float16"
+    assert i8["landmarks_id"] == f16["landmarks_id"] and i8["map_id"] != f16["map_id"]
+    assert i8["points3d_kept"] == f16["points3d_kept"]
+    assert i8["descriptor_bytes"] < 0.51 * f16["descriptor_bytes"]
+    assert i8["map_bytes"] == (tmp_path / "int8" / "map.h5").stat().st_size < f16["map_bytes"]
+    m8, m16 = load_map(tmp_path / "int8" / "map.h5"), load_map(tmp_path / "float16" / "map.h5")
+    assert m8.descriptor_encoding == "int8" and m8.descriptors.dtype == np.float32
+    # half an int8 step of the largest value (plus float16 rounding on the other side)
+    err = np.abs(m8.descriptors - m16.descriptors.astype(np.float32))
+    assert np.all(err <= np.abs(m16.descriptors).max(0).astype(np.float32) / 254 * 1.1 + 4e-3)

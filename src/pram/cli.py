@@ -29,6 +29,8 @@ def _config(args, datasets=None):
             if v < 1:
                 raise PramError("--landmarks must be at least 1")
         over.setdefault("landmarks", {})["num_landmarks"] = v
+    if getattr(args, "descriptors", None):
+        over.setdefault("landmarks", {})["descriptor_encoding"] = args.descriptors
     return cfg.updated(over) if over else cfg
 
 
@@ -181,12 +183,17 @@ def build_parser() -> argparse.ArgumentParser:
                         help="dataset preset (7scenes, 12scenes, cambridge, aachen, indoor); "
                              "default: from the dataset's pram.json")
 
+    def descriptors(sp):
+        sp.add_argument("--descriptors", choices=["float16", "int8", "pq"], default=None,
+                        help="how the map stores point descriptors (default: LandmarkConfig.descriptor_encoding)")
+
     sp = sub.add_parser("map", help="build the landmark map of one or more datasets")
     sp.add_argument("datasets", nargs="+")
     sp.add_argument("--out", required=True)
     feats(sp)
     preset(sp)
     sp.add_argument("--landmarks", default=None, help="landmarks per scene: a number or 'auto'")
+    descriptors(sp)
     sp.set_defaults(func=cmd_map)
 
     sp = sub.add_parser("train", help="train the landmark recognizer of a map")

@@ -70,6 +70,10 @@ class LandmarkConfig:
     prune_min_vrf_coverage: float = 0.5
     prune_max_radius_px: float = 25.0  # the paper's lambda_o
     descriptor_dim: int | None = None  # None: full dimension; fewer: truncated (ablation); 0: none
+    # How map.h5 stores the point descriptors (pram.quantization): float16 | int8 (per-dimension scale) |
+    # pq (product quantization trained on the map's descriptors, descriptor_pq_subvectors bytes a point).
+    descriptor_encoding: str = "float16"
+    descriptor_pq_subvectors: int = 16
     # "auto" (docs/landmarks.md): the finest landmark count for which nearly every reference image
     # still sees >= auto_min_support points of a single landmark (enough for lambda_i PnP inliers).
     auto_min_support: int = 256

@@ -5,8 +5,11 @@ Landmark labels are 1..num_landmarks (0 means "no 3D point" for the recognizer);
 
 On disk (HDF5, attrs `format` = "pram-landmark-map", `version`, `map_id`, `checksum`): points are stored
 grouped by landmark, so a per-point label is not stored, only `landmark_offsets` (L + 1); xyz as
-float32 (sub-millimetre at kilometre scale), descriptors float16. `load_map` returns the points in
-that grouped order with float64 xyz. The checksum (SHA-1 of the stored arrays) catches damaged files.
+float32 (sub-millimetre at kilometre scale), descriptors in the map's `descriptor_encoding`
+(pram.quantization: float16, or int8 / product-quantized codes with their per-map scale / codebooks;
+float16 maps are version 1, the others version 2). `load_map` returns the points in that grouped order
+with float64 xyz and the descriptors decoded (float16 as stored, else float32). The checksum (SHA-1 of
+the stored arrays, codes included) catches damaged files; the map id is a hash of the same stored form.
 """
 from __future__ import annotations
 
@@ -21,9 +24,11 @@ import numpy as np
 
 from . import PramError
 from .io_utils import atomic_path
+from .quantization import EXTRA_DATASETS, check_encoding, decode_descriptors, encode_descriptors
 
 MAP_FORMAT = "pram-landmark-map"
-MAP_VERSION = 1
+MAP_VERSION = 2  # written for quantized descriptors; float16 maps keep version 1 (older pram reads them)
+READABLE_VERSIONS = (1, 2)
 VRF_PARAMS = 8  # camera params zero padded to this length
 
 # Bytes a hierarchical (retrieval + 2D-2D matching) map holds per item, counted as hloc stores it:
@@ -47,7 +52,7 @@ class LandmarkMap:
     scene_names: list[str]  # one per scene of a multi-scene map
     # 3D points
     xyz: np.ndarray  # (P, 3) float64
-    descriptors: np.ndarray  # (P, descriptor_dim) float16
+    descriptors: np.ndarray  # (P, descriptor_dim) float16, or float32 decoded from int8 / pq codes
     point_landmark: np.ndarray  # (P,) int32, label 1..L
     # landmarks, index l-1 for label l
     landmark_scene: np.ndarray  # (L,) int32, index into scene_names
@@ -63,6 +68,10 @@ class LandmarkMap:
     # labelled reference point. Maps that differ only in pruning or stored descriptors share it, so they
     # share a recognizer. Empty: the map_id stands in.
     landmarks_id: str = ""
+    descriptor_encoding: str = "float16"  # how map.h5 stores the descriptors (pram.quantization)
+    # the stored arrays of the descriptors (codes + scale / codebooks, in this map's point order), set by
+    # encode_map_descriptors and load_map; None: encoded from `descriptors` when saved
+    descriptor_store: dict | None = field(default=None, repr=False)
 
     @property
     def recognizer_key(self) -> str:
@@ -96,6 +105,42 @@ _DATASETS = ("xyz", "descriptors", "landmark_offsets", "landmark_scene", "vrf_ca
              "vrf_camera_params", "vrf_qvec", "vrf_tvec", "covisibility", "vrf_image_names")
 
 
+def encode_map_descriptors(m: LandmarkMap, encoding: str, source: np.ndarray | None = None,
+                           pq_subvectors: int = 16, seed: int = 0) -> LandmarkMap:
+    """Encode the map's descriptors (or `source`, e.g. the float32 ones they came from) for storage and
+    replace `m.descriptors` by what a reader of the file decodes, so matching before and after a save
+    sees the same values. Sets the map id to the one of the stored form."""
+    check_encoding(encoding)
+    src = np.asarray(m.descriptors if source is None else source, np.float32).reshape(len(m.xyz), -1)
+    m.descriptor_encoding = encoding
+    m.descriptor_store = encode_descriptors(src, encoding, pq_subvectors, seed)
+    m.descriptors = decode_descriptors(m.descriptor_store, encoding, src.shape[1])
+    m.map_id = compute_map_id(m)
+    return m
+
+
+def _datasets(encoding: str) -> tuple[str, ...]:
+    return _DATASETS + EXTRA_DATASETS[check_encoding(encoding)]
+
+
+def _stored_descriptors(m: LandmarkMap, order: np.ndarray) -> dict[str, np.ndarray]:
+    store = m.descriptor_store
+    if store is not None:  # refuse a store that no longer decodes to the map's descriptors (edited since)
+        dim = np.asarray(m.descriptors).reshape(len(m.xyz), -1).shape[1]
+        decoded = decode_descriptors(store, m.descriptor_encoding, dim)
+        if decoded.shape != (len(m.xyz), dim) or not np.array_equal(
+                decoded, np.asarray(m.descriptors).reshape(len(m.xyz), -1).astype(decoded.dtype)):
+            store = None
+    if store is None:
+        store = encode_descriptors(np.asarray(m.descriptors, np.float32).reshape(len(m.xyz), -1),
+                                   m.descriptor_encoding)
+    out = {k: np.asarray(v) for k, v in store.items()}
+    if len(out["descriptors"]) != len(m.xyz):
+        raise PramError(f"the map stores {len(out['descriptors'])} descriptors for {len(m.xyz)} points")
+    out["descriptors"] = out["descriptors"][order]
+    return out
+
+
 def _stored_arrays(m: LandmarkMap) -> dict[str, np.ndarray]:
     order = np.argsort(m.point_landmark, kind="stable")
     labels = np.asarray(m.point_landmark)[order]
@@ -105,7 +150,7 @@ def _stored_arrays(m: LandmarkMap) -> dict[str, np.ndarray]:
     counts = np.bincount(labels, minlength=L + 1)[1:L + 1]
     return {
         "xyz": np.asarray(m.xyz, dtype=np.float32)[order],
-        "descriptors": np.asarray(m.descriptors, dtype=np.float16).reshape(len(m.xyz), -1)[order],
+        **_stored_descriptors(m, order),
         "landmark_offsets": np.concatenate([[0], np.cumsum(counts)]).astype(np.int64),
         "landmark_scene": np.asarray(m.landmark_scene, dtype=np.int32),
         "vrf_camera_model": np.asarray([s.encode() for s in m.vrf_camera_model], dtype="S32"),
@@ -119,9 +164,11 @@ def _stored_arrays(m: LandmarkMap) -> dict[str, np.ndarray]:
     }
 
 
-def _checksum(arrays: dict[str, np.ndarray]) -> str:
+def _checksum(arrays: dict[str, np.ndarray], encoding: str = "float16") -> str:
     h = hashlib.sha1()
-    for k in _DATASETS:
+    if encoding != "float16":  # float16 maps keep the checksum (and id) they had before encodings
+        h.update(f"descriptor_encoding={encoding}".encode())
+    for k in _datasets(encoding):
         a = arrays[k]
         h.update(k.encode())
         if a.dtype.kind == "O":
@@ -135,7 +182,7 @@ def _checksum(arrays: dict[str, np.ndarray]) -> str:
 
 def compute_map_id(m: LandmarkMap) -> str:
     """Content hash (16 hex digits) of what the map file stores."""
-    return _checksum(_stored_arrays(m))[:16]
+    return _checksum(_stored_arrays(m), m.descriptor_encoding)[:16]
 
 
 def compute_landmarks_id(feature_name: str, scene_labels: dict[str, tuple[np.ndarray, np.ndarray]]) -> str:
@@ -157,15 +204,16 @@ def save_map(m: LandmarkMap, path: Path | str) -> Path:
     with atomic_path(path) as tmp:
         with h5py.File(tmp, "w") as f:
             f.attrs["format"] = MAP_FORMAT
-            f.attrs["version"] = MAP_VERSION
+            f.attrs["version"] = 1 if m.descriptor_encoding == "float16" else MAP_VERSION
+            f.attrs["descriptor_encoding"] = m.descriptor_encoding
             f.attrs["map_id"] = m.map_id
             f.attrs["landmarks_id"] = m.landmarks_id
             f.attrs["feature_name"] = m.feature_name
             f.attrs["descriptor_dim"] = int(m.descriptor_dim)
             f.attrs["scene_names"] = json.dumps(list(m.scene_names))
             f.attrs["config"] = json.dumps(m.config, default=str)
-            f.attrs["checksum"] = _checksum(arrays)
-            for k in _DATASETS:
+            f.attrs["checksum"] = _checksum(arrays, m.descriptor_encoding)
+            for k in _datasets(m.descriptor_encoding):
                 f.create_dataset(k, data=arrays[k])
     return path
 
@@ -187,20 +235,26 @@ def load_map(path: Path | str) -> LandmarkMap:
             raise PramError(f"{path} is not a pram landmark map (format attribute {fmt!r}, "
                             f"expected {MAP_FORMAT!r})")
         version = int(f.attrs.get("version", -1))
-        if version != MAP_VERSION:
-            raise PramError(f"{path} has map format version {version}; this pram reads version {MAP_VERSION}: "
-                            "rebuild it with `pram map`")
-        missing = [k for k in _DATASETS if k not in f]
+        if version not in READABLE_VERSIONS:
+            raise PramError(f"{path} has map format version {version}; this pram reads versions "
+                            f"{', '.join(map(str, READABLE_VERSIONS))}: rebuild it with `pram map`")
+        encoding = f.attrs.get("descriptor_encoding", "float16")
+        encoding = encoding.decode() if isinstance(encoding, bytes) else str(encoding)
+        try:
+            check_encoding(encoding)
+        except PramError as e:
+            raise PramError(f"{path}: {e} (a newer pram wrote it?)") from None
+        missing = [k for k in _datasets(encoding) if k not in f]
         if missing:
             raise PramError(f"{path} is an incomplete pram map (missing {', '.join(missing)})")
         try:
-            arrays = {k: f[k][()] for k in _DATASETS}
+            arrays = {k: f[k][()] for k in _datasets(encoding)}
             attrs = {k: f.attrs[k] for k in ("map_id", "feature_name", "descriptor_dim", "scene_names", "config",
                                              "checksum")}
             landmarks_id = f.attrs.get("landmarks_id", "")
         except (OSError, KeyError, ValueError) as e:
             raise PramError(f"{path} is a damaged pram map ({e})") from None
-    if _checksum(arrays) != attrs["checksum"]:
+    if _checksum(arrays, encoding) != attrs["checksum"]:
         raise PramError(f"{path} is a damaged pram map (checksum mismatch)")
     off = arrays["landmark_offsets"]
     L = len(arrays["landmark_scene"])
@@ -209,16 +263,25 @@ def load_map(path: Path | str) -> LandmarkMap:
         raise PramError(f"{path} is an inconsistent pram map (landmark offsets do not match {P} points)")
     labels = np.repeat(np.arange(1, L + 1, dtype=np.int32), np.diff(off))
     names = [s.decode() if isinstance(s, bytes) else str(s) for s in arrays["vrf_image_names"]]
+    dim = int(attrs["descriptor_dim"])
+    store = {k: arrays[k] for k in ("descriptors",) + EXTRA_DATASETS[encoding]}
+    if len(store["descriptors"]) != P:
+        raise PramError(f"{path} is an inconsistent pram map ({len(store['descriptors'])} descriptors for {P} points)")
+    try:
+        descriptors = decode_descriptors(store, encoding, dim)
+    except PramError as e:
+        raise PramError(f"{path} is an inconsistent pram map ({e})") from None
     return LandmarkMap(
         map_id=str(attrs["map_id"]), feature_name=str(attrs["feature_name"]),
-        descriptor_dim=int(attrs["descriptor_dim"]), scene_names=list(json.loads(attrs["scene_names"])),
-        xyz=arrays["xyz"].astype(np.float64), descriptors=arrays["descriptors"].astype(np.float16),
+        descriptor_dim=dim, scene_names=list(json.loads(attrs["scene_names"])),
+        xyz=arrays["xyz"].astype(np.float64), descriptors=descriptors,
         point_landmark=labels, landmark_scene=arrays["landmark_scene"].astype(np.int32),
         vrf_camera_model=[s.decode() for s in arrays["vrf_camera_model"]],
         vrf_camera_size=arrays["vrf_camera_size"], vrf_camera_params=arrays["vrf_camera_params"],
         vrf_qvec=arrays["vrf_qvec"], vrf_tvec=arrays["vrf_tvec"], covisibility=arrays["covisibility"],
         config=json.loads(attrs["config"]), vrf_image_names=names,
-        landmarks_id=landmarks_id.decode() if isinstance(landmarks_id, bytes) else str(landmarks_id))
+        landmarks_id=landmarks_id.decode() if isinstance(landmarks_id, bytes) else str(landmarks_id),
+        descriptor_encoding=encoding, descriptor_store=store)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -229,7 +292,8 @@ def map_summary(m: LandmarkMap) -> dict:
     """Counts of a map: landmarks, VRFs, points, points per landmark."""
     per = np.bincount(m.point_landmark, minlength=m.num_landmarks + 1)[1:]
     return {"landmarks": m.num_landmarks, "vrfs": int(len(m.vrf_qvec)), "points3d": m.num_points,
-            "descriptor_dim": m.descriptor_dim, "scenes": len(m.scene_names),
+            "descriptor_dim": m.descriptor_dim, "descriptor_encoding": m.descriptor_encoding,
+            "scenes": len(m.scene_names),
             "points_per_landmark_min": int(per.min()) if len(per) else 0,
             "points_per_landmark_median": float(np.median(per)) if len(per) else 0.0,
             "points_per_landmark_max": int(per.max()) if len(per) else 0}

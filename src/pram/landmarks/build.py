@@ -21,7 +21,8 @@ from .. import PramError
 from ..config import LandmarkConfig
 from ..geometry import rotmat_to_qvec
 from ..io_utils import atomic_path, write_json
-from ..mapfile import VRF_PARAMS, LandmarkMap, compute_landmarks_id, compute_map_id, hierarchical_map_bytes, map_file_bytes, save_map
+from ..mapfile import (VRF_PARAMS, LandmarkMap, compute_landmarks_id, encode_map_descriptors, hierarchical_map_bytes,
+                       map_file_bytes, save_map)
 from .cluster import choose_num_landmarks, cluster_points, image_support
 from .covisibility import covisibility
 from .descriptors import point_descriptors, reduce_dimension
@@ -252,16 +253,18 @@ def build_landmark_map(models: dict[str, pycolmap.Reconstruction], features_path
             vrf_names.append(r["sd"].image_names[v])
         offset += K
     dim = desc[0].shape[1]
+    desc_all = np.concatenate(desc)
     cfg_dict = dataclasses.asdict(cfg)
     cfg_dict["landmarks_per_scene"] = {r["scene"]: r["num_landmarks"] for r in results}
     m = LandmarkMap(
         map_id="", feature_name=feature_name, descriptor_dim=dim, scene_names=scenes,
-        xyz=np.concatenate(xyz), descriptors=np.concatenate(desc).astype(np.float16),
+        xyz=np.concatenate(xyz), descriptors=desc_all.astype(np.float16),
         point_landmark=np.concatenate(plab).astype(np.int32), landmark_scene=np.concatenate(lscene),
         vrf_camera_model=vrf_model, vrf_camera_size=np.asarray(vrf_size, np.int32),
         vrf_camera_params=np.asarray(vrf_params), vrf_qvec=np.asarray(vrf_q), vrf_tvec=np.asarray(vrf_t),
         covisibility=np.concatenate(covis), config=cfg_dict, vrf_image_names=vrf_names)
-    m.map_id = compute_map_id(m)
+    # quantized from the float32 medoids; matching uses what the file decodes to
+    encode_map_descriptors(m, cfg.descriptor_encoding, desc_all, cfg.descriptor_pq_subvectors, cfg.seed)
     m.landmarks_id = compute_landmarks_id(feature_name, {
         r["scene"]: (r["sd"].point_ids[r["fidx"]], r["labels"] + 1 + r["offset"]) for r in results})
     work.mkdir(parents=True, exist_ok=True)
@@ -289,6 +292,12 @@ def _write_point_labels(path: Path, results: list[dict]) -> None:
                 g.create_dataset("point3D_ids", data=r["sd"].point_ids[r["fidx"]].astype(np.int64))
                 g.create_dataset("labels", data=(r["labels"] + 1 + r["offset"]).astype(np.int32))
                 g.create_dataset("kept", data=r["kept"])
+
+
+def _descriptor_bytes(m: LandmarkMap) -> int:
+    """Bytes of the stored descriptor arrays (codes + scale / codebooks) inside map.h5."""
+    store = m.descriptor_store or {"descriptors": np.asarray(m.descriptors, np.float16)}
+    return int(sum(np.asarray(v).nbytes for v in store.values()))
 
 
 def _stats(m: LandmarkMap, results: list[dict], map_path: Path, full_dim: int, num_keypoints: int) -> dict:
@@ -330,5 +339,6 @@ def _stats(m: LandmarkMap, results: list[dict], map_path: Path, full_dim: int, n
         "vrf_coverage_kept_min": min(float(r["cov_k"].min()) for r in results),
         "vrf_in_view_kept_min": min(float(r["in_view_k"].min()) for r in results),
         "map_id": m.map_id, "landmarks_id": m.landmarks_id, "feature_name": m.feature_name, "descriptor_dim": m.descriptor_dim,
+        "descriptor_encoding": m.descriptor_encoding, "descriptor_bytes": _descriptor_bytes(m),
         "reference_images": n_img, "scenes": per_scene,
     }

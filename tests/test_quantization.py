@@ -1,0 +1,154 @@
+"""Quantized map descriptors: int8 / product quantization round trips, map files of each encoding,
+the recognizer key across encodings, localization on an int8 map."""
+from __future__ import annotations
+
+import dataclasses
+
+import h5py
+import numpy as np
+import pytest
+
+from pram import PramError
+from pram.mapfile import compute_map_id, encode_map_descriptors, load_map, save_map
+from pram.quantization import (decode_descriptors, decode_int8, decode_pq, encode_descriptors, encode_int8,
+                               encode_pq)
+from test_localization import CAM, make_localizer, one_hot_probs, query_pose, synthetic_map, synthetic_query
+from test_mapfile import make_map
+
+
+def unit_rows(rng, n, d):
+    x = rng.normal(size=(n, d)).astype(np.float32)
+    return x / np.linalg.norm(x, axis=1, keepdims=True)
+
+
+def test_int8_error_is_at_most_half_a_step_per_dimension():
+    rng = np.random.default_rng(0)
+    x = unit_rows(rng, 2000, 64)
+    x[:, 5] *= 10  # dimensions of very different ranges each get their own scale
+    x[:, 7] = 0  # a dimension that is zero everywhere
+    codes, scale = encode_int8(x)
+    assert codes.dtype == np.int8 and scale.shape == (64,) and np.all(scale > 0)
+    assert np.abs(codes).max() == 127
+    err = np.abs(decode_int8(codes, scale) - x)
+    assert np.all(err <= scale[None, :] / 2 + 1e-7)
+    assert np.all(decode_int8(codes, scale)[:, 7] == 0)
+    assert scale[5] > 5 * np.median(scale)
+
+
+def test_pq_is_exact_when_every_point_can_have_its_centroid_and_close_otherwise():
+    rng = np.random.default_rng(1)
+    few = unit_rows(rng, 200, 64)  # fewer points than 256 centroids: each sub-vector keeps its own
+    codes, cb = encode_pq(few, 16)
+    assert codes.shape == (200, 16) and codes.dtype == np.uint8 and cb.shape == (16, 200, 4)
+    assert cb.dtype == np.float16
+    np.testing.assert_allclose(decode_pq(codes, cb), few, atol=2e-3)  # float16 codebooks
+
+    x = unit_rows(rng, 3000, 64)
+    codes, cb = encode_pq(x, 16, seed=0)
+    rec = decode_pq(codes, cb)
+    # trained on the data: far better than a sub-vector's mean, and deterministic for a seed
+    rel = np.linalg.norm(rec - x, axis=1).mean()
+    assert rel < 0.6 * np.linalg.norm(x - x.mean(0), axis=1).mean()
+    assert np.array_equal(encode_pq(x, 16, seed=0)[0], codes)
+    with pytest.raises(PramError, match="divides"):
+        encode_pq(x, 10)
+    with pytest.raises(PramError, match="codebooks"):
+        decode_pq(codes[:, :8], cb)
+
+
+def test_encode_decode_dispatch_and_no_descriptors():
+    rng = np.random.default_rng(2)
+    x = unit_rows(rng, 300, 32)
+    assert encode_descriptors(x, "float16")["descriptors"].dtype == np.float16
+    st = encode_descriptors(x, "int8")
+    assert set(st) == {"descriptors", "descriptor_scale"}
+    assert decode_descriptors(st, "int8", 32).dtype == np.float32
+    st = encode_descriptors(x, "pq", pq_subvectors=8)
+    assert set(st) == {"descriptors", "descriptor_codebooks"} and st["descriptors"].shape == (300, 8)
+    for enc in ("float16", "int8", "pq"):
+        empty = encode_descriptors(np.zeros((10, 0)), enc)
+        assert decode_descriptors(empty, enc, 0).shape == (10, 0)
+    with pytest.raises(PramError, match="unknown descriptor encoding"):
+        encode_descriptors(x, "int4")
+
+
+@pytest.mark.parametrize("encoding", ["float16", "int8", "pq"])
+def test_map_save_load_each_encoding(tmp_path, encoding):
+    rng = np.random.default_rng(3)
+    m = make_map(rng, P=600, D=64)
+    m.descriptors = unit_rows(rng, 600, 64).astype(np.float16)
+    m.landmarks_id = "abc"
+    encode_map_descriptors(m, encoding)
+    path = save_map(m, tmp_path / "map.h5")
+    r = load_map(path)
+    assert r.descriptor_encoding == encoding and r.map_id == m.map_id
+    # what the localizer matches on is exactly what the builder saw after encoding
+    assert np.array_equal(np.asarray(r.descriptors, np.float32), np.asarray(m.descriptors, np.float32)[
+        np.argsort(m.point_landmark, kind="stable")])
+    assert compute_map_id(r) == r.map_id  # the id is a function of the stored (encoded) form
+    with h5py.File(path) as f:
+        assert f.attrs["version"] == (1 if encoding == "float16" else 2)
+        assert f["descriptors"].dtype == {"float16": np.float16, "int8": np.int8, "pq": np.uint8}[encoding]
+    # re-saving the loaded map keeps the codes (no re-training of the codebooks)
+    save_map(r, tmp_path / "again.h5")
+    assert load_map(tmp_path / "again.h5").map_id == m.map_id
+
+
+def test_encodings_change_the_map_id_and_size_but_not_the_recognizer_key(tmp_path):
+    rng = np.random.default_rng(4)
+    base = make_map(rng, P=3000, D=64)
+    base.descriptors = unit_rows(rng, 3000, 64).astype(np.float16)
+    base.landmarks_id = "landmarks-key"
+    legacy_id = compute_map_id(base)
+    maps, sizes = {}, {}
+    for enc in ("float16", "int8", "pq"):
+        m = encode_map_descriptors(dataclasses.replace(base), enc)
+        save_map(m, tmp_path / f"{enc}.h5")
+        maps[enc] = load_map(tmp_path / f"{enc}.h5")
+        sizes[enc] = (tmp_path / f"{enc}.h5").stat().st_size
+    assert maps["float16"].map_id == legacy_id  # float16 maps keep the id they had before encodings
+    assert len({m.map_id for m in maps.values()}) == 3
+    assert {m.recognizer_key for m in maps.values()} == {"landmarks-key"}
+    assert sizes["pq"] < sizes["int8"] < sizes["float16"]
+    assert sizes["float16"] - sizes["int8"] >= 0.9 * 3000 * 64  # one byte a dimension saved
+
+
+def test_damaged_codes_and_stale_store(tmp_path):
+    rng = np.random.default_rng(5)
+    m = make_map(rng, P=300, D=32)
+    encode_map_descriptors(m, "int8")
+    path = save_map(m, tmp_path / "map.h5")
+    with h5py.File(path, "a") as f:
+        f["descriptor_scale"][0] = 5.0
+    with pytest.raises(PramError, match="checksum"):
+        load_map(path)
+    with h5py.File(path, "a") as f:
+        del f["descriptor_scale"]
+    with pytest.raises(PramError, match="missing descriptor_scale"):
+        load_map(path)
+    with h5py.File(path, "a") as f:
+        f.attrs["descriptor_encoding"] = "int3"
+    with pytest.raises(PramError, match="unknown descriptor encoding"):
+        load_map(path)
+    # descriptors edited after encoding: saved from the edited values, not the stale codes
+    m.descriptors = np.zeros_like(m.descriptors)
+    m.map_id = compute_map_id(m)
+    r = load_map(save_map(m, tmp_path / "edited.h5"))
+    assert np.all(r.descriptors == 0) and r.map_id == m.map_id
+
+
+def test_localizer_on_an_int8_map_matches_the_float16_one():
+    m16 = synthetic_map()
+    R, t = query_pose()
+    feats, labels = synthetic_query(m16, R, t)
+    prob = one_hot_probs(labels, m16.num_landmarks)
+    m8 = encode_map_descriptors(dataclasses.replace(m16), "int8")
+    assert m8.descriptors.dtype == np.float32
+    results = {}
+    for name, m in (("float16", m16), ("int8", m8)):
+        r = make_localizer(m, feats, prob).localize_features(feats, CAM)
+        assert r.success, (name, r.reason)
+        dt = np.linalg.norm(-r.R.T @ r.t + R.T @ t)
+        assert dt < 0.02, name
+        results[name] = r
+    assert abs(results["int8"].num_inliers - results["float16"].num_inliers) <= 0.05 * results["float16"].num_inliers
