@@ -203,7 +203,7 @@ def test_localizer_recovers_pose(scene):
     assert dt < 0.01 and dr < 0.1, (dt, dr)
     assert r.num_inliers >= 64 and r.landmark in range(1, 5) and r.scene == "synth"
     assert r.candidates_tried == 1 and r.refined and r.num_inliers >= r.initial_inliers
-    assert set(r.timings_ms) == {"features", "recognition", "matching", "pose", "refinement", "total"}
+    assert set(r.timings_ms) == {"features", "recognition", "ranking", "matching", "pose", "refinement", "total"}
     assert r.timings_ms["total"] >= r.timings_ms["matching"] + r.timings_ms["pose"]
     np.testing.assert_allclose(np.abs(r.qvec), np.abs(rotmat_to_qvec(R)), atol=1e-3)
 

@@ -32,11 +32,11 @@ from ..features.base import Features
 from ..geometry import rotmat_to_qvec
 from .matching import LandmarkMatcher, landmark_views
 from .pose import PoseEstimate, estimate_pose
-from .refine import covisible_landmarks, refine_with_covisible, refine_with_matcher
+from .refine import covisible_landmarks, refine_with_covisible, refine_with_matcher, unit_rows
 
 logger = logging.getLogger("pram")
 
-STAGES = ("features", "recognition", "matching", "pose", "refinement", "total")
+STAGES = ("features", "recognition", "ranking", "matching", "pose", "refinement", "total")
 
 
 @dataclass
@@ -133,6 +133,7 @@ class Localizer:
         self.covisible = {lab: covisible_landmarks(map.covisibility, lab) for lab in range(1, L + 1)}
         self.xyz = np.asarray(map.xyz, np.float64)
         self.point_descriptors = np.asarray(map.descriptors, np.float32).reshape(map.num_points, -1)
+        self.point_descriptors_unit = unit_rows(self.point_descriptors)  # for the refinement, once per map
         self._matchers: dict[int, LandmarkMatcher] = {}
         if extractor is not None:  # refuse an impossible descriptor setup before the first query
             self._landmark_matcher(int(extractor.descriptor_dim))
@@ -204,6 +205,7 @@ class Localizer:
             raise PramError(f"the recognizer returned probabilities of shape {prob.shape}, expected "
                             f"({len(query)}, {self.map.num_landmarks + 1}) for this map")
 
+        t_rank = time.perf_counter()
         min_kpts = cfg.min_candidate_keypoints if cfg.min_candidate_keypoints is not None else cfg.min_inliers
         min_kpts = max(min_kpts, cfg.min_matches, 1)
         # with widened matching the candidate's own count is not the one that limits it
@@ -221,6 +223,7 @@ class Localizer:
         if cfg.match_covisible_keypoints:
             ranked = [lab for lab in ranked if len(query_sets[lab]) >= min_kpts][: cfg.num_candidates]
         res.candidates = ranked
+        tm["ranking"] = (time.perf_counter() - t_rank) * 1000
         if not ranked:
             return done(f"no landmark predicted for at least {min_kpts} keypoints")
 
@@ -266,10 +269,10 @@ class Localizer:
                                           cfg.ransac_max_iterations, cfg.ransac_seed, cfg.pose_backend)
             else:
                 ref = refine_with_covisible(query.keypoints[ref_kp], query.descriptors[ref_kp], self.xyz[pts],
-                                            self.point_descriptors[pts], est, camera, cfg.refine_radius_px,
+                                            self.point_descriptors_unit[pts], est, camera, cfg.refine_radius_px,
                                             cfg.refine_descriptor_min_sim, cfg.ransac_threshold_px,
                                             cfg.min_matches, cfg.ransac_max_iterations, cfg.ransac_seed,
-                                            cfg.pose_backend)
+                                            cfg.pose_backend, normalized=True)
             tm["refinement"] = (time.perf_counter() - t0) * 1000
             if ref.pose is not None and ref.pose.num_inliers >= est.num_inliers:
                 final, final_matches, res.refined = ref.pose, ref.num_matches, True

@@ -26,6 +26,11 @@ def covisible_landmarks(covisibility: np.ndarray, label: int, min_count: int = 1
     return np.unique(np.concatenate([[label], others]).astype(np.int64))
 
 
+def unit_rows(d: np.ndarray) -> np.ndarray:
+    """Rows scaled to unit L2 norm (float32); row-wise, so unit_rows(d)[i] == unit_rows(d[i:i + 1])[0]."""
+    return _unit(d)
+
+
 def _unit(d: np.ndarray) -> np.ndarray:
     d = np.asarray(d, np.float32)
     return d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-8)
@@ -33,9 +38,10 @@ def _unit(d: np.ndarray) -> np.ndarray:
 
 def match_by_projection(keypoints: np.ndarray, descriptors: np.ndarray, xyz: np.ndarray,
                         point_descriptors: np.ndarray, R: np.ndarray, t: np.ndarray, camera,
-                        radius: float, min_sim: float) -> tuple[np.ndarray, np.ndarray]:
+                        radius: float, min_sim: float, normalized: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """Mutual-best matches between query keypoints (OpenCV pixels) and 3D points projected with (R, t),
-    within `radius` pixels. Returns (keypoint indices, point indices)."""
+    within `radius` pixels. Returns (keypoint indices, point indices). normalized: both descriptor
+    arrays are already unit rows (the query's cut to the points' dimension), as unit_rows gives them."""
     none = (np.zeros(0, np.int64), np.zeros(0, np.int64))
     if len(keypoints) == 0 or len(xyz) == 0:
         return none
@@ -52,8 +58,8 @@ def match_by_projection(keypoints: np.ndarray, descriptors: np.ndarray, xyz: np.
     dim = point_descriptors.shape[1] if point_descriptors.ndim == 2 else 0
     if dim > 0:
         # normalising the full arrays once is cheaper than the (many more) gathered pairs
-        q = _unit(np.asarray(descriptors)[:, :dim])
-        p = _unit(point_descriptors)
+        q = np.asarray(descriptors) if normalized else _unit(np.asarray(descriptors)[:, :dim])
+        p = point_descriptors if normalized else _unit(point_descriptors)
         score = np.einsum("ij,ij->i", q[kp], p[pt])
         ok = score >= min_sim
         pt, kp, score = pt[ok], kp[ok], score[ok]
@@ -82,17 +88,23 @@ def refine_with_covisible(keypoints: np.ndarray, descriptors: np.ndarray, xyz: n
                           point_descriptors: np.ndarray, initial: PoseEstimate, camera,
                           radius: float | Sequence[float], min_sim: float, threshold_px: float,
                           min_matches: int, max_iterations: int = 10000, seed: int = 0,
-                          backend: str = "pycolmap") -> Refinement:
+                          backend: str = "pycolmap", normalized: bool = False) -> Refinement:
     """Match the points to keypoints by projection with the current pose and re-estimate the pose, one
     round per radius of `radius` (a number: one round): a wide first round can pull in a pose that is
     off by many pixels, the narrower ones then drop the wrong matches the wide one let in. Returns the
-    last successful re-estimate (or pose None if the first fails)."""
+    last successful re-estimate (or pose None if the first fails). normalized: point_descriptors are
+    unit rows already (see match_by_projection)."""
+    dim = point_descriptors.shape[1] if np.ndim(point_descriptors) == 2 else 0
+    if dim > 0:  # once for all rounds, not per round
+        descriptors = _unit(np.asarray(descriptors)[:, :dim])
+        if not normalized:
+            point_descriptors = _unit(point_descriptors)
     pose: PoseEstimate | None = None
     current = initial
     kp = pt = np.zeros(0, np.int64)
     for radius_i in [float(r) for r in np.atleast_1d(radius)]:
         kp_i, pt_i = match_by_projection(keypoints, descriptors, xyz, point_descriptors, current.R, current.t,
-                                         camera, radius_i, min_sim)
+                                         camera, radius_i, min_sim, normalized=True)
         est = estimate_pose(np.asarray(keypoints)[kp_i], xyz[pt_i], camera, threshold_px, min_matches,
                             max_iterations, seed, backend)
         if est is None:
