@@ -1,4 +1,4 @@
-"""benchmarks/compare.py, ablation.py and labelling.py end to end on a tiny generated scene."""
+"""benchmarks/compare.py, ablation.py, labelling.py and latency.py end to end on a tiny generated scene."""
 from __future__ import annotations
 
 import importlib.util
@@ -70,11 +70,18 @@ def test_ablation_rows_reuse_or_retrain_as_their_switch_needs(tiny_scene, tmp_pa
     assert "not possible" in table[8] and "learned matcher" in table[8]
 
 
-def test_labelling_checks_the_precision_labels_on_a_tiny_run(tiny_scene, tmp_path):
+@pytest.fixture(scope="module")
+def tiny_work(tiny_scene, tmp_path_factory):
+    """A tiny `pram run` (SIFT, seconds of training), read by the benchmarks below."""
     from pram.run import run_pram
-    labelling = _script("labelling")
-    work = tmp_path / "w"
+    work = tmp_path_factory.mktemp("tiny_run") / "w"
     run_pram([tiny_scene], work, features="sift", max_minutes=0.05)
+    return work
+
+
+def test_labelling_checks_the_precision_labels_on_a_tiny_run(tiny_scene, tiny_work):
+    labelling = _script("labelling")
+    work = tiny_work
     agree = labelling.agreement(work, [0, 10], 3.0)
     assert set(agree) == {0, 10} and all(0 < r["agreement"] <= 1 for r in agree.values())
     d = labelling.query_consistency(work, [tiny_scene], min_score=0.0)
@@ -89,3 +96,25 @@ def test_labelling_checks_the_precision_labels_on_a_tiny_run(tiny_scene, tmp_pat
     # a wider radius labels more keypoints; with exact GT poses a tight one agrees better
     assert rows[1]["zero_share"] <= rows[0]["zero_share"]
     assert rows[0]["agreement"] > rows[1]["agreement"]
+
+
+def test_latency_times_every_stage_against_the_floor(tiny_scene, tiny_work, tmp_path):
+    latency = _script("latency")
+    out, js = tmp_path / "lat.md", tmp_path / "lat.json"
+    latency.main([str(tiny_work), str(tiny_scene), "--max-queries", "2", "--threads", "1", "--out", str(out),
+                  "--json", str(js)])
+    (r,) = json.loads(js.read_text())
+    assert r["queries"] == 2 and len(r["per_query"]) == 2  # the warm-up query is not counted
+    assert r["torch_threads"] == 1 and r["peak_rss_mb"] >= r["rss_after_load_mb"] > 0
+    med = r["median_ms"]
+    assert med["floor"] > 0 and med["decode"] > 0 and med["features"] > 0
+    for q in r["per_query"]:  # the stages are parts of the total, extraction included
+        parts = sum(q[k] for k in ("features", "recognition", "ranking", "matching", "pose", "refinement"))
+        assert parts <= q["total"] + 1e-6 and q["features"] > 0
+    assert abs(r["ratio_total_floor"] - med["total"] / med["floor"]) < 1e-9
+    text = out.read_text()
+    assert "Latency per stage" in text and "| scene | " in text and "python benchmarks/latency.py" in text
+    row = [ln for ln in text.splitlines() if ln.startswith("| scene")][0]
+    assert f"{r['ratio_total_floor']:.2f}x" in row
+    with pytest.raises(SystemExit):
+        latency.main([str(tiny_work)])  # not a pair
