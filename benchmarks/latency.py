@@ -117,7 +117,7 @@ def run_child(work: Path, dataset: Path, max_queries: int | None, threads: int |
             cmd += ["--threads", str(threads)]
         env = dict(os.environ)
         env["PYTHONPATH"] = os.pathsep.join([str(ROOT / "src")] + [p for p in [env.get("PYTHONPATH")] if p])
-        proc = subprocess.run(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        proc = subprocess.run(cmd, env=env, capture_output=True, text=True, check=False)
         if proc.returncode != 0:
             tail = proc.stderr.strip().splitlines()[-1:] or ["(no output)"]
             raise SystemExit(f"latency run for {work} failed: {tail[0]}")
@@ -125,17 +125,19 @@ def run_child(work: Path, dataset: Path, max_queries: int | None, threads: int |
 
 
 def table(results: list[dict]) -> str:
-    head = ["dataset", "queries"] + [c for _, c in STAGE_COLUMNS] + ["floor (extraction alone)", "total / floor",
-                                                                     "recall 5cm,5°", "peak RSS (anon)"]
+    head = (["dataset", "WORK (descriptors)", "queries"] + [c for _, c in STAGE_COLUMNS]
+            + ["floor (extraction alone)", "total / floor", "recall 5cm,5°", "peak RSS (anon at end)"])
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in results:
         m = r["median_ms"]
         rec = r["recall"].get("0.05m_5deg")
-        lines.append("| " + " | ".join(
-            [r["dataset_name"], f"{r['localized']}/{r['queries']}"] + [f"{m[k]:.0f}" for k, _ in STAGE_COLUMNS]
-            + [f"{m['floor']:.0f}", f"{r['ratio_total_floor']:.2f}x" if r["ratio_total_floor"] else "-",
-               f"{rec:.2f}" if rec is not None else "-",
-               f"{r['peak_rss_mb']:.0f} MB ({r['rss_end_mb'].get('RssAnon', float('nan')):.0f})"]) + " |")
+        ratio = r["ratio_total_floor"]
+        anon = r["rss_end_mb"].get("RssAnon", float("nan"))
+        cells = ([r["dataset_name"], f"{Path(r['work']).name} ({r['descriptor_encoding']})",
+                  f"{r['localized']}/{r['queries']}"] + [f"{m[k]:.0f}" for k, _ in STAGE_COLUMNS]
+                 + [f"{m['floor']:.0f}", f"{ratio:.2f}x" if ratio else "-", f"{rec:.2f}" if rec is not None else "-",
+                    f"{r['peak_rss_mb']:.0f} MB ({anon:.0f})"])
+        lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
