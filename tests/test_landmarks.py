@@ -351,3 +351,7 @@ def test_build_with_int8_descriptors_keeps_the_landmarks_and_shrinks_the_map(tmp
     # half an int8 step of the largest value (plus float16 rounding on the other side)
     err = np.abs(m8.descriptors - m16.descriptors.astype(np.float32))
     assert np.all(err <= np.abs(m16.descriptors).max(0).astype(np.float32) / 254 * 1.1 + 4e-3)
+    with pytest.raises(PramError, match="unknown descriptor encoding"):
+        build_landmark_map({"a": rec}, tmp_path / "features.h5", tmp_path / "bad", LandmarkConfig(descriptor_encoding="int4"),
+                           "synthetic")
+    assert not (tmp_path / "bad" / "map.h5").exists()

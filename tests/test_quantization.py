@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from pram import PramError
+from pram.config import LandmarkConfig
 from pram.mapfile import compute_map_id, encode_map_descriptors, load_map, save_map
 from pram.quantization import (decode_descriptors, decode_int8, decode_pq, encode_descriptors, encode_int8,
                                encode_pq)
@@ -152,3 +153,13 @@ def test_localizer_on_an_int8_map_matches_the_float16_one():
         assert dt < 0.02, name
         results[name] = r
     assert abs(results["int8"].num_inliers - results["float16"].num_inliers) <= 0.05 * results["float16"].num_inliers
+
+
+def test_cli_descriptor_flag_sets_the_map_option():
+    from pram.cli import _config, build_parser
+    args = build_parser().parse_args(["map", "DS", "--out", "W", "--descriptors", "int8"])
+    assert _config(args).landmarks.descriptor_encoding == "int8"
+    assert _config(build_parser().parse_args(["map", "DS", "--out", "W"])).landmarks.descriptor_encoding == \
+        LandmarkConfig().descriptor_encoding
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["map", "DS", "--out", "W", "--descriptors", "int4"])

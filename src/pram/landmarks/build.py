@@ -21,6 +21,7 @@ from .. import PramError
 from ..config import LandmarkConfig
 from ..geometry import rotmat_to_qvec
 from ..io_utils import atomic_path, write_json
+from ..quantization import check_encoding
 from ..mapfile import (VRF_PARAMS, LandmarkMap, compute_landmarks_id, encode_map_descriptors, hierarchical_map_bytes,
                        map_file_bytes, save_map)
 from .cluster import choose_num_landmarks, cluster_points, image_support
@@ -213,6 +214,7 @@ def build_landmark_map(models: dict[str, pycolmap.Reconstruction], features_path
     map_stats.json, landmarks.html and landmarks_topdown.png. Returns the statistics."""
     if not models:
         raise PramError("no reference model to build a landmark map from")
+    check_encoding(cfg.descriptor_encoding)
     features_path, work = Path(features_path), Path(work)
     if not features_path.is_file():
         raise PramError(f"features file not found: {features_path}")
