@@ -64,6 +64,8 @@ def print_map_summary(summary: dict) -> None:
                 ("pruned", f"{100 * st.get('pruned_share', 0):.1f} % of the filtered points"),
                 ("VRF observes (min over landmarks)", f"{100 * st.get('vrf_coverage_kept_min', 0):.0f} % of its points"),
                 ("map bytes", f"{st['map_bytes']:,}"),
+                ("stored descriptors", f"{st.get('descriptor_encoding', 'float16')}, "
+                                       f"{st.get('descriptor_bytes', 0):,} bytes"),
                 ("hierarchical map bytes", f"{st['hierarchical_map_bytes']:,}"),
                 ("map / hierarchical", f"{100 * st['map_bytes'] / max(st['hierarchical_map_bytes'], 1):.2f} %")]
         if st.get("hierarchical_map_bytes_all_descriptors"):
