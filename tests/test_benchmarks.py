@@ -118,3 +118,22 @@ def test_latency_times_every_stage_against_the_floor(tiny_scene, tiny_work, tmp_
     assert f"{r['ratio_total_floor']:.2f}x" in row
     with pytest.raises(SystemExit):
         latency.main([str(tiny_work)])  # not a pair
+
+
+def test_descriptor_encodings_share_the_recognizer_and_shrink_the_map(tiny_scene, tiny_work, tmp_path):
+    descriptors = _script("descriptors")
+    out, js = tmp_path / "desc.md", tmp_path / "desc.json"
+    descriptors.main([str(tiny_work), str(tiny_scene), "--maps", str(tmp_path / "maps"), "--out", str(out),
+                      "--json", str(js)])
+    r = json.loads(js.read_text())
+    assert set(r) == {"float16", "int8", "pq"}
+    assert len({v["map"]["landmarks_id"] for v in r.values()}) == 1  # one recognizer for all
+    assert len({v["map"]["map_id"] for v in r.values()}) == 3
+    b = {k: v["map"]["descriptor_bytes"] for k, v in r.items()}
+    assert b["pq"] < b["int8"] < b["float16"] and r["int8"]["map"]["map_bytes"] < r["float16"]["map"]["map_bytes"]
+    # the rebuilt float16 map is the WORK's own map (same landmarks, same stored form)
+    from pram.mapfile import load_map
+    assert load_map(tmp_path / "maps" / "float16" / "map.h5").map_id == load_map(tiny_work / "map.h5").map_id
+    assert all(v["metrics"]["num_queries"] == 3 for v in r.values())
+    rows = [ln for ln in out.read_text().splitlines() if ln.startswith(("| float16", "| int8", "| pq"))]
+    assert len(rows) == 3

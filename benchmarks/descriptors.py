@@ -1,0 +1,128 @@
+"""Map bytes and recall per stored-descriptor encoding, with one recognizer, side by side.
+
+    python benchmarks/descriptors.py WORK DATASET [--encodings float16 int8 pq] [--maps DIR]
+                                     [--json OUT.json] [--out docs/benchmarks.md]
+
+WORK is a trained WORK folder (read only). For each encoding the landmark map is rebuilt from WORK's
+reference model and features.h5 into DIR/ENCODING (same landmarks and labels, so WORK's recognizer
+fits every one of them: the recognizer key does not depend on the descriptors). The queries of DATASET
+are then extracted once each and localized with every map by the same recognizer, extractor and matcher
+in this process. Prints a markdown table: map bytes, map / HM, stored descriptor bytes, recall at
+(5 cm, 5 deg) and (25 cm, 2 deg), median inliers and median errors; appends it to --out.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import datetime
+import json
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from latency import machine  # noqa: E402
+
+
+def build_maps(work: Path, encodings: list[str], out_dir: Path) -> dict[str, dict]:
+    from pram.landmarks.build import build_landmark_map
+    from pram.localization.localizer import _work_config
+    from pram.mapping import load_scene_models
+    cfg = _work_config(work)
+    models = load_scene_models(work)
+    stats = {}
+    for enc in encodings:
+        lcfg = dataclasses.replace(cfg.landmarks, descriptor_encoding=enc)
+        stats[enc] = build_landmark_map(models, work / "features.h5", out_dir / enc, lcfg, cfg.features.name)
+    return stats
+
+
+def localize_side_by_side(work: Path, dataset: Path, map_paths: dict[str, Path]) -> dict[str, dict]:
+    from pram.datasets.layout import Pose, load_datasets, read_image
+    from pram.evaluation import pose_errors, pose_metrics
+    from pram.features import get_extractor, get_matcher
+    from pram.localization import Localizer
+    from pram.localization.localizer import _work_config
+    from pram.mapfile import load_map
+    from pram.recognition.model import load_recognizer
+    cfg = _work_config(work)
+    maps = {k: load_map(p) for k, p in map_paths.items()}
+    first = next(iter(maps.values()))
+    keys = {m.recognizer_key for m in maps.values()}
+    if len(keys) != 1:
+        raise SystemExit(f"the maps need different recognizers ({sorted(keys)}): not comparable")
+    recognizer = load_recognizer(work / "recognizer.pt", first.recognizer_key)
+    extractor = get_extractor(dataclasses.replace(cfg.features, name=first.feature_name))
+    mcfg = cfg.matcher
+    if cfg.localizer.match_min_score is not None:
+        mcfg = dataclasses.replace(mcfg, min_score=cfg.localizer.match_min_score)
+    matcher = get_matcher(first.feature_name, mcfg)
+    locs = {k: Localizer(m, recognizer, extractor, matcher, cfg.localizer) for k, m in maps.items()}
+    ds = load_datasets([dataset])[0]
+    estimates = {k: {} for k in locs}
+    inliers = {k: [] for k in locs}
+    for name in ds.queries:
+        feats = extractor.extract(read_image(ds.image_path(name)))
+        for k, loc in locs.items():
+            r = loc.localize_features(feats, ds.cameras[name])
+            inliers[k].append(r.num_inliers)
+            if r.success:
+                estimates[k][name] = Pose(r.R, r.t)
+    out = {}
+    for k in locs:
+        m = pose_metrics(pose_errors(estimates[k], ds.poses, list(ds.queries)))
+        m["median_inliers"] = float(np.median(inliers[k])) if inliers[k] else 0.0
+        out[k] = m
+    return out
+
+
+def table(stats: dict[str, dict], metrics: dict[str, dict]) -> str:
+    lines = ["| descriptors | map bytes | map / HM | stored descriptor bytes | recall 5cm,5° | recall 25cm,2° "
+             "| localized | median inliers | median error |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for enc, st in stats.items():
+        m = metrics[enc]
+        lines.append(
+            f"| {enc} | {st['map_bytes']:,} | {100 * st['ratio']:.2f} % | {st['descriptor_bytes']:,} "
+            f"| {m['recall']['0.05m_5deg']:.3f} | {m['recall']['0.25m_2deg']:.3f} "
+            f"| {m['num_localized']}/{m['num_queries']} | {m['median_inliers']:.0f} "
+            f"| {100 * m['median_translation_m']:.1f} cm, {m['median_rotation_deg']:.2f}° |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("work")
+    ap.add_argument("dataset")
+    ap.add_argument("--encodings", nargs="+", default=["float16", "int8", "pq"],
+                    choices=["float16", "int8", "pq"])
+    ap.add_argument("--maps", default=None, help="folder for the rebuilt maps (default: a temporary one)")
+    ap.add_argument("--json", default=None)
+    ap.add_argument("--out", default=None, help="markdown file to append the table to")
+    args = ap.parse_args(argv)
+    work, dataset = Path(args.work), Path(args.dataset)
+    for f in ("map.h5", "recognizer.pt", "features.h5"):
+        if not (work / f).is_file():
+            ap.error(f"{work} has no {f}: give a trained WORK folder")
+    with tempfile.TemporaryDirectory() as tmp:
+        out_dir = Path(args.maps) if args.maps else Path(tmp)
+        stats = build_maps(work, args.encodings, out_dir)
+        metrics = localize_side_by_side(work, dataset, {e: out_dir / e / "map.h5" for e in args.encodings})
+    text = table(stats, metrics)
+    print(text)
+    if args.json:
+        keep = ("descriptor_encoding", "map_bytes", "hierarchical_map_bytes", "ratio", "ratio_all_descriptors",
+                "descriptor_bytes", "points3d_kept", "map_id", "landmarks_id")
+        Path(args.json).write_text(json.dumps({e: {"map": {k: stats[e][k] for k in keep}, "metrics": metrics[e]}
+                                               for e in args.encodings}, indent=1))
+    if args.out:
+        cmd = "python benchmarks/descriptors.py " + " ".join(sys.argv[1:] if argv is None else argv)
+        with open(args.out, "a") as f:
+            f.write(f"\n### Stored descriptor encodings, {datetime.date.today()}\n\nCommand: `{cmd}`  \n"
+                    f"Machine: {machine()}\n\n{text}\n")
+
+
+if __name__ == "__main__":
+    main()
