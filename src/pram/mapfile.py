@@ -125,7 +125,7 @@ def _datasets(encoding: str) -> tuple[str, ...]:
 
 def _stored_descriptors(m: LandmarkMap, order: np.ndarray) -> dict[str, np.ndarray]:
     store = m.descriptor_store
-    if store is not None:  # refuse a store that no longer decodes to the map's descriptors (edited since)
+    if store is not None:  # a store that no longer decodes to the map's descriptors (edited since) is redone
         dim = np.asarray(m.descriptors).reshape(len(m.xyz), -1).shape[1]
         decoded = decode_descriptors(store, m.descriptor_encoding, dim)
         if decoded.shape != (len(m.xyz), dim) or not np.array_equal(

@@ -21,9 +21,9 @@ from .. import PramError
 from ..config import LandmarkConfig
 from ..geometry import rotmat_to_qvec
 from ..io_utils import atomic_path, write_json
-from ..quantization import check_encoding
 from ..mapfile import (VRF_PARAMS, LandmarkMap, compute_landmarks_id, encode_map_descriptors, hierarchical_map_bytes,
                        map_file_bytes, save_map)
+from ..quantization import check_encoding
 from .cluster import choose_num_landmarks, cluster_points, image_support
 from .covisibility import covisibility
 from .descriptors import point_descriptors, reduce_dimension
