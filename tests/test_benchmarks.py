@@ -131,9 +131,10 @@ def test_descriptor_encodings_share_the_recognizer_and_shrink_the_map(tiny_scene
     assert len({v["map"]["map_id"] for v in r.values()}) == 3
     b = {k: v["map"]["descriptor_bytes"] for k, v in r.items()}
     assert b["pq"] < b["int8"] < b["float16"] and r["int8"]["map"]["map_bytes"] < r["float16"]["map"]["map_bytes"]
-    # the rebuilt float16 map is the WORK's own map (same landmarks, same stored form)
+    # the map rebuilt with the WORK's own encoding is the WORK's map (same landmarks, same stored form)
     from pram.mapfile import load_map
-    assert load_map(tmp_path / "maps" / "float16" / "map.h5").map_id == load_map(tiny_work / "map.h5").map_id
+    own = load_map(tiny_work / "map.h5")
+    assert load_map(tmp_path / "maps" / own.descriptor_encoding / "map.h5").map_id == own.map_id
     assert all(v["metrics"]["num_queries"] == 3 for v in r.values())
     rows = [ln for ln in out.read_text().splitlines() if ln.startswith(("| float16", "| int8", "| pq"))]
     assert len(rows) == 3

@@ -296,7 +296,8 @@ def test_build_landmark_map_multi_scene(tmp_path):
     assert stats["points3d_filtered"] < stats["points3d_reconstructed"]  # the outliers went
     assert stats["points3d_kept"] < stats["points3d_filtered"]  # pruning removed some
     assert stats["points3d_kept"] == m.num_points
-    assert m.descriptors.dtype == np.float16 and m.descriptors.shape == (m.num_points, 32)
+    assert m.descriptor_encoding == cfg.descriptor_encoding and m.descriptors.shape == (m.num_points, 32)
+    assert m.descriptors.dtype == (np.float16 if cfg.descriptor_encoding == "float16" else np.float32)
     for s in stats["scenes"].values():
         assert s["vrf_coverage_kept_min"] >= 0.5
         assert 5.0 <= s["prune_radius_px_min"] <= s["prune_radius_px_median"] <= s["prune_radius_px_max"] <= 25.0
