@@ -72,7 +72,9 @@ class LandmarkConfig:
     descriptor_dim: int | None = None  # None: full dimension; fewer: truncated (ablation); 0: none
     # How map.h5 stores the point descriptors (pram.quantization): float16 | int8 (per-dimension scale) |
     # pq (product quantization trained on the map's descriptors, descriptor_pq_subvectors bytes a point).
-    descriptor_encoding: str = "float16"
+    # int8 halves the descriptor bytes (7Scenes map 7.0 -> 3.8 % of HM) with recall within 0.01 of
+    # float16 averaged over 3 RANSAC seeds (docs/benchmarks.md, 2026-12-16); float16 is the fallback.
+    descriptor_encoding: str = "int8"
     descriptor_pq_subvectors: int = 16
     # "auto" (docs/landmarks.md): the finest landmark count for which nearly every reference image
     # still sees >= auto_min_support points of a single landmark (enough for lambda_i PnP inliers).
