@@ -80,6 +80,8 @@ def _config(args, datasets=None):
             if v < 1:
                 raise PramError("--landmarks must be at least 1")
         over.setdefault("landmarks", {})["num_landmarks"] = v
+    if getattr(args, "descriptors", None):
+        over.setdefault("landmarks", {})["descriptor_encoding"] = args.descriptors
     return cfg.updated(over) if over else cfg
 
 
@@ -113,6 +115,8 @@ def print_map_summary(summary: dict) -> None:
                 ("pruned", f"{100 * st.get('pruned_share', 0):.1f} % of the filtered points"),
                 ("VRF observes (min over landmarks)", f"{100 * st.get('vrf_coverage_kept_min', 0):.0f} % of its points"),
                 ("map bytes", f"{st['map_bytes']:,}"),
+                ("stored descriptors", f"{st.get('descriptor_encoding', 'float16')}, "
+                                       f"{st.get('descriptor_bytes', 0):,} bytes"),
                 ("hierarchical map bytes", f"{st['hierarchical_map_bytes']:,}"),
                 ("map / hierarchical", f"{100 * st['map_bytes'] / max(st['hierarchical_map_bytes'], 1):.2f} %")]
         if st.get("hierarchical_map_bytes_all_descriptors"):
@@ -334,6 +338,10 @@ def build_parser() -> argparse.ArgumentParser:
                         help="dataset preset (7scenes, 12scenes, cambridge, aachen, indoor); "
                              "default: from the dataset's pram.json")
 
+    def descriptors(sp):
+        sp.add_argument("--descriptors", choices=["float16", "int8", "pq"], default=None,
+                        help="how the map stores point descriptors (default: LandmarkConfig.descriptor_encoding)")
+
     sp = sub.add_parser("map", help="build the landmark map of one or more datasets")
     sp.add_argument("datasets", nargs="+")
     sp.add_argument("--out", required=True)
@@ -342,6 +350,7 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--landmarks", default=None, help="landmarks per scene: a number or 'auto'")
     sp.add_argument("--force", action="store_true",
                     help="rebuild a WORK that holds a finished map (the old one is kept as map.h5.prev)")
+    descriptors(sp)
     sp.set_defaults(func=cmd_map)
 
     sp = sub.add_parser("train", help="train the landmark recognizer of a map")

@@ -24,7 +24,7 @@ from ..io_utils import read_image
 
 logger = logging.getLogger("pram")
 
-STAGES = ("features", "recognition", "matching", "pose", "refinement", "total")
+STAGES = ("features", "recognition", "ranking", "matching", "pose", "refinement", "total")
 
 
 def zero_timings(stages: Sequence[str] = STAGES) -> dict[str, float]:

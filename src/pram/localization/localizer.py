@@ -31,7 +31,7 @@ from .base import (STAGES, BaseLocalizer, CandidateAttempt, LocalizationResult, 
                    pose_confidence, query_image, zero_timings)
 from .matching import LandmarkMatcher, landmark_views
 from .pose import PoseEstimate, estimate_pose
-from .refine import covisible_landmarks, refine_with_covisible, refine_with_matcher
+from .refine import covisible_landmarks, refine_with_covisible, refine_with_matcher, unit_rows
 
 logger = logging.getLogger("pram")
 
@@ -92,6 +92,7 @@ class Localizer(BaseLocalizer):
         self.covisible = {lab: covisible_landmarks(map.covisibility, lab) for lab in range(1, L + 1)}
         self.xyz = np.asarray(map.xyz, np.float64)
         self.point_descriptors = np.asarray(map.descriptors, np.float32).reshape(map.num_points, -1)
+        self.point_descriptors_unit = unit_rows(self.point_descriptors)  # for the refinement, once per map
         self._matchers: dict[int, LandmarkMatcher] = {}
         if extractor is not None:  # refuse an impossible descriptor setup before the first query
             self.landmark_matcher(int(extractor.descriptor_dim))
@@ -186,6 +187,7 @@ class Localizer(BaseLocalizer):
         """Steps 3-4: outlier removal and the ranked candidates. Returns the candidates, the query
         keypoints each candidate is matched with, and the keypoint count a candidate needs."""
         cfg = self.cfg
+        t_rank = time.perf_counter()
         min_kpts = cfg.min_candidate_keypoints if cfg.min_candidate_keypoints is not None else cfg.min_inliers
         min_kpts = max(min_kpts, cfg.min_matches, 1)
         # with widened matching the candidate's own count is not the one that limits it
@@ -204,6 +206,7 @@ class Localizer(BaseLocalizer):
         if cfg.match_covisible_keypoints:
             cand.ranked = [c for c in cand.ranked if len(query_sets[c[0]]) >= min_kpts][: cfg.num_candidates]
         res.candidates = [c[0] for c in cand.ranked]
+        res.timings_ms["ranking"] = (time.perf_counter() - t_rank) * 1000
         return cand, query_sets, min_kpts
 
     def verify(self, query: Features, camera: Camera, cand: Candidates, query_sets: dict[int, np.ndarray],
@@ -261,7 +264,7 @@ class Localizer(BaseLocalizer):
                 kp_ids = ref.keypoint_ids
             else:
                 ref = refine_with_covisible(query.keypoints[ref_kp], query.descriptors[ref_kp], self.xyz[pts],
-                                            self.point_descriptors[pts], est, camera, cfg)
+                                            self.point_descriptors_unit[pts], est, camera, cfg, normalized=True)
                 kp_ids = ref_kp[ref.keypoint_ids]
             res.timings_ms["refinement"] = (time.perf_counter() - t0) * 1000
             if ref.pose is not None and ref.pose.num_inliers >= est.num_inliers:
