@@ -55,6 +55,17 @@ def print_map_summary(summary: dict) -> None:
             ("mean track length", f"{s['mean_track_length']:.2f}"),
             ("mean reprojection error", f"{s['mean_reprojection_error_px']:.2f} px"),
         ], title=f"reference model {scene}:")
+        if "intrinsics" in s:
+            rows = [("intrinsics", s["intrinsics"]), ("verified pairs", str(s["pairs_verified"])),
+                    ("models", f"{s['models']} (kept the largest"
+                     + (f"; left out models of {s['other_models_images']} images)" if s["other_models_images"] else ")")),
+                    ("scale", "arbitrary (SfM): evaluate with --align, or align to known positions")]
+            if s.get("camera_refined"):
+                rows.insert(1, ("camera after refinement", s["camera_refined"]))
+            if s["unregistered"]:
+                rows.append(("not registered", ", ".join(s["unregistered"][:5])
+                             + (" ..." if len(s["unregistered"]) > 5 else "")))
+            _print_table(rows)
     st = summary.get("map_stats")
     if st:
         rows = [("landmarks", str(st["landmarks"])), ("VRFs", str(st["vrfs"])),
@@ -90,12 +101,15 @@ def print_metrics(m: dict) -> None:
 
 
 def cmd_map(args) -> int:
-    from .datasets.layout import load_datasets
-    from .pipeline import map_datasets
-    datasets = load_datasets(args.datasets)
+    from .own_place import map_prepared, own_datasets
+    datasets, made = own_datasets(args.datasets, Path(args.out), sfm=args.sfm, camera=args.camera,
+                                  colmap=args.colmap, images=args.images)
     cfg = _config(args, datasets)
-    summary = map_datasets(datasets, Path(args.out), cfg)
+    summary = map_prepared(datasets, made, Path(args.out), cfg, imported=args.colmap is not None,
+                           metric=args.metric)
     print_map_summary(summary)
+    if made is not None:
+        print(f"dataset of the images: {made} (train / localize use it)")
     print(f"map written to {Path(args.out) / 'map.h5'}")
     return 0
 
@@ -119,8 +133,19 @@ def cmd_localize(args) -> int:
 def cmd_evaluate(args) -> int:
     from .evaluation import evaluate_pose_file
     from .io_utils import write_json
-    m = evaluate_pose_file(Path(args.poses), Path(args.gt), Path(args.queries))
+    if args.align:
+        from .evaluation_align import evaluate_pose_file_aligned
+        m = evaluate_pose_file_aligned(Path(args.poses), Path(args.gt), Path(args.queries), Path(args.align))
+    else:
+        m = evaluate_pose_file(Path(args.poses), Path(args.gt), Path(args.queries))
     m["method"] = "pram"
+    if "alignment" in m:
+        a = m["alignment"]
+        _print_table([("mapping images aligned", f"{a['inliers']} inliers / {a['images']}"),
+                      ("scale", f"{a['scale']:.6g}"),
+                      ("centre error after alignment (median / max)",
+                       f"{a['median_centre_error']:.4f} / {a['max_centre_error']:.4f} (GT units)")],
+                     title="alignment to the ground truth:")
     print_metrics(m)
     if args.json:
         write_json(args.json, m)
@@ -167,6 +192,20 @@ def cmd_data_prepare(args) -> int:
     return 0
 
 
+def cmd_data_from_video(args) -> int:
+    from .datasets.own import parse_camera
+    from .datasets.video import VideoConfig, dataset_from_video
+    cfg = VideoConfig(fps=args.fps or None, query_every=args.query_every)
+    if args.blur_ratio is not None:
+        cfg.blur_ratio = args.blur_ratio
+    s = dataset_from_video(Path(args.video), Path(args.out), cfg,
+                           camera=parse_camera(args.camera) if args.camera else None)
+    _print_table([("frames sampled", str(s["sampled"])), ("blurred (skipped)", str(s["blurred"])),
+                  ("near-duplicates (skipped)", str(s["duplicates"])), ("mapping images", str(s["mapping"])),
+                  ("queries", str(s["queries"])), ("frame size", s["size"])], title=f"dataset {args.out}:")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="pram", description="Visual localization by sparse 3D landmark recognition.")
     p.add_argument("--version", action="version", version=f"pram {__version__}")
@@ -184,9 +223,14 @@ def build_parser() -> argparse.ArgumentParser:
                         help="dataset preset (7scenes, 12scenes, cambridge, aachen, indoor); "
                              "default: from the dataset's pram.json")
 
-    sp = sub.add_parser("map", help="build the landmark map of one or more datasets")
-    sp.add_argument("datasets", nargs="+")
+    sp = sub.add_parser("map", help="build the landmark map of datasets, a folder of images or a COLMAP model")
+    sp.add_argument("datasets", nargs="*", help="DATASET... or one plain IMAGES_DIR (structure from motion)")
     sp.add_argument("--out", required=True)
+    sp.add_argument("--sfm", action="store_true", help="map the datasets as if their images had no poses")
+    sp.add_argument("--camera", default=None, help="one shared camera 'MODEL W H params...' for the mapping images")
+    sp.add_argument("--colmap", default=None, metavar="MODEL_DIR", help="import an existing COLMAP / hloc model")
+    sp.add_argument("--images", default=None, help="with --colmap: the folder of the model's images")
+    sp.add_argument("--metric", action="store_true", help="with --colmap: the model's scale is metres")
     feats(sp)
     preset(sp)
     sp.add_argument("--landmarks", default=None, help="landmarks per scene: a number or 'auto'")
@@ -210,6 +254,8 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--gt", required=True)
     sp.add_argument("--queries", required=True)
     sp.add_argument("--json", default=None)
+    sp.add_argument("--align", default=None, metavar="WORK",
+                    help="first align WORK's map (SfM, any scale) to the GT by its mapping-image centres")
     sp.set_defaults(func=cmd_evaluate)
 
     sp = sub.add_parser("run", help="map + train + localize + evaluate")
@@ -248,6 +294,14 @@ def build_parser() -> argparse.ArgumentParser:
     dp.add_argument("--mapping-stride", type=int, default=1, help="keep every N-th mapping image")
     dp.add_argument("--query-stride", type=int, default=1, help="keep every N-th query")
     dp.set_defaults(func=cmd_data_prepare)
+    dv = dsub.add_parser("from-video", help="a video -> a dataset of its sharp, distinct frames")
+    dv.add_argument("video")
+    dv.add_argument("--out", required=True)
+    dv.add_argument("--fps", type=float, default=2.0, help="frames sampled per second (0: every frame)")
+    dv.add_argument("--query-every", type=int, default=5, help="every k-th kept frame is a query (0: none)")
+    dv.add_argument("--camera", default=None, help="'MODEL W H params...' of the video's camera")
+    dv.add_argument("--blur-ratio", type=float, default=None, help="skip frames sharper than this x the median")
+    dv.set_defaults(func=cmd_data_from_video)
     return p
 
 

@@ -56,6 +56,19 @@ class ReconstructionConfig:
 
 
 @dataclass
+class SfmConfig:
+    """Structure from motion for images without poses (pram.sfm)."""
+    exhaustive_max_images: int = 20  # up to this many images every pair is matched
+    retrieval_neighbors: int = 10  # else: each image with its top-k by VLAD retrieval ...
+    sequential_neighbors: int = 3  # ... and the next k by name (frames of a video sort in order)
+    default_focal_factor: float = 1.2  # focal length x max(W, H) when no intrinsics are known
+    two_view_max_error_px: float = 4.0  # RANSAC threshold of the two-view verification
+    min_registered_share: float = 0.5  # fewer images in the largest model: the images do not overlap
+    min_registered_images: int = 3
+    refine_known_intrinsics: bool = False  # bundle adjustment keeps given intrinsics fixed
+
+
+@dataclass
 class LandmarkConfig:
     filter_neighbors: int = 20  # lambda_n
     filter_threshold: float = 0.2  # lambda_v
@@ -222,6 +235,7 @@ class PramConfig:
     matcher: MatcherConfig = field(default_factory=MatcherConfig)
     pairs: PairsConfig = field(default_factory=PairsConfig)
     reconstruction: ReconstructionConfig = field(default_factory=ReconstructionConfig)
+    sfm: SfmConfig = field(default_factory=SfmConfig)
     landmarks: LandmarkConfig = field(default_factory=LandmarkConfig)
     recognizer: RecognizerConfig = field(default_factory=RecognizerConfig)
     train: TrainConfig = field(default_factory=TrainConfig)

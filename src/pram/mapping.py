@@ -17,8 +17,9 @@ from .features.io import extract_images, read_features_group
 from .io_utils import atomic_dir
 from .work import WorkDir, WorkInfo
 from .reconstruction import (
-    match_pairs, model_summary, pairs_exhaustive, pairs_from_poses, sfm_unknown_poses, triangulate_known_poses,
+    match_pairs, model_summary, pairs_from_poses, triangulate_known_poses,
 )
+from .sfm import reconstruct_unposed, sfm_pairs
 
 logger = logging.getLogger("pram")
 
@@ -67,11 +68,8 @@ def build_reference_models(datasets: Sequence[PosedDataset], work: Path, cfg: Pr
             poses = {ds.prefix + n: ds.poses[n] for n in ds.mapping}
             scene_pairs[ds.name] = pairs_from_poses(names, poses, cfg.pairs.num_neighbors,
                                                     cfg.pairs.max_view_angle_deg)
-        elif len(names) <= cfg.pairs.exhaustive_max_images:
-            scene_pairs[ds.name] = pairs_exhaustive(names)
         else:
-            raise PramError(f"{ds.name}: {len(names)} unposed images; exhaustive matching is limited to "
-                            f"{cfg.pairs.exhaustive_max_images} (give poses in gt/ or fewer images)")
+            scene_pairs[ds.name] = sfm_pairs(names, features_path, cfg)
     t0 = time.perf_counter()
     all_pairs = [p for ps in scene_pairs.values() for p in ps]
     msum = match_pairs(matcher, features_path, all_pairs, matches_path)
@@ -90,11 +88,13 @@ def build_reference_models(datasets: Sequence[PosedDataset], work: Path, cfg: Pr
                 poses = {ds.prefix + n: ds.poses[n] for n in ds.mapping}
                 rec = triangulate_known_poses(names, cams, poses, feats, matches_path, scene_pairs[ds.name],
                                               out_dir, cfg.reconstruction, paths)
+                extra = {"metric": True}
             else:
-                rec = sfm_unknown_poses(names, cams, feats, matches_path, scene_pairs[ds.name], out_dir,
-                                        cfg.reconstruction, paths)
+                rec, extra = reconstruct_unposed(names, cams, feats, matches_path, scene_pairs[ds.name], out_dir,
+                                                 cfg, paths)
             rec.write(str(out_dir))
             s = model_summary(rec)
+            s.update(extra)
             s["images"] = len(names)
             s["pairs"] = len(scene_pairs[ds.name])
             s["method"] = "triangulation (known poses)" if ds.has_mapping_poses else "incremental SfM"
@@ -105,5 +105,5 @@ def build_reference_models(datasets: Sequence[PosedDataset], work: Path, cfg: Pr
             os.replace(path, final)
     work.save_info(WorkInfo(datasets=[str(ds.root.resolve()) for ds in datasets], scenes=[ds.name for ds in datasets],
                             features=cfg.features.name, matcher=matcher_name(cfg.features.name, cfg.matcher),
-                            config=cfg.to_dict()))
+                            config=cfg.to_dict(), metric=all(s["metric"] for s in summaries.values())))
     return {"scenes": summaries, "timings_s": timings, "features": fsum, "matching": msum}

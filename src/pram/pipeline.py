@@ -59,6 +59,8 @@ def map_datasets(datasets: Sequence[PosedDataset], work: Path | str, cfg: PramCo
                                cfg.features.name)
     summary["timings_s"]["landmarks"] = time.perf_counter() - t1
     summary["timings_s"]["total"] = time.perf_counter() - t0
+    stats["metric"] = all(s.get("metric", True) for s in summary["scenes"].values())
+    write_json(work.map_stats, stats)
     summary["map_stats"] = stats
     write_json(work.map_summary, summary)
     return summary

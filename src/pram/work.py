@@ -2,6 +2,7 @@
 
 No other module spells a WORK file name: they ask a `WorkDir` for the path.
 
+    dataset/                 a plain image folder or an imported COLMAP model as a dataset
     datasets.json            which datasets, scenes, features and configuration the WORK was built from
     features.h5, matches.h5  local features of the mapping images and their verified matches
     sfm/ or sfm/<scene>/     reference COLMAP model(s): one scene uses sfm/, several sfm/<scene>/
@@ -30,6 +31,7 @@ class WorkInfo:
     features: str
     matcher: str
     config: dict = field(default_factory=dict)
+    metric: bool = True  # False for an SfM map (arbitrary scale) until aligned or scaled
 
 
 class WorkDir:
@@ -43,6 +45,11 @@ class WorkDir:
     @property
     def datasets_json(self) -> Path:
         return self.root / "datasets.json"
+
+    @property
+    def own_dataset(self) -> Path:
+        """The dataset made from a plain image folder or an imported COLMAP model (pram.datasets.own)."""
+        return self.root / "dataset"
 
     @property
     def features(self) -> Path:
@@ -180,7 +187,8 @@ class WorkDir:
             raise PramError(f"{self.root} is not a pram WORK folder (no datasets.json); run `pram map` first")
         try:
             d = read_json(p)
-            return WorkInfo(**{k: d[k] for k in ("datasets", "scenes", "features", "matcher", "config") if k in d})
+            return WorkInfo(**{k: d[k] for k in ("datasets", "scenes", "features", "matcher", "config", "metric")
+                               if k in d})
         except (ValueError, TypeError, KeyError, AttributeError) as e:
             raise PramError(f"{p} is not a valid pram datasets.json ({type(e).__name__})") from None
 

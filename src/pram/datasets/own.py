@@ -1,0 +1,149 @@
+"""Your own place as a dataset: a plain folder of images, a posed dataset seen without its poses, or an
+existing COLMAP (or hloc `sfm`) model with its images.
+
+A plain folder or a COLMAP model becomes a dataset folder inside WORK (WORK/dataset/: images/ a link to
+the images, mapping.txt listing every image, gt/ for an imported model's poses, and
+mapping_intrinsics.txt "name MODEL W H params..." when one camera was given), so that `pram train` and
+`pram localize` work on it unchanged.
+"""
+from __future__ import annotations
+
+import dataclasses
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+from .. import PramError
+from ..geometry import Camera, Pose
+from .layout import PosedDataset, load_dataset, read_queries_with_intrinsics, write_colmap_text_model
+
+IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp", ".ppm", ".pgm"}
+MAPPING_INTRINSICS = "mapping_intrinsics.txt"
+
+
+def parse_camera(text: str) -> Camera:
+    """'MODEL W H params...' (as in --camera) -> Camera; a one-line error otherwise."""
+    parts = text.split()
+    if len(parts) < 4:
+        raise PramError(f"--camera expects 'MODEL W H params...', got {text!r}")
+    try:
+        return Camera(parts[0].upper(), int(parts[1]), int(parts[2]), [float(v) for v in parts[3:]])
+    except ValueError:
+        raise PramError(f"--camera: non-numeric values in {text!r}") from None
+
+
+def list_images(folder: Path) -> list[str]:
+    """Image files under folder (recursively), as paths relative to it, sorted."""
+    return sorted(p.relative_to(folder).as_posix() for p in folder.rglob("*")
+                  if p.suffix.lower() in IMAGE_SUFFIXES and p.is_file() and not p.name.startswith("."))
+
+
+def is_plain_images_dir(path: Path | str) -> bool:
+    """A folder of images that is not in the posed-image layout."""
+    p = Path(path)
+    return p.is_dir() and not (p / "mapping.txt").is_file() and not (p / "images").is_dir() \
+        and any(q.suffix.lower() in IMAGE_SUFFIXES for q in p.rglob("*"))
+
+
+def without_poses(ds: PosedDataset) -> PosedDataset:
+    """The dataset as SfM sees it: images and intrinsics, no poses at all (query GT poses are only for
+    evaluation, which reads them from DATASET/gt itself)."""
+    return dataclasses.replace(ds, poses={})
+
+
+def _replace_dir(tmp: Path, final: Path) -> None:
+    if final.is_symlink() or final.is_file():
+        final.unlink()
+    elif final.exists():
+        shutil.rmtree(final)
+    os.replace(tmp, final)
+
+
+def write_images_dataset(images_dir: Path | str, root: Path | str, camera: Camera | None = None) -> Path:
+    """A dataset folder at root for a plain folder of images (every image a mapping image)."""
+    images_dir, root = Path(images_dir).resolve(), Path(root)
+    if not images_dir.is_dir():
+        raise PramError(f"image folder not found: {images_dir}")
+    names = list_images(images_dir)
+    if len(names) < 2:
+        raise PramError(f"{images_dir} holds {len(names)} image(s); SfM needs at least 2 overlapping images")
+    bad = [n for n in names if any(c.isspace() for c in n)]
+    if bad:
+        raise PramError(f"image names with spaces are not supported in pose files: {bad[0]}")
+    root.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(dir=root.parent, prefix="." + root.name + "."))
+    try:
+        (tmp / "images").symlink_to(images_dir)
+        (tmp / "mapping.txt").write_text("".join(f"{n}\n" for n in names))
+        (tmp / "queries.txt").write_text("")
+        if camera is not None:
+            (tmp / MAPPING_INTRINSICS).write_text("".join(f"{n} {camera.line()}\n" for n in names))
+        _replace_dir(tmp, root)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return root
+
+
+def load_own_dataset(root: Path | str) -> PosedDataset:
+    """load_dataset plus the mapping images' intrinsics of mapping_intrinsics.txt."""
+    ds = load_dataset(root)
+    extra = Path(root) / MAPPING_INTRINSICS
+    if extra.is_file():
+        for n, c in read_queries_with_intrinsics(extra).items():
+            ds.cameras.setdefault(n, c)
+    return ds
+
+
+def read_colmap_model(model_dir: Path | str) -> tuple[dict[str, Camera], dict[str, Pose]]:
+    """Cameras and poses of the registered images of a COLMAP model (binary or text); an hloc output
+    folder stands for its sfm/ model."""
+    import pycolmap
+    d = Path(model_dir)
+    if not d.is_dir():
+        raise PramError(f"COLMAP model folder not found: {d}")
+    for cand in (d, d / "sfm", d / "sparse" / "0", d / "sparse", d / "0"):
+        if any((cand / f"{part}.{ext}").is_file() for part in ("images",) for ext in ("bin", "txt")) \
+                and any((cand / f"cameras.{ext}").is_file() for ext in ("bin", "txt")):
+            d = cand
+            break
+    else:
+        raise PramError(f"{model_dir} is not a COLMAP model (no cameras.bin/.txt and images.bin/.txt)")
+    try:
+        rec = pycolmap.Reconstruction(str(d))
+    except Exception as e:  # noqa: BLE001 - pycolmap raises plain RuntimeErrors for damaged files
+        raise PramError(f"cannot read the COLMAP model in {d} ({type(e).__name__}: {str(e).splitlines()[0][:120]})") \
+            from None
+    cameras: dict[str, Camera] = {}
+    poses: dict[str, Pose] = {}
+    for image_id in rec.reg_image_ids():
+        img = rec.images[image_id]
+        cameras[img.name] = Camera.from_pycolmap(rec.cameras[img.camera_id])
+        poses[img.name] = Pose.from_rigid3d(img.cam_from_world())
+    if len(poses) < 2:
+        raise PramError(f"the COLMAP model in {d} has {len(poses)} registered image(s); at least 2 are needed")
+    return cameras, poses
+
+
+def write_colmap_dataset(model_dir: Path | str, images_dir: Path | str, root: Path | str) -> Path:
+    """A posed dataset at root from an existing COLMAP model: its registered images are the mapping
+    images, its cameras and poses the ground truth the map is triangulated with."""
+    images_dir, root = Path(images_dir).resolve(), Path(root)
+    if not images_dir.is_dir():
+        raise PramError(f"image folder not found: {images_dir}")
+    cameras, poses = read_colmap_model(model_dir)
+    names = sorted(poses)
+    missing = [n for n in names if not (images_dir / n).is_file()]
+    if missing:
+        raise PramError(f"{len(missing)} image(s) of the model are not in {images_dir} (e.g. {missing[0]})")
+    root.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(dir=root.parent, prefix="." + root.name + "."))
+    try:
+        (tmp / "images").symlink_to(images_dir)
+        write_colmap_text_model(tmp / "gt", names, cameras, poses)
+        (tmp / "mapping.txt").write_text("".join(f"{n}\n" for n in names))
+        (tmp / "queries.txt").write_text("")
+        _replace_dir(tmp, root)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return root

@@ -1,0 +1,148 @@
+"""Evaluation of a map with arbitrary scale and frame (SfM): a robust similarity transform from WORK's
+mapping-image camera centres to the ground truth's (same names), then the query poses transformed into
+the GT frame and the usual recalls in metres and degrees (`pram evaluate --align WORK`)."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from . import PramError
+from .evaluation import load_gt_poses, pose_errors, pose_metrics, read_query_list
+from .geometry import Pose
+from .posefile import read_poses
+
+
+@dataclass
+class Sim3:
+    """x_dst = scale * R @ x_src + t."""
+    scale: float
+    R: np.ndarray
+    t: np.ndarray
+
+    def apply(self, x: np.ndarray) -> np.ndarray:
+        return self.scale * np.asarray(x, np.float64) @ self.R.T + self.t
+
+    def transform_pose(self, pose: Pose) -> Pose:
+        """A world->camera pose in the source frame -> the same camera in the destination frame."""
+        R = pose.R @ self.R.T
+        c = self.apply(pose.center[None])[0]
+        return Pose(R, -R @ c)
+
+
+def umeyama(src: np.ndarray, dst: np.ndarray, with_scale: bool = True) -> Sim3:
+    """Least-squares similarity dst ~ s R src + t (Umeyama 1991)."""
+    src, dst = np.asarray(src, np.float64), np.asarray(dst, np.float64)
+    if len(src) < 3 or src.shape != dst.shape:
+        raise PramError("a similarity transform needs at least 3 corresponding points")
+    mu_s, mu_d = src.mean(0), dst.mean(0)
+    xs, xd = src - mu_s, dst - mu_d
+    cov = xd.T @ xs / len(src)
+    U, S, Vt = np.linalg.svd(cov)
+    D = np.eye(3)
+    if np.linalg.det(U) * np.linalg.det(Vt) < 0:
+        D[2, 2] = -1
+    R = U @ D @ Vt
+    var_s = (xs ** 2).sum() / len(src)
+    s = float(np.trace(np.diag(S) @ D) / var_s) if with_scale and var_s > 0 else 1.0
+    return Sim3(s, R, mu_d - s * R @ mu_s)
+
+
+def ransac_sim3(src: np.ndarray, dst: np.ndarray, threshold: float, iterations: int = 2000,
+                seed: int = 0) -> tuple[Sim3, np.ndarray]:
+    """Umeyama on 3 random correspondences inside RANSAC (threshold in dst units), refitted on the
+    inliers of the best hypothesis. Returns (transform, inlier mask)."""
+    src, dst = np.asarray(src, np.float64), np.asarray(dst, np.float64)
+    n = len(src)
+    if n < 3:
+        raise PramError(f"{n} common camera centres: at least 3 are needed to align")
+    rng = np.random.default_rng(seed)
+    best = np.zeros(n, bool)
+    for _ in range(iterations if n > 3 else 1):
+        idx = rng.choice(n, 3, replace=False)
+        try:
+            sim = umeyama(src[idx], dst[idx])
+        except np.linalg.LinAlgError:
+            continue
+        if not np.isfinite(sim.scale) or sim.scale <= 0:
+            continue
+        inl = np.linalg.norm(sim.apply(src) - dst, axis=1) <= threshold
+        if inl.sum() > best.sum():
+            best = inl
+            if best.all():
+                break
+    if best.sum() < 3:
+        raise PramError(f"no similarity transform brings 3 camera centres within {threshold:g} of the GT")
+    for _ in range(3):  # refit on the inliers, which may grow
+        sim = umeyama(src[best], dst[best])
+        inl = np.linalg.norm(sim.apply(src) - dst, axis=1) <= threshold
+        if inl.sum() < 3 or (inl == best).all():
+            break
+        best = inl
+    return umeyama(src[best], dst[best]), best
+
+
+def work_camera_centres(work: Path | str) -> dict[str, np.ndarray]:
+    """Image name -> camera centre of every image of WORK's reference model(s)."""
+    from .work import WorkDir
+    out = {}
+    for rec in WorkDir(work).load_scene_models().values():
+        for image_id in rec.reg_image_ids():
+            img = rec.images[image_id]
+            out[img.name] = np.asarray(img.projection_center(), np.float64)
+    if not out:
+        raise PramError(f"no registered images in the reference model of {work}")
+    return out
+
+
+def _match_names(names: Sequence[str], gt: dict) -> dict[str, str]:
+    """WORK image name -> GT name: identical, or without a multi-scene '<scene>/' prefix."""
+    out = {}
+    for n in names:
+        if n in gt:
+            out[n] = n
+        elif "/" in n and n.split("/", 1)[1] in gt:
+            out[n] = n.split("/", 1)[1]
+    return out
+
+
+def align_to_gt(work: Path | str, gt_dir: Path | str, threshold: float | None = None) -> tuple[Sim3, dict]:
+    """The similarity from WORK's frame to the GT's from the mapping-image camera centres, with the
+    residual (centre error after alignment, GT units) over every common image."""
+    gt = load_gt_poses(gt_dir)
+    centres = work_camera_centres(work)
+    pairs = _match_names(list(centres), gt)
+    if len(pairs) < 3:
+        raise PramError(f"only {len(pairs)} images of {work}'s map have a GT pose in {gt_dir}: cannot align "
+                        f"(names must be the same)")
+    names = sorted(pairs)
+    src = np.stack([centres[n] for n in names])
+    dst = np.stack([gt[pairs[n]].center for n in names])
+    if threshold is None:  # 5 % of the GT cameras' spread: centimetres in a room, metres on a street
+        threshold = 0.05 * float(np.median(np.linalg.norm(dst - dst.mean(0), axis=1)))
+        threshold = max(threshold, 1e-9)
+    sim, inliers = ransac_sim3(src, dst, threshold)
+    err = np.linalg.norm(sim.apply(src) - dst, axis=1)
+    stats = {"images": len(names), "inliers": int(inliers.sum()), "threshold": float(threshold),
+             "scale": float(sim.scale), "median_centre_error": float(np.median(err)),
+             "max_centre_error": float(err.max()), "mean_centre_error": float(err.mean())}
+    return sim, stats
+
+
+def evaluate_pose_file_aligned(poses_path: Path | str, gt_dir: Path | str, queries_path: Path | str,
+                               work: Path | str, thresholds=None) -> dict:
+    """`pram evaluate --align WORK`: METRICS.json's accuracy part after the alignment, with an
+    `alignment` section (scale, inliers, median / max camera-centre error of the mapping images)."""
+    sim, stats = align_to_gt(work, gt_dir)
+    gt = load_gt_poses(gt_dir)
+    est = read_poses(poses_path)
+    queries = read_query_list(queries_path)
+    aligned = {}
+    for n, p in est.items():
+        key = n if n in gt or "/" not in n else n.split("/", 1)[1]
+        aligned[key] = sim.transform_pose(p)
+    m = pose_metrics(pose_errors(aligned, gt, queries), thresholds)
+    m["alignment"] = stats
+    return m
