@@ -300,7 +300,7 @@ def build_parser() -> argparse.ArgumentParser:
     dv.add_argument("--fps", type=float, default=2.0, help="frames sampled per second (0: every frame)")
     dv.add_argument("--query-every", type=int, default=5, help="every k-th kept frame is a query (0: none)")
     dv.add_argument("--camera", default=None, help="'MODEL W H params...' of the video's camera")
-    dv.add_argument("--blur-ratio", type=float, default=None, help="skip frames sharper than this x the median")
+    dv.add_argument("--blur-ratio", type=float, default=None, help="skip frames whose sharpness is below this x the median (default 0.2)")
     dv.set_defaults(func=cmd_data_from_video)
     return p
 

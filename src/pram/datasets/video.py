@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import logging
 import os
+
+os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")  # FFmpeg's own messages; errors are ours, one line
 import shutil
 import tempfile
 from dataclasses import dataclass
@@ -28,7 +30,8 @@ logger = logging.getLogger("pram")
 @dataclass
 class VideoConfig:
     fps: float | None = 2.0  # frames sampled per second of video (None: every frame)
-    blur_ratio: float = 0.35  # Laplacian variance below this share of the median: blurred
+    blur_ratio: float = 0.2  # Laplacian variance below this share of the median: blurred (7Scenes
+    # frames with visible motion blur sit at 0.3 - 0.5 and still map; a defocused frame is near 0.01)
     duplicate_mad: float = 2.0  # grey levels (0-255): closer to the last kept frame is a duplicate
     query_every: int = 5  # every k-th kept frame is a query (0: no queries)
     max_frames: int = 5000  # decoded frames kept in memory at most
@@ -54,6 +57,9 @@ def read_video_frames(video: Path, cfg: VideoConfig) -> tuple[list[tuple[int, np
     import cv2
     if not video.is_file():
         raise PramError(f"video not found: {video}")
+    if video.stat().st_size == 0:
+        raise PramError(f"the video has no frames (empty file): {video}")
+    cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
     cap = cv2.VideoCapture(str(video))
     if not cap.isOpened():
         raise PramError(f"cannot open the video (unknown format or damaged): {video}")
