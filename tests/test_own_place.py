@@ -24,6 +24,7 @@ from pram.posefile import write_poses
 
 KITCHEN = "7scenes-redkitchen-a"
 SIFT = PramConfig().updated({"features": {"name": "sift"}})
+SMALL = PramConfig().updated({"landmarks": {"num_landmarks": 3}})
 
 
 def _random_sim(rng) -> Sim3:
@@ -205,7 +206,7 @@ def test_bad_inputs_give_one_line_errors(tmp_path):
 def _tiny_kitchen(shared_data, root: Path, n: int = 6) -> Path:
     src = shared_data(KITCHEN)
     cams, poses = read_colmap_text_model(src / "gt")
-    mapping = (src / "mapping.txt").read_text().split()[:n]
+    mapping = (src / "mapping.txt").read_text().split()[::6][:n]  # consecutive frames barely move
     write_dataset(root, cams, poses, mapping, [])
     (root / "images").rmdir()
     (root / "images").symlink_to(src / "images")
@@ -215,10 +216,11 @@ def _tiny_kitchen(shared_data, root: Path, n: int = 6) -> Path:
 def test_colmap_import_of_the_gt_model_gives_the_posed_map(shared_data, tmp_path):
     ds_root = _tiny_kitchen(shared_data, tmp_path / "tiny")
     ds = load_datasets([ds_root])
-    posed = map_datasets(ds, tmp_path / "W_posed", SIFT)
+    posed = map_datasets(ds, tmp_path / "W_posed", SMALL)
     model = tmp_path / "model"
+    model.mkdir()
     pycolmap.Reconstruction(str(ds_root / "gt")).write(str(model))  # the GT as a binary COLMAP model
-    imported = map_own_place([], tmp_path / "W_colmap", SIFT, colmap=model, images=ds_root / "images")
+    imported = map_own_place([], tmp_path / "W_colmap", SMALL, colmap=model, images=ds_root / "images")
     a = pycolmap.Reconstruction(str(tmp_path / "W_posed" / "sfm"))
     b = pycolmap.Reconstruction(str(tmp_path / "W_colmap" / "sfm"))
     assert a.num_points3D() == b.num_points3D() > 100

@@ -116,7 +116,7 @@ def read_colmap_model(model_dir: Path | str) -> tuple[dict[str, Camera], dict[st
             from None
     cameras: dict[str, Camera] = {}
     poses: dict[str, Pose] = {}
-    for image_id in rec.reg_image_ids():
+    for image_id in sorted(rec.reg_image_ids()):  # the model's order, so pairs and matches are the same
         img = rec.images[image_id]
         cameras[img.name] = Camera.from_pycolmap(rec.cameras[img.camera_id])
         poses[img.name] = Pose.from_rigid3d(img.cam_from_world())
@@ -132,7 +132,7 @@ def write_colmap_dataset(model_dir: Path | str, images_dir: Path | str, root: Pa
     if not images_dir.is_dir():
         raise PramError(f"image folder not found: {images_dir}")
     cameras, poses = read_colmap_model(model_dir)
-    names = sorted(poses)
+    names = list(poses)
     missing = [n for n in names if not (images_dir / n).is_file()]
     if missing:
         raise PramError(f"{len(missing)} image(s) of the model are not in {images_dir} (e.g. {missing[0]})")
