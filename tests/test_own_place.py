@@ -105,9 +105,9 @@ def _write_video(path: Path, frames: list[np.ndarray], fps: float = 10.0) -> Pat
     return path
 
 
-def _kitchen_frames(shared_data, n: int) -> list[np.ndarray]:
+def _kitchen_frames(shared_data, n: int, stride: int = 1) -> list[np.ndarray]:
     src = shared_data(KITCHEN)
-    names = (src / "mapping.txt").read_text().split()[:n]
+    names = (src / "mapping.txt").read_text().split()[::stride][:n]
     return [cv2.imread(str(src / "images" / name)) for name in names]
 
 
@@ -238,7 +238,7 @@ def test_colmap_import_of_the_gt_model_gives_the_posed_map(shared_data, tmp_path
 @pytest.mark.slow
 def test_video_to_map_to_localize(shared_data, tmp_path):
     """A video of 20 real frames -> from-video -> map (SfM, no poses) -> train -> localize."""
-    video = _write_video(tmp_path / "walk.avi", _kitchen_frames(shared_data, 20))
+    video = _write_video(tmp_path / "walk.avi", _kitchen_frames(shared_data, 20, stride=2))
     cam = "PINHOLE 640 480 525 525 320 240"
     ds = tmp_path / "DS"
     assert _cli("data", "from-video", video, "--out", ds, "--fps", 0, "--camera", cam).returncode == 0

@@ -12,7 +12,7 @@ from . import PramError
 from .config import PramConfig
 from .datasets.layout import PosedDataset, load_datasets
 from .datasets.own import (
-    is_plain_images_dir, load_own_dataset, parse_camera, without_poses, write_colmap_dataset, write_images_dataset,
+    add_mapping_intrinsics, is_plain_images_dir, load_own_dataset, parse_camera, without_poses, write_colmap_dataset, write_images_dataset,
 )
 from .io_utils import read_json, write_json
 from .work import WorkDir
@@ -45,7 +45,7 @@ def own_datasets(inputs: Sequence[str | Path], work: Path | str, *, sfm: bool = 
         except PramError:
             shutil.rmtree(root, ignore_errors=True)
             raise
-    datasets = load_datasets(inputs)
+    datasets = [add_mapping_intrinsics(ds) for ds in load_datasets(inputs)]
     if cam is not None:
         for ds in datasets:
             for n in ds.mapping:

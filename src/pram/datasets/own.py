@@ -85,14 +85,19 @@ def write_images_dataset(images_dir: Path | str, root: Path | str, camera: Camer
     return root
 
 
-def load_own_dataset(root: Path | str) -> PosedDataset:
-    """load_dataset plus the mapping images' intrinsics of mapping_intrinsics.txt."""
-    ds = load_dataset(root)
-    extra = Path(root) / MAPPING_INTRINSICS
+def add_mapping_intrinsics(ds: PosedDataset) -> PosedDataset:
+    """The mapping images' intrinsics of DATASET/mapping_intrinsics.txt (written by from-video and for
+    a plain folder given --camera), where gt/ gives none."""
+    extra = ds.root / MAPPING_INTRINSICS
     if extra.is_file():
         for n, c in read_queries_with_intrinsics(extra).items():
             ds.cameras.setdefault(n, c)
     return ds
+
+
+def load_own_dataset(root: Path | str) -> PosedDataset:
+    """load_dataset plus the mapping images' intrinsics of mapping_intrinsics.txt."""
+    return add_mapping_intrinsics(load_dataset(root))
 
 
 def read_colmap_model(model_dir: Path | str) -> tuple[dict[str, Camera], dict[str, Pose]]:
