@@ -14,8 +14,8 @@ def _load(p: Path) -> dict | None:
 
 
 def rows(root: Path) -> list[str]:
-    out = ["| data | map | images registered | centre error after align (median / max) | "
-           "recall (5 cm, 5°) | recall (25 cm, 2°) | median error | map time per image | matching pairs |",
+    out = [("| data | map | images registered | centre error after align (median / max) | "
+            "recall (5 cm, 5°) | recall (25 cm, 2°) | median error | map time per image | matching pairs |"),
            "|---|---|---|---|---|---|---|---|---|"]
     for sfm in sorted(root.glob("*_sfm")):
         name = sfm.name[:-4]

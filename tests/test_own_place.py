@@ -13,7 +13,12 @@ import pytest
 
 from pram import PramError
 from pram.config import PramConfig
-from pram.datasets.layout import load_datasets, read_colmap_text_model, write_colmap_text_model, write_dataset
+from pram.datasets.layout import (
+    load_datasets,
+    read_colmap_text_model,
+    write_colmap_text_model,
+    write_dataset,
+)
 from pram.datasets.own import list_images, write_images_dataset
 from pram.datasets.video import VideoConfig, dataset_from_video
 from pram.evaluation_align import Sim3, evaluate_pose_file_aligned, ransac_sim3, umeyama
@@ -33,8 +38,8 @@ def _random_sim(rng) -> Sim3:
 
 
 def _cli(*args) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "pram", *map(str, args)], capture_output=True, text=True,
-                          timeout=600)
+    return subprocess.run([sys.executable, "-m", "pram", *map(str, args)], check=False, capture_output=True,
+                          text=True, timeout=600)
 
 
 def _one_line_error(stderr: str, message: str = "") -> bool:
@@ -249,8 +254,8 @@ def test_video_to_map_to_localize(shared_data, tmp_path):
     assert stats["metric"] is False and stats["points3d_kept"] > 500
     summary = json.loads((tmp_path / "W" / "map_summary.json").read_text())
     assert summary["scenes"]["DS"]["images_registered"] == 16
-    from pram.recognition.train import train_recognizer
     from pram.config import TrainConfig
+    from pram.recognition.train import train_recognizer
     train_recognizer(tmp_path / "W", max_minutes=2, config=TrainConfig(max_steps=150, num_augmented=1),
                      progress=False)
     r = _cli("localize", tmp_path / "W", "--queries", ds / "queries_with_intrinsics.txt", "--images", ds / "images",

@@ -3,9 +3,9 @@ mapping-image camera centres to the ground truth's (same names), then the query 
 the GT frame and the usual recalls in metres and degrees (`pram evaluate --align WORK`)."""
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 

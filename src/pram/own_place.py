@@ -5,14 +5,20 @@ from __future__ import annotations
 
 import logging
 import shutil
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 from . import PramError
 from .config import PramConfig
 from .datasets.layout import PosedDataset, load_datasets
 from .datasets.own import (
-    add_mapping_intrinsics, is_plain_images_dir, load_own_dataset, parse_camera, without_poses, write_colmap_dataset, write_images_dataset,
+    add_mapping_intrinsics,
+    is_plain_images_dir,
+    load_own_dataset,
+    parse_camera,
+    without_poses,
+    write_colmap_dataset,
+    write_images_dataset,
 )
 from .io_utils import read_json, write_json
 from .work import WorkDir

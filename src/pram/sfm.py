@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import logging
 import tempfile
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import h5py
 import numpy as np
@@ -17,7 +17,12 @@ from . import PramError
 from .config import PramConfig, ReconstructionConfig, SfmConfig
 from .features.base import Features
 from .geometry import Camera
-from .reconstruction import _link_images, _triangulation_options, pair_key, pairs_exhaustive
+from .reconstruction import (
+    _link_images,
+    _triangulation_options,
+    pair_key,
+    pairs_exhaustive,
+)
 
 logger = logging.getLogger("pram")
 

@@ -16,7 +16,12 @@ from pathlib import Path
 
 from .. import PramError
 from ..geometry import Camera, Pose
-from .layout import PosedDataset, load_dataset, read_queries_with_intrinsics, write_colmap_text_model
+from .layout import (
+    PosedDataset,
+    load_dataset,
+    read_queries_with_intrinsics,
+    write_colmap_text_model,
+)
 
 IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp", ".ppm", ".pgm"}
 MAPPING_INTRINSICS = "mapping_intrinsics.txt"
