@@ -317,7 +317,7 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("pram: interrupted", file=sys.stderr)
         return 130
-    except Exception as e:
+    except Exception as e:  # noqa: BLE001 - one line for users, the traceback with --debug
         if args.debug or os.environ.get("PRAM_DEBUG"):
             raise
         print(f"pram: internal error: {type(e).__name__}: {e} (run with --debug for the traceback)",

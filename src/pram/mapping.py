@@ -4,8 +4,8 @@ from __future__ import annotations
 import logging
 import os
 import time
-from collections.abc import Sequence
 from pathlib import Path
+from typing import Sequence
 
 import h5py
 
@@ -14,14 +14,11 @@ from .datasets.layout import PosedDataset
 from .features import get_extractor, get_matcher, matcher_name
 from .features.io import extract_images, read_features_group
 from .io_utils import atomic_dir
+from .work import WorkDir, WorkInfo
 from .reconstruction import (
-    match_pairs,
-    model_summary,
-    pairs_from_poses,
-    triangulate_known_poses,
+    match_pairs, model_summary, pairs_from_poses, triangulate_known_poses,
 )
 from .sfm import reconstruct_unposed, sfm_pairs
-from .work import WorkDir, WorkInfo
 
 logger = logging.getLogger("pram")
 
