@@ -44,7 +44,6 @@ class MatcherConfig:
 class PairsConfig:
     num_neighbors: int = 10  # co-visible mapping images matched per image
     max_view_angle_deg: float = 60.0  # viewing directions further apart are not paired
-    exhaustive_max_images: int = 60  # unposed sets up to this size are matched exhaustively
 
 
 @dataclass
@@ -283,6 +282,7 @@ def _dataclass_from_dict(cls: type, d: Any, where: str) -> Any:
 # Keys earlier versions saved in WORK/datasets.json: (section, key) -> None (retired) or a new path
 _LEGACY_KEYS: dict[tuple[str, str], tuple[str, ...] | None] = {
     ("reconstruction", "min_track_length"): None,
+    ("pairs", "exhaustive_max_images"): None,  # now SfmConfig.exhaustive_max_images
     **{(s, f"ransac_{k}"): ("ransac", k) for s in ("localizer", "baseline")
        for k in ("threshold_px", "max_iterations", "seed")},
 }
