@@ -23,7 +23,7 @@ from pram.datasets.own import list_images, write_images_dataset
 from pram.datasets.video import VideoConfig, dataset_from_video
 from pram.evaluation_align import Sim3, evaluate_pose_file_aligned, ransac_sim3, umeyama
 from pram.geometry import Pose, qvec_to_rotmat
-from pram.own_place import map_own_place
+from pram.own_place import map_own_place, scale_to_known_distance
 from pram.pipeline import map_datasets
 from pram.posefile import write_poses
 
@@ -237,6 +237,16 @@ def test_colmap_import_of_the_gt_model_gives_the_posed_map(shared_data, tmp_path
     assert imported["map_stats"]["metric"] is False and posed["map_stats"]["metric"] is True
     info = json.loads((tmp_path / "W_colmap" / "datasets.json").read_text())
     assert info["metric"] is False and Path(info["datasets"][0]) == tmp_path / "W_colmap" / "dataset"
+    # --scale from a known distance: twice the true distance doubles the map and makes it metric
+    names = ds[0].mapping
+    true = float(np.linalg.norm(ds[0].poses[names[0]].center - ds[0].poses[names[-1]].center))
+    factor = scale_to_known_distance(tmp_path / "W_colmap", SMALL, names[0], names[-1], 2 * true)
+    assert factor == pytest.approx(2.0, rel=1e-6)
+    c = pycolmap.Reconstruction(str(tmp_path / "W_colmap" / "sfm"))
+    pc = np.array(sorted(p.xyz.tolist() for p in c.points3D.values()))
+    np.testing.assert_allclose(pc, 2 * pb, atol=1e-5)
+    with pytest.raises(PramError, match="not a registered image"):
+        scale_to_known_distance(tmp_path / "W_colmap", SMALL, names[0], "nope.jpg", 1.0)
 
 
 # end to end ----------------------------------------------------------------------------------

@@ -59,7 +59,8 @@ def print_map_summary(summary: dict) -> None:
             rows = [("intrinsics", s["intrinsics"]), ("verified pairs", str(s["pairs_verified"])),
                     ("models", f"{s['models']} (kept the largest"
                      + (f"; left out models of {s['other_models_images']} images)" if s["other_models_images"] else ")")),
-                    ("scale", "arbitrary (SfM): evaluate with --align, or align to known positions")]
+                    ("scale", f"metric (--scale: x {s['scale_factor']:.4g})" if s.get("scale_factor") else
+                     "arbitrary (SfM): --scale from a known distance, or evaluate with --align")]
             if s.get("camera_refined"):
                 rows.insert(1, ("camera after refinement", s["camera_refined"]))
             if s["unregistered"]:
@@ -106,7 +107,7 @@ def cmd_map(args) -> int:
                                   colmap=args.colmap, images=args.images)
     cfg = _config(args, datasets)
     summary = map_prepared(datasets, made, Path(args.out), cfg, imported=args.colmap is not None,
-                           metric=args.metric)
+                           metric=args.metric, known_distance=args.scale)
     print_map_summary(summary)
     if made is not None:
         print(f"dataset of the images: {made} (train / localize use it)")
@@ -231,6 +232,8 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--colmap", default=None, metavar="MODEL_DIR", help="import an existing COLMAP / hloc model")
     sp.add_argument("--images", default=None, help="with --colmap: the folder of the model's images")
     sp.add_argument("--metric", action="store_true", help="with --colmap: the model's scale is metres")
+    sp.add_argument("--scale", default=None, metavar="'IMAGE_A IMAGE_B METRES'",
+                    help="make an SfM / imported map metric: the two images' camera centres are METRES apart")
     feats(sp)
     preset(sp)
     sp.add_argument("--landmarks", default=None, help="landmarks per scene: a number or 'auto'")

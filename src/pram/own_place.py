@@ -61,23 +61,69 @@ def own_datasets(inputs: Sequence[str | Path], work: Path | str, *, sfm: bool = 
     return datasets, None
 
 
-def mark_not_metric(work: Path | str) -> None:
-    """An imported model's scale is unknown: record it in map_stats.json and datasets.json."""
+def _set_metric(work: Path | str, metric: bool) -> None:
+    """Whether the map's unit is the metre, in map_stats.json and datasets.json."""
     work = WorkDir(work)
     for path in (work.map_stats, work.datasets_json):
         if path.is_file():
             d = read_json(path)
-            d["metric"] = False
+            d["metric"] = metric
             write_json(path, d)
 
 
+def parse_known_distance(text: str) -> tuple[str, str, float]:
+    """'NAME_A NAME_B METRES' (as in --scale) -> (a, b, metres)."""
+    parts = text.split()
+    try:
+        a, b, d = parts[0], parts[1], float(parts[2])
+    except (IndexError, ValueError):
+        raise PramError(f"--scale expects 'IMAGE_A IMAGE_B METRES', got {text!r}") from None
+    if len(parts) != 3 or not d > 0:
+        raise PramError(f"--scale expects 'IMAGE_A IMAGE_B METRES' with a positive distance, got {text!r}")
+    return a, b, d
+
+
+def scale_to_known_distance(work: Path | str, cfg: PramConfig, a: str, b: str, metres: float) -> float:
+    """Scale WORK's SfM model so that the camera centres of images a and b are `metres` apart, then
+    rebuild the landmark map from it (the map becomes metric). Returns the scale factor."""
+    import numpy as np
+    import pycolmap
+    from .landmarks.build import build_landmark_map
+    work = WorkDir(work)
+    dirs = work.scene_model_dirs()
+    if len(dirs) != 1:
+        raise PramError("--scale works on a single-scene map")
+    d = next(iter(dirs.values()))
+    rec = pycolmap.Reconstruction(str(d))
+    centres = {img.name: np.asarray(img.projection_center()) for img in (rec.images[i] for i in rec.reg_image_ids())}
+    for n in (a, b):
+        if n not in centres:
+            raise PramError(f"--scale: image {n} is not a registered image of the map")
+    dist = float(np.linalg.norm(centres[a] - centres[b]))
+    if dist <= 0:
+        raise PramError(f"--scale: {a} and {b} have the same camera centre")
+    factor = metres / dist
+    rec.transform(pycolmap.Sim3d(factor, pycolmap.Rotation3d(), np.zeros(3)))
+    rec.write(str(d))
+    build_landmark_map(work.load_scene_models(), work.features, work.root, cfg.landmarks, cfg.features.name)
+    return factor
+
+
 def map_prepared(datasets: Sequence[PosedDataset], made: Path | None, work: Path | str, cfg: PramConfig, *,
-                 imported: bool = False, metric: bool = False) -> dict:
+                 imported: bool = False, metric: bool = False, known_distance: str | None = None) -> dict:
     """The map job on datasets from own_datasets; the dataset folder made in WORK is removed again if
     the map fails (nothing half-made is left looking finished)."""
     from .pipeline import map_datasets
+    known = parse_known_distance(known_distance) if known_distance else None
     try:
         summary = map_datasets(datasets, work, cfg)
+        if known:
+            factor = scale_to_known_distance(work, cfg, *known)
+            summary["map_stats"] = read_json(WorkDir(work).map_stats)
+            for s in summary["scenes"].values():
+                s["metric"], s["scale_factor"] = True, factor
+            _set_metric(work, True)
+            summary["map_stats"]["metric"] = True
     except BaseException:
         if made is not None:
             shutil.rmtree(made, ignore_errors=True)
@@ -86,8 +132,8 @@ def map_prepared(datasets: Sequence[PosedDataset], made: Path | None, work: Path
         for s in summary["scenes"].values():
             s["method"] = "triangulation (poses of the imported COLMAP model)"
             s["metric"] = metric
-        if not metric:
-            mark_not_metric(work)
+        if not metric and not known:
+            _set_metric(work, False)
             summary["map_stats"]["metric"] = False
     summary["dataset"] = str(made) if made else None
     write_json(WorkDir(work).map_summary, summary)
@@ -96,9 +142,10 @@ def map_prepared(datasets: Sequence[PosedDataset], made: Path | None, work: Path
 
 def map_own_place(inputs: Sequence[str | Path], work: Path | str, cfg: PramConfig | None = None, *,
                   sfm: bool = False, camera: str | None = None, colmap: str | Path | None = None,
-                  images: str | Path | None = None, metric: bool = False) -> dict:
+                  images: str | Path | None = None, metric: bool = False,
+                  known_distance: str | None = None) -> dict:
     """`pram map` for every kind of input (the Python API of the command)."""
     from .pipeline import config_for
     datasets, made = own_datasets(inputs, work, sfm=sfm, camera=camera, colmap=colmap, images=images)
     return map_prepared(datasets, made, work, cfg or config_for(datasets), imported=colmap is not None,
-                        metric=metric)
+                        metric=metric, known_distance=known_distance)
