@@ -93,6 +93,9 @@ def test_evaluate_align_recovers_the_gt_frame(shared_data, tmp_path):
     assert m["alignment"]["scale"] == pytest.approx(sim.scale, rel=1e-6)
     assert m["alignment"]["max_centre_error"] < 1e-5
     assert m["recall"]["0.05m_5deg"] == 1.0 and m["median_translation_m"] < 1e-5
+    m = evaluate_pose_file_aligned(tmp_path / "poses.txt", src / "gt", tmp_path / "queries.txt", tmp_path / "W",
+                                   use_orientations=True)
+    assert m["alignment"]["max_rotation_error_deg"] < 1e-3 and m["median_translation_m"] < 1e-5
     r = _cli("evaluate", tmp_path / "poses.txt", "--gt", src / "gt", "--queries", tmp_path / "queries.txt",
              "--json", tmp_path / "plain.json")
     assert r.returncode == 0, r.stderr

@@ -84,17 +84,36 @@ def ransac_sim3(src: np.ndarray, dst: np.ndarray, threshold: float, iterations: 
     return umeyama(src[best], dst[best]), best
 
 
-def work_camera_centres(work: Path | str) -> dict[str, np.ndarray]:
-    """Image name -> camera centre of every image of WORK's reference model(s)."""
+def work_camera_poses(work: Path | str) -> dict[str, Pose]:
+    """Image name -> pose of every registered image of WORK's reference model(s)."""
     from .work import WorkDir
     out = {}
     for rec in WorkDir(work).load_scene_models().values():
         for image_id in rec.reg_image_ids():
             img = rec.images[image_id]
-            out[img.name] = np.asarray(img.projection_center(), np.float64)
+            out[img.name] = Pose.from_rigid3d(img.cam_from_world())
     if not out:
         raise PramError(f"no registered images in the reference model of {work}")
     return out
+
+
+def work_camera_centres(work: Path | str) -> dict[str, np.ndarray]:
+    """Image name -> camera centre of every image of WORK's reference model(s)."""
+    return {n: p.center for n, p in work_camera_poses(work).items()}
+
+
+def _with_axes(centres: np.ndarray, rotations: np.ndarray, length: float) -> np.ndarray:
+    """Each camera centre followed by the points `length` along its three camera axes (world frame)."""
+    ends = centres[:, None, :] + length * rotations  # rows of R: the camera axes in the world frame
+    return np.concatenate([centres[:, None, :], ends], 1).reshape(-1, 3)
+
+
+def rotation_error_deg(sim: Sim3, src: Sequence[Pose], dst: Sequence[Pose]) -> np.ndarray:
+    out = []
+    for a, b in zip(src, dst):
+        R = sim.transform_pose(a).R
+        out.append(np.degrees(np.arccos(np.clip((np.trace(R.T @ b.R) - 1) / 2, -1, 1))))
+    return np.array(out)
 
 
 def _match_names(names: Sequence[str], gt: dict) -> dict[str, str]:
@@ -108,11 +127,14 @@ def _match_names(names: Sequence[str], gt: dict) -> dict[str, str]:
     return out
 
 
-def align_to_gt(work: Path | str, gt_dir: Path | str, threshold: float | None = None) -> tuple[Sim3, dict]:
-    """The similarity from WORK's frame to the GT's from the mapping-image camera centres, with the
-    residual (centre error after alignment, GT units) over every common image."""
+def align_to_gt(work: Path | str, gt_dir: Path | str, threshold: float | None = None,
+                use_orientations: bool = False) -> tuple[Sim3, dict]:
+    """The similarity from WORK's frame to the GT's: RANSAC over the mapping-image camera centres, then
+    (use_orientations) a least-squares fit on the inliers' centres and camera axes. The residual (centre
+    error in GT units, rotation error in degrees) is over every common image, outliers included."""
     gt = load_gt_poses(gt_dir)
-    centres = work_camera_centres(work)
+    poses = work_camera_poses(work)
+    centres = {n: p.center for n, p in poses.items()}
     pairs = _match_names(list(centres), gt)
     if len(pairs) < 3:
         raise PramError(f"only {len(pairs)} images of {work}'s map have a GT pose in {gt_dir}: cannot align "
@@ -124,18 +146,28 @@ def align_to_gt(work: Path | str, gt_dir: Path | str, threshold: float | None = 
         threshold = 0.05 * float(np.median(np.linalg.norm(dst - dst.mean(0), axis=1)))
         threshold = max(threshold, 1e-9)
     sim, inliers = ransac_sim3(src, dst, threshold)
+    if use_orientations:
+        # Centres alone leave the rotation about a near-straight camera path (a hand-held sweep)
+        # unconstrained: the inliers' camera axes, as points at the scene's scale, pin it down.
+        length = float(np.median(np.linalg.norm(dst - dst.mean(0), axis=1))) or 1.0
+        src_r = np.stack([poses[n].R for n in names])[inliers]
+        dst_r = np.stack([gt[pairs[n]].R for n in names])[inliers]
+        sim = umeyama(_with_axes(src[inliers], src_r, length / sim.scale), _with_axes(dst[inliers], dst_r, length))
     err = np.linalg.norm(sim.apply(src) - dst, axis=1)
+    rot = rotation_error_deg(sim, [poses[n] for n in names], [gt[pairs[n]] for n in names])
     stats = {"images": len(names), "inliers": int(inliers.sum()), "threshold": float(threshold),
-             "scale": float(sim.scale), "median_centre_error": float(np.median(err)),
-             "max_centre_error": float(err.max()), "mean_centre_error": float(err.mean())}
+             "scale": float(sim.scale), "used_orientations": bool(use_orientations),
+             "median_centre_error": float(np.median(err)), "max_centre_error": float(err.max()),
+             "mean_centre_error": float(err.mean()), "median_rotation_error_deg": float(np.median(rot)),
+             "max_rotation_error_deg": float(rot.max())}
     return sim, stats
 
 
 def evaluate_pose_file_aligned(poses_path: Path | str, gt_dir: Path | str, queries_path: Path | str,
-                               work: Path | str, thresholds=None) -> dict:
+                               work: Path | str, thresholds=None, use_orientations: bool = False) -> dict:
     """`pram evaluate --align WORK`: METRICS.json's accuracy part after the alignment, with an
     `alignment` section (scale, inliers, median / max camera-centre error of the mapping images)."""
-    sim, stats = align_to_gt(work, gt_dir)
+    sim, stats = align_to_gt(work, gt_dir, use_orientations=use_orientations)
     gt = load_gt_poses(gt_dir)
     est = read_poses(poses_path)
     queries = read_query_list(queries_path)
