@@ -66,7 +66,7 @@ def test_marker_lands_at_projected_pixel(supersample, view):
 def test_dataset_camera_agrees_with_colmap_projection():
     """render_view takes the dataset's COLMAP-convention camera; COLMAP's own projection minus 0.5
     must be where the marker appears."""
-    pycolmap = pytest.importorskip("pycolmap")
+    pytest.importorskip("pycolmap")
     quad = _marker_quad()
     X = quad.texel_to_world(57, 38)
     cam = demo_camera(161, 121)

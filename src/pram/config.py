@@ -44,7 +44,6 @@ class MatcherConfig:
 class PairsConfig:
     num_neighbors: int = 10  # co-visible mapping images matched per image
     max_view_angle_deg: float = 60.0  # viewing directions further apart are not paired
-    exhaustive_max_images: int = 60  # unposed sets up to this size are matched exhaustively
 
 
 @dataclass
@@ -53,6 +52,19 @@ class ReconstructionConfig:
     min_matches: int = 15
     max_reprojection_error_px: float = 4.0
     min_triangulation_angle_deg: float = 1.5
+
+
+@dataclass
+class SfmConfig:
+    """Structure from motion for images without poses (pram.sfm)."""
+    exhaustive_max_images: int = 20  # up to this many images every pair is matched
+    retrieval_neighbors: int = 10  # else: each image with its top-k by VLAD retrieval ...
+    sequential_neighbors: int = 3  # ... and the next k by name (frames of a video sort in order)
+    default_focal_factor: float = 1.2  # focal length x max(W, H) when no intrinsics are known
+    two_view_max_error_px: float = 4.0  # RANSAC threshold of the two-view verification
+    min_registered_share: float = 0.5  # fewer images in the largest model: the images do not overlap
+    min_registered_images: int = 3
+    refine_known_intrinsics: bool = False  # bundle adjustment keeps given intrinsics fixed
 
 
 @dataclass
@@ -275,6 +287,7 @@ class PramConfig:
     matcher: MatcherConfig = field(default_factory=MatcherConfig)
     pairs: PairsConfig = field(default_factory=PairsConfig)
     reconstruction: ReconstructionConfig = field(default_factory=ReconstructionConfig)
+    sfm: SfmConfig = field(default_factory=SfmConfig)
     landmarks: LandmarkConfig = field(default_factory=LandmarkConfig)
     recognizer: RecognizerConfig = field(default_factory=RecognizerConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
@@ -323,6 +336,7 @@ def _dataclass_from_dict(cls: type, d: Any, where: str) -> Any:
 _LEGACY_KEYS: dict[tuple[str, str], tuple[str, ...] | None] = {
     ("reconstruction", "min_track_length"): None,
     ("train", "eval_every_s"): None,  # validation is scheduled by steps (eval_every_steps)
+    ("pairs", "exhaustive_max_images"): None,  # now SfmConfig.exhaustive_max_images
     **{(s, f"ransac_{k}"): ("ransac", k) for s in ("localizer", "baseline")
        for k in ("threshold_px", "max_iterations", "seed")},
 }

@@ -169,4 +169,4 @@ def parse_camera(text: str) -> Camera:
         params = [float(x) for x in parts[3:]]
     except ValueError:
         raise PramError(f"non-numeric intrinsics in {text!r}") from None
-    return Camera(parts[0], w, h, np.array(params))
+    return Camera(parts[0].upper(), w, h, np.array(params))

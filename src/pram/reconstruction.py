@@ -228,50 +228,6 @@ def triangulate_known_poses(names: Sequence[str], cameras: dict[str, Camera], po
     return result
 
 
-def sfm_unknown_poses(names: Sequence[str], cameras: dict[str, Camera], features: dict[str, Features],
-                      matches_path: Path, pairs: Sequence[tuple[str, str]], out_dir: Path,
-                      cfg: ReconstructionConfig, image_paths: dict[str, Path] | None = None
-                      ) -> pycolmap.Reconstruction:
-    """Incremental SfM (pycolmap) for images without poses; keeps the largest model."""
-    with tempfile.TemporaryDirectory(prefix="pram-sfm-") as tmp:
-        tmp = Path(tmp)
-        db = pycolmap.Database.open(str(tmp / "database.db"))
-        ids: dict[str, int] = {}
-        cam_ids: dict[str, int] = {}
-        for n in names:
-            if n in cameras:
-                cam = cameras[n].to_pycolmap()
-            else:
-                w, h = features[n].image_size
-                cam = pycolmap.Camera.create(0, pycolmap.CameraModelId.SIMPLE_RADIAL, 1.2 * max(w, h), w, h)
-            cam_ids[n] = db.write_camera(cam)
-            ids[n] = db.write_image(pycolmap.Image(name=n, camera_id=cam_ids[n]))
-            db.write_keypoints(ids[n], features[n].keypoints.astype(np.float32) + 0.5)
-        opts = pycolmap.TwoViewGeometryOptions()
-        with h5py.File(matches_path, "r") as fm:
-            for a, b in pairs:
-                m = fm[pair_key(a, b)]["matches"][()].astype(np.uint32)
-                if len(m) < cfg.min_matches:
-                    continue
-                db.write_matches(ids[a], ids[b], m)
-                ca, cb = db.read_camera(cam_ids[a]), db.read_camera(cam_ids[b])
-                tvg = pycolmap.estimate_two_view_geometry(
-                    ca, (features[a].keypoints + 0.5).astype(np.float64), cb,
-                    (features[b].keypoints + 0.5).astype(np.float64), m, opts)
-                if len(tvg.inlier_matches) >= cfg.min_matches:
-                    db.write_two_view_geometry(ids[a], ids[b], tvg)
-        db.close()
-        image_root = _link_images(tmp, image_paths or {})
-        models = pycolmap.incremental_mapping(str(tmp / "database.db"), str(image_root), str(tmp / "sparse"),
-                                              _triangulation_options(cfg))
-        if not models:
-            raise PramError("incremental SfM registered no images (too few matches between the images?)")
-        best = max(models.values(), key=lambda r: r.num_reg_images())
-        out_dir.mkdir(parents=True, exist_ok=True)
-        best.write(str(out_dir))
-    return best
-
-
 def model_summary(rec: pycolmap.Reconstruction) -> dict:
     pts = rec.points3D
     tracks = [p.track.length() for p in pts.values()]

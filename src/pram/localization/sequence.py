@@ -8,7 +8,7 @@ from typing import Iterator
 import numpy as np
 
 from .. import PramError
-from ..geometry import Camera, Pose, parse_camera  # noqa: F401 (parse_camera: --camera)
+from ..geometry import Camera, Pose, parse_camera
 
 logger = logging.getLogger("pram")
 
