@@ -9,14 +9,20 @@ import numpy as np
 from pram.datasets.layout import Camera, Pose, write_dataset
 
 
-def look_at(center: np.ndarray, target: np.ndarray, up=(0, 0, 1.0)) -> Pose:
-    z = target - center
+def look_at_rt(center, target, up=(0, 0, 1.0)) -> tuple[np.ndarray, np.ndarray]:
+    """World->camera (R, t) of an upright camera (OpenCV axes) at center looking at target (z up)."""
+    center = np.asarray(center, float)
+    z = np.asarray(target, float) - center
     z = z / np.linalg.norm(z)
     x = np.cross(z, np.asarray(up, float))
     x /= np.linalg.norm(x)
     y = np.cross(z, x)
     R = np.stack([x, y, z])
-    return Pose(R, -R @ center)
+    return R, -R @ center
+
+
+def look_at(center, target, up=(0, 0, 1.0)) -> Pose:
+    return Pose(*look_at_rt(center, target, up))
 
 
 def tiny_dataset(root: Path, n_map: int = 4, n_query: int = 2, size=(64, 48), seed: int = 0) -> Path:

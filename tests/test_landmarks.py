@@ -21,6 +21,7 @@ from pram.landmarks.ground import estimate_up, project_to_ground
 from pram.landmarks.prune import make_projector, prune_landmark, prune_landmark_to_coverage, radius_steps
 from pram.landmarks.vrf import image_order, landmark_image_counts, select_vrfs
 from pram.mapfile import load_map
+from helpers import look_at_rt as look_at
 
 
 def rot(axis, deg):
@@ -28,17 +29,6 @@ def rot(axis, deg):
     a = np.radians(deg)
     K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
     return np.eye(3) + np.sin(a) * K + (1 - np.cos(a)) * K @ K
-
-
-def look_at(center, target, up=(0, 0, 1)):
-    """World->camera (R, t) of an upright camera (OpenCV axes) at center looking at target (z up)."""
-    z = np.asarray(target, float) - center
-    z /= np.linalg.norm(z)
-    x = np.cross(z, up)
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    R = np.stack([x, y, z])
-    return R, -R @ center
 
 
 # ---------------------------------------------------------------------------------------------

@@ -18,19 +18,10 @@ from pram.localization import (Localizer, covisible_landmarks, estimate_pose, la
 from pram.posefile import read_poses, write_poses
 from pram.localization.pose import project_points
 from pram.mapfile import LandmarkMap
+from helpers import look_at_rt as look_at
 
 W, H = 640, 480
 CAM = Camera("PINHOLE", W, H, np.array([500.0, 500.0, W / 2, H / 2]))
-
-
-def look_at(center, target, up=(0, 0, 1.0)):
-    center, target = np.asarray(center, float), np.asarray(target, float)
-    z = (target - center) / np.linalg.norm(target - center)
-    x = np.cross(z, up)
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    R = np.stack([x, y, z])
-    return R, -R @ center
 
 
 def synthetic_map(num_landmarks=4, points_per_landmark=300, dim=64, seed=0, width=8.0) -> LandmarkMap:

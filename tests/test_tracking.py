@@ -16,20 +16,11 @@ from pram.geometry import pose_error, rotmat_to_qvec
 from pram.localization import Localizer, Tracker, predict_pose, tracking_stats
 from pram.localization.pose import project_points
 from pram.mapfile import LandmarkMap
+from helpers import look_at_rt as look_at
 
 W, H = 640, 480
 CAM = Camera("PINHOLE", W, H, np.array([500.0, 500.0, W / 2, H / 2]))
 L = 6  # landmarks along the wall, 1.5 m each
-
-
-def look_at(center, target, up=(0, 0, 1.0)):
-    center, target = np.asarray(center, float), np.asarray(target, float)
-    z = (target - center) / np.linalg.norm(target - center)
-    x = np.cross(z, up)
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    R = np.stack([x, y, z])
-    return R, -R @ center
 
 
 def wall_map(points_per_landmark=400, dim=64, seed=0) -> LandmarkMap:

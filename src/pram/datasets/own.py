@@ -9,13 +9,11 @@ mapping_intrinsics.txt "name MODEL W H params..." when one camera was given), so
 from __future__ import annotations
 
 import dataclasses
-import os
-import shutil
-import tempfile
 from pathlib import Path
 
 from .. import PramError
 from ..geometry import Camera, Pose
+from ..io_utils import atomic_dir
 from .layout import (
     PosedDataset,
     load_dataset,
@@ -46,14 +44,6 @@ def without_poses(ds: PosedDataset) -> PosedDataset:
     return dataclasses.replace(ds, poses={})
 
 
-def _replace_dir(tmp: Path, final: Path) -> None:
-    if final.is_symlink() or final.is_file():
-        final.unlink()
-    elif final.exists():
-        shutil.rmtree(final)
-    os.replace(tmp, final)
-
-
 def write_images_dataset(images_dir: Path | str, root: Path | str, camera: Camera | None = None) -> Path:
     """A dataset folder at root for a plain folder of images (every image a mapping image)."""
     images_dir, root = Path(images_dir).resolve(), Path(root)
@@ -65,17 +55,12 @@ def write_images_dataset(images_dir: Path | str, root: Path | str, camera: Camer
     bad = [n for n in names if any(c.isspace() for c in n)]
     if bad:
         raise PramError(f"image names with spaces are not supported in pose files: {bad[0]}")
-    root.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(dir=root.parent, prefix="." + root.name + "."))
-    try:
+    with atomic_dir(root) as tmp:
         (tmp / "images").symlink_to(images_dir)
         (tmp / "mapping.txt").write_text("".join(f"{n}\n" for n in names))
         (tmp / "queries.txt").write_text("")
         if camera is not None:
             (tmp / MAPPING_INTRINSICS).write_text("".join(f"{n} {camera.line()}\n" for n in names))
-        _replace_dir(tmp, root)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
     return root
 
 
@@ -135,14 +120,9 @@ def write_colmap_dataset(model_dir: Path | str, images_dir: Path | str, root: Pa
     missing = [n for n in names if not (images_dir / n).is_file()]
     if missing:
         raise PramError(f"{len(missing)} image(s) of the model are not in {images_dir} (e.g. {missing[0]})")
-    root.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(dir=root.parent, prefix="." + root.name + "."))
-    try:
+    with atomic_dir(root) as tmp:
         (tmp / "images").symlink_to(images_dir)
         write_colmap_text_model(tmp / "gt", names, cameras, poses)
         (tmp / "mapping.txt").write_text("".join(f"{n}\n" for n in names))
         (tmp / "queries.txt").write_text("")
-        _replace_dir(tmp, root)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
     return root

@@ -13,8 +13,6 @@ import logging
 import os
 
 os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")  # FFmpeg's own messages; errors are ours, one line
-import shutil
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -23,6 +21,7 @@ from tqdm import tqdm
 
 from .. import PramError
 from ..geometry import Camera
+from ..io_utils import atomic_dir
 
 logger = logging.getLogger("pram")
 
@@ -125,9 +124,7 @@ def dataset_from_video(video: Path | str, out: Path | str, cfg: VideoConfig | No
     for k, i in enumerate(kept):
         name = f"frame_{frames[i][0]:06d}.png"
         (queries if cfg.query_every and k % cfg.query_every == cfg.query_every - 1 else names).append(name)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(dir=out.parent, prefix="." + out.name + "."))
-    try:
+    with atomic_dir(out) as tmp:
         (tmp / "images").mkdir()
         for i in tqdm(kept, desc="writing frames", unit="img", leave=False):
             if not cv2.imwrite(str(tmp / "images" / f"frame_{frames[i][0]:06d}.png"), frames[i][1]):
@@ -138,16 +135,6 @@ def dataset_from_video(video: Path | str, out: Path | str, cfg: VideoConfig | No
             (tmp / "queries_with_intrinsics.txt").write_text("".join(f"{n} {camera.line()}\n" for n in queries))
             from .own import MAPPING_INTRINSICS
             (tmp / MAPPING_INTRINSICS).write_text("".join(f"{n} {camera.line()}\n" for n in names))
-        if out.exists():
-            old = out.with_name("." + out.name + ".old")
-            shutil.rmtree(old, ignore_errors=True)
-            os.replace(out, old)
-            os.replace(tmp, out)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(tmp, out)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
     summary.update({"video_fps": rate, "mapping": len(names), "queries": len(queries), "size": f"{w}x{h}",
                     "out": str(out)})
     logger.info("from-video: %s", summary)
