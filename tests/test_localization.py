@@ -16,6 +16,7 @@ from pram.geometry import pose_error, rotmat_to_qvec
 from pram.localization import (Localizer, covisible_landmarks, estimate_pose, landmark_view, match_by_projection,
                                rank_landmarks)
 from pram.posefile import read_poses, write_poses
+from pram.localization.base import LocalizationResult
 from pram.localization.pose import project_points
 from pram.mapfile import LandmarkMap
 from helpers import look_at_rt as look_at
@@ -466,3 +467,25 @@ def test_second_chance_accepts_a_pose_its_covisible_landmarks_confirm(scene):
     far = make_localizer(m, feats, prob, covisible_verification_ratio=0.5, min_inliers=4 * int(n_own),
                          min_candidate_keypoints=8).localize_features(feats, CAM)
     assert not far.success and not far.verified_by_covisible
+
+
+def test_pooled_pose_adds_the_matches_of_covisible_landmarks(scene):
+    m, R, t, feats, labels = scene
+    prob = one_hot_probs(labels, m.num_landmarks)
+    loc = make_localizer(m, feats, prob, refine_pooled_landmarks=2)
+    res = LocalizationResult(False)
+    cand, query_sets, _ = loc.rank(prob, res)
+    verified, _ = loc.verify(feats, CAM, cand, query_sets, res)
+    pooled = loc.pooled_pose(feats, CAM, cand, verified)
+    # two more landmarks' keypoints matched with their VRFs: more inliers than one landmark alone
+    assert pooled is not verified.pose and pooled.num_inliers > verified.pose.num_inliers
+    dt, dr = pose_error(pooled.R, pooled.t, R, t)
+    assert dt < 0.02 and dr < 0.2
+    r = loc.localize_features(feats, CAM)
+    assert r.success and r.refined
+    dt, dr = pose_error(r.R, r.t, R, t)
+    assert dt < 0.02 and dr < 0.2
+    # nothing to pool with: the verified pose is the start
+    alone = make_localizer(m, feats, prob, refine_pooled_landmarks=1)
+    alone.covisible = {lab: np.array([lab]) for lab in alone.covisible}
+    assert alone.pooled_pose(feats, CAM, cand, verified) is verified.pose

@@ -204,6 +204,13 @@ class LocalizerConfig:
     # Nearest-neighbour fallback when the map's descriptors are truncated (ablation), on the kept dims
     nn_ratio_test: float = 0.9
     refine: bool = True
+    # Before the match-by-projection rounds, the query keypoints predicted as this many more co-visible
+    # landmarks (those with the most keypoints) are matched with their VRFs too, and the pose from all
+    # landmark-wise matches pooled is the refinement's start when it has more inliers: a pose from one
+    # compact landmark is poorly conditioned away from it. 0: start from the verified pose (the paper).
+    # Measured on 7Scenes with 2 and 4 landmarks: no gain that holds on held-out frames, 1.5x the time
+    # (docs/benchmarks.md, 2026-12-18); an option for that comparison.
+    refine_pooled_landmarks: int = 0
     # Match-by-projection rounds, each with the pose of the last: co-visible points are matched to
     # keypoints within this many pixels. Wide first: a pose from one compact landmark can be off by
     # tens of pixels elsewhere in the image. 7Scenes (100 frames) recall at (25 cm, 2 deg) 0.81 with

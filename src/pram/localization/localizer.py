@@ -221,20 +221,18 @@ class Localizer(BaseLocalizer):
             attempt = CandidateAttempt(lab, conf, len(q_idx))
             res.attempts.append(attempt)
             res.candidates_tried += 1
-            view = self.views[lab]
             t0 = time.perf_counter()
-            m = matcher.match(query.subset(q_idx), view)
+            pairs = self.landmark_matches(matcher, query, q_idx, lab)
             tm["matching"] += (time.perf_counter() - t0) * 1000
-            attempt.num_matches = len(m)
-            if len(m) < max(cfg.min_matches, 4):
+            attempt.num_matches = len(pairs)
+            if len(pairs) < max(cfg.min_matches, 4):
                 continue
-            pairs = np.stack([q_idx[m.indices[:, 0]], view.point_ids[m.indices[:, 1]]], 1).astype(np.int64)
             t0 = time.perf_counter()
             est = estimate_pose(query.keypoints[pairs[:, 0]], self.xyz[pairs[:, 1]], camera, cfg.ransac,
                                 cfg.min_matches, cfg.pose_backend)
             tm["pose"] += (time.perf_counter() - t0) * 1000
             attempt.num_inliers = est.num_inliers if est is not None else 0
-            logger.debug("landmark %d: %d keypoints, %d matches, %d inliers", lab, len(q_idx), len(m),
+            logger.debug("landmark %d: %d keypoints, %d matches, %d inliers", lab, len(q_idx), len(pairs),
                          attempt.num_inliers)
             if est is None:
                 continue
@@ -244,6 +242,32 @@ class Localizer(BaseLocalizer):
             if best is None or est.num_inliers > best.pose.num_inliers:
                 best = Verified(lab, est, pairs)
         return None, best
+
+    def landmark_matches(self, matcher: LandmarkMatcher, query: Features, q_idx: np.ndarray, lab: int) -> np.ndarray:
+        """Landmark-wise matching: the query keypoints q_idx against landmark lab's VRF. (M, 2) rows of
+        query keypoint index, map point index."""
+        view = self.views[lab]
+        m = matcher.match(query.subset(q_idx), view)
+        return np.stack([q_idx[m.indices[:, 0]], view.point_ids[m.indices[:, 1]]], 1).astype(np.int64)
+
+    def pooled_pose(self, query: Features, camera: Camera, cand: Candidates, verified: Verified) -> PoseEstimate:
+        """The verified landmark's matches pooled with landmark-wise matches of the co-visible landmarks
+        most predicted in the query (cfg.refine_pooled_landmarks of them); their pose when it has more
+        inliers than the verified one, else the verified pose."""
+        cfg = self.cfg
+        others = [lab for lab in self.covisible[verified.label] if lab != verified.label]
+        counts = np.bincount(cand.labels, minlength=self.map.num_landmarks + 1)
+        others = sorted((lab for lab in others if counts[lab] >= cfg.min_matches), key=lambda lab: -counts[lab])
+        matcher = self.landmark_matcher(query.descriptors.shape[1])
+        pooled = [verified.matches]
+        for lab in others[: cfg.refine_pooled_landmarks]:
+            pooled.append(self.landmark_matches(matcher, query, cand.kept[cand.labels == lab], lab))
+        if len(pooled) == 1:
+            return verified.pose
+        pairs = np.unique(np.concatenate(pooled), axis=0)
+        est = estimate_pose(query.keypoints[pairs[:, 0]], self.xyz[pairs[:, 1]], camera, cfg.ransac,
+                            cfg.min_matches, cfg.pose_backend)
+        return est if est is not None and est.num_inliers > verified.pose.num_inliers else verified.pose
 
     def refine(self, query: Features, camera: Camera, cand: Candidates, verified: Verified,
                res: LocalizationResult, require_inliers: int | None = None) -> bool:
@@ -256,15 +280,16 @@ class Localizer(BaseLocalizer):
         final, final_matches = est, verified.matches
         if cfg.refine:
             t0 = time.perf_counter()
+            start = self.pooled_pose(query, camera, cand, verified) if cfg.refine_pooled_landmarks > 0 else est
             ref_kp = np.arange(len(query)) if cfg.refine_all_keypoints else cand.kept
             pts = np.concatenate([self.point_ids[x] for x in self.covisible[verified.label]])
             if cfg.refine_with_matcher and self.landmark_matcher(query.descriptors.shape[1]).mode == "matcher":
-                ref = refine_with_matcher(query, ref_kp, self.xyz[pts], self.point_descriptors[pts], est, camera,
+                ref = refine_with_matcher(query, ref_kp, self.xyz[pts], self.point_descriptors[pts], start, camera,
                                           self.matcher, cfg)
                 kp_ids = ref.keypoint_ids
             else:
                 ref = refine_with_covisible(query.keypoints[ref_kp], query.descriptors[ref_kp], self.xyz[pts],
-                                            self.point_descriptors_unit[pts], est, camera, cfg, normalized=True)
+                                            self.point_descriptors_unit[pts], start, camera, cfg, normalized=True)
                 kp_ids = ref_kp[ref.keypoint_ids]
             res.timings_ms["refinement"] = (time.perf_counter() - t0) * 1000
             if ref.pose is not None and ref.pose.num_inliers >= est.num_inliers:
