@@ -379,10 +379,6 @@ def build_parser() -> argparse.ArgumentParser:
                         help="dataset preset (7scenes, 12scenes, cambridge, aachen, indoor); "
                              "default: from the dataset's pram.json")
 
-    def descriptors(sp):
-        sp.add_argument("--descriptors", choices=["float16", "int8", "pq"], default=None,
-                        help="how the map stores point descriptors (default: LandmarkConfig.descriptor_encoding)")
-
     sp = sub.add_parser("map", help="build the landmark map of datasets, a folder of images or a COLMAP model")
     sp.add_argument("datasets", nargs="*", help="DATASET... or one plain IMAGES_DIR (structure from motion)")
     sp.add_argument("--out", required=True)
@@ -398,7 +394,8 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--landmarks", default=None, help="landmarks per scene: a number or 'auto'")
     sp.add_argument("--force", action="store_true",
                     help="rebuild a WORK that holds a finished map (the old one is kept as map.h5.prev)")
-    descriptors(sp)
+    sp.add_argument("--descriptors", choices=["float16", "int8", "pq"], default=None,
+                    help="how the map stores point descriptors (default: LandmarkConfig.descriptor_encoding)")
     sp.set_defaults(func=cmd_map)
 
     sp = sub.add_parser("train", help="train the landmark recognizer of a map")
