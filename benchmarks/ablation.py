@@ -70,7 +70,7 @@ def evaluate_work(work: Path, datasets, cfg, precision: bool = True) -> dict:
     stats = json.loads((work / "map_stats.json").read_text())
     metrics["map_bytes"] = int(stats["map_bytes"])
     metrics["hierarchical_map_bytes"] = int(stats["hierarchical_map_bytes"])
-    metrics["points3d"] = int(stats["points3d_kept"])
+    metrics["points3d"] = int(stats["points3d_kept"])  # in the VRFs (the map also keeps the pruned ones)
     return metrics
 
 
@@ -126,7 +126,7 @@ def _median_error(m: dict) -> str:
 
 def table(rows: list[tuple[str, str, dict]]) -> str:
     head = ("| switch | setting | recall 5cm/5° | 25cm/2° | 50cm/5° | median err | precision@1 | matching ms "
-            "| refine ms | total ms | 3D points | map bytes | map/HM | training |")
+            "| refine ms | total ms | VRF points | map bytes | map/HM | training |")
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for group, label, m in rows:
         if "error" in m:

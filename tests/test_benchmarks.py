@@ -64,7 +64,9 @@ def test_ablation_rows_reuse_or_retrain_as_their_switch_needs(tiny_scene, tmp_pa
     # other clustering -> other landmarks -> its own recognizer; pruning / descriptors keep the landmarks
     assert kmeans.recognizer_key != base.recognizer_key
     assert unpruned.recognizer_key == base.recognizer_key == no_desc.recognizer_key
-    assert unpruned.num_points > base.num_points and no_desc.descriptor_dim == 0
+    # every map stores the pruned points for the refinement; pruning decides which form the VRFs
+    assert unpruned.num_points == base.num_points
+    assert int(unpruned.point_in_vrf.sum()) > int(base.point_in_vrf.sum()) and no_desc.descriptor_dim == 0
     assert json.loads((work / "row_01.json").read_text())["training_s"] > 0
     assert json.loads((work / "row_04.json").read_text())["training_s"] == 0
     # SIFT + NN cannot match coordinates alone: that row says so instead of stopping the table

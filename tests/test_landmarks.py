@@ -285,7 +285,12 @@ def test_build_landmark_map_multi_scene(tmp_path):
     assert m.landmark_scene.tolist() == [0] * 6 + [1] * 6
     assert stats["points3d_filtered"] < stats["points3d_reconstructed"]  # the outliers went
     assert stats["points3d_kept"] < stats["points3d_filtered"]  # pruning removed some
-    assert stats["points3d_kept"] == m.num_points
+    # the pruned points stay for the refinement, flagged out of their VRF
+    assert stats["points3d_stored"] == m.num_points == stats["points3d_filtered"]
+    assert int(m.point_in_vrf.sum()) == stats["points3d_kept"]
+    for lab in range(1, m.num_landmarks + 1):
+        vrf = m.vrf_points(lab)
+        assert 0 < len(vrf) <= len(m.landmark_points(lab)) and np.all(m.point_landmark[vrf] == lab)
     assert m.descriptor_encoding == cfg.descriptor_encoding and m.descriptors.shape == (m.num_points, 32)
     assert m.descriptors.dtype == (np.float16 if cfg.descriptor_encoding == "float16" else np.float32)
     for s in stats["scenes"].values():

@@ -242,6 +242,42 @@ def test_match_by_projection_finds_true_pairs(scene):
     assert len(np.unique(kp)) == len(kp) and len(np.unique(pt)) == len(pt)
 
 
+def brute_force_mutual_best(uv, kp_xy, p, q, radius, min_sim):
+    d = np.linalg.norm(uv[:, None] - kp_xy[None], axis=2)
+    score = -d if p is None else p @ q.T
+    ok = d <= radius
+    if p is not None:
+        ok &= score >= min_sim
+    score = np.where(ok, score, -np.inf)
+    pairs = set()
+    for i in range(len(uv)):
+        j = int(np.argmax(score[i]))
+        if np.isfinite(score[i, j]) and int(np.argmax(score[:, j])) == i:
+            pairs.add((j, i))
+    return pairs
+
+
+@pytest.mark.parametrize("radius", [3.0, 15.0, 60.0, 400.0])
+@pytest.mark.parametrize("with_descriptors", [True, False])
+def test_mutual_best_in_radius_equals_brute_force(radius, with_descriptors):
+    """The tiled search returns exactly the mutual-best pairs of the all-pairs search, at radii below
+    and above the tile size, with points outside the image and clustered keypoints."""
+    from pram.localization.refine import mutual_best_in_radius
+    rng = np.random.default_rng(int(radius) + with_descriptors)
+    kp_xy = np.concatenate([rng.random((300, 2)) * [640, 480], 320 + rng.normal(size=(100, 2)) * 5])
+    uv = np.concatenate([kp_xy[:250] + rng.normal(size=(250, 2)) * 4, rng.random((200, 2)) * [720, 560] - 40])
+    p = q = None
+    if with_descriptors:
+        q = rng.normal(size=(len(kp_xy), 16)).astype(np.float32)
+        p = np.concatenate([q[:250] + 0.5 * rng.normal(size=(250, 16)), rng.normal(size=(200, 16))]).astype(np.float32)
+        p /= np.linalg.norm(p, axis=1, keepdims=True)
+        q /= np.linalg.norm(q, axis=1, keepdims=True)
+    kp, pt = mutual_best_in_radius(uv, kp_xy, p, q, radius, 0.5)
+    want = brute_force_mutual_best(uv, kp_xy, p, q, radius, 0.5)
+    assert set(zip(kp.tolist(), pt.tolist())) == want
+    assert len(want) > (20 if radius >= 15 else 5)
+
+
 def test_progressive_verification_moves_on(scene):
     m, R, t, feats, labels = scene
     # the top-ranked landmark's keypoints carry wrong descriptors: its verification must fail

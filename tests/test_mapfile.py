@@ -75,6 +75,43 @@ def test_unsorted_points_are_grouped(tmp_path):
         assert np.array_equal(a, b)
 
 
+def test_vrf_flags_round_trip(tmp_path):
+    """Maps that keep pruned points flag which ones form each VRF; the flags follow the points through
+    the grouping by landmark, are part of the checksum, and make the file version 3."""
+    rng = np.random.default_rng(3)
+    m = make_map(rng)
+    perm = rng.permutation(m.num_points)
+    m.xyz, m.descriptors, m.point_landmark = m.xyz[perm], m.descriptors[perm], m.point_landmark[perm]
+    m.point_in_vrf = rng.random(m.num_points) < 0.6
+    m.map_id = compute_map_id(m)
+    path = save_map(m, tmp_path / "map.h5")
+    r = load_map(path)
+    with h5py.File(path) as f:
+        assert int(f.attrs["version"]) == 3
+    assert r.map_id == m.map_id != compute_map_id(make_map(np.random.default_rng(3)))
+    for lab in range(1, m.num_landmarks + 1):
+        want = np.sort(m.xyz[(m.point_landmark == lab) & m.point_in_vrf].astype(np.float32), axis=0)
+        got = np.sort(r.xyz[r.vrf_points(lab)].astype(np.float32), axis=0)
+        assert np.array_equal(want, got)
+        assert set(r.vrf_points(lab)) < set(r.landmark_points(lab))
+    # a map without flags: every point is a VRF point
+    plain = load_map(save_map(make_map(np.random.default_rng(3)), tmp_path / "plain.h5"))
+    assert plain.point_in_vrf is None and np.array_equal(plain.vrf_points(2), plain.landmark_points(2))
+    with h5py.File(path, "r+") as f:  # a flipped flag is damage
+        flags = f["point_in_vrf"][()]
+        flags[0] ^= 1
+        f["point_in_vrf"][...] = flags
+    with pytest.raises(PramError, match="checksum"):
+        load_map(path)
+    with h5py.File(path, "r+") as f:
+        del f["point_in_vrf"]
+    with pytest.raises(PramError, match="missing point_in_vrf"):
+        load_map(path)
+    m.point_in_vrf = m.point_in_vrf[:-1]
+    with pytest.raises(PramError, match="VRF points"):
+        save_map(m, tmp_path / "bad.h5")
+
+
 def test_truncated_file(tmp_path):
     path = save_map(make_map(np.random.default_rng(2)), tmp_path / "map.h5")
     data = path.read_bytes()

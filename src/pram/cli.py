@@ -122,9 +122,10 @@ def print_map_summary(summary: dict) -> None:
     st = summary.get("map_stats")
     if st:
         rows = [("landmarks", str(st["landmarks"])), ("VRFs", str(st["vrfs"])),
-                ("3D points (reconstructed / filtered / kept)",
-                 f"{st['points3d_reconstructed']} / {st['points3d_filtered']} / {st['points3d_kept']}"),
-                ("pruned", f"{100 * st.get('pruned_share', 0):.1f} % of the filtered points"),
+                ("3D points (reconstructed / filtered / in VRFs / stored)",
+                 f"{st['points3d_reconstructed']} / {st['points3d_filtered']} / {st['points3d_kept']} / "
+                 f"{st.get('points3d_stored', st['points3d_kept'])}"),
+                ("pruned from the VRFs", f"{100 * st.get('pruned_share', 0):.1f} % of the filtered points"),
                 ("VRF observes (min over landmarks)", f"{100 * st.get('vrf_coverage_kept_min', 0):.0f} % of its points"),
                 ("map bytes", f"{st['map_bytes']:,}"),
                 ("stored descriptors", f"{st.get('descriptor_encoding', 'float16')}, "

@@ -90,6 +90,12 @@ class LandmarkConfig:
     # this share of the kept points. 0: one radius for all.
     prune_min_vrf_coverage: float = 0.5
     prune_max_radius_px: float = 25.0  # the paper's lambda_o
+    # The points the pruning drops stay in the map, flagged out of their landmark's VRF: landmark-wise
+    # matching sees the pruned VRF (the paper), the refinement projects every co-visible point. The
+    # dropped points are redundant for matching but not for the final pose: 7Scenes recall at (5 cm,
+    # 5 deg) 0.62 -> 0.84 on the shared queries and 0.72 -> 0.84 on held-out frames, the map 3.0 -> 6.2 %
+    # of HM with int8 descriptors (docs/benchmarks.md, 2026-12-18). False: dropped points are deleted.
+    keep_pruned_for_refinement: bool = True
     descriptor_dim: int | None = None  # None: full dimension; fewer: truncated (ablation); 0: none
     # How map.h5 stores the point descriptors (pram.quantization): float16 | int8 (per-dimension scale) |
     # pq (product quantization trained on the map's descriptors, descriptor_pq_subvectors bytes a point).

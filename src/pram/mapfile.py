@@ -7,7 +7,9 @@ On disk (HDF5, attrs `format` = "pram-landmark-map", `version`, `map_id`, `check
 grouped by landmark, so a per-point label is not stored, only `landmark_offsets` (L + 1); xyz as
 float32 (sub-millimetre at kilometre scale), descriptors in the map's `descriptor_encoding`
 (pram.quantization: float16, or int8 / product-quantized codes with their per-map scale / codebooks;
-float16 maps are version 1, the others version 2). `load_map` returns the points in that grouped order
+float16 maps are version 1, the others version 2). A map that also keeps the points the pruning
+dropped (for the refinement) stores `point_in_vrf`, which points belong to their landmark's VRF, and
+is version 3. `load_map` returns the points in that grouped order
 with float64 xyz and the descriptors decoded (float16 as stored, else float32). The checksum (SHA-1 of
 the stored arrays, codes included) catches damaged files; the map id is a hash of the same stored form.
 """
@@ -28,7 +30,8 @@ from .quantization import EXTRA_DATASETS, check_encoding, decode_descriptors, en
 
 MAP_FORMAT = "pram-landmark-map"
 MAP_VERSION = 2  # written for quantized descriptors; float16 maps keep version 1 (older pram reads them)
-READABLE_VERSIONS = (1, 2)
+MAP_VERSION_VRF_FLAGS = 3  # maps with point_in_vrf (an older pram would take every point as a VRF point)
+READABLE_VERSIONS = (1, 2, 3)
 VRF_PARAMS = 8  # camera params zero padded to this length
 
 # Bytes a hierarchical (retrieval + 2D-2D matching) map holds per item, counted as hloc stores it:
@@ -72,6 +75,9 @@ class LandmarkMap:
     # the stored arrays of the descriptors (codes + scale / codebooks, in this map's point order), set by
     # encode_map_descriptors and load_map; None: encoded from `descriptors` when saved
     descriptor_store: dict | None = field(default=None, repr=False)
+    # (P,) bool: the point is one of its landmark's VRF points (kept by the pruning); the others are only
+    # projected in the refinement. None: every point is a VRF point.
+    point_in_vrf: np.ndarray | None = None
 
     @property
     def recognizer_key(self) -> str:
@@ -89,6 +95,11 @@ class LandmarkMap:
     def landmark_points(self, label: int) -> np.ndarray:
         """Indices of the points of landmark `label` (1-based)."""
         return np.nonzero(self.point_landmark == label)[0]
+
+    def vrf_points(self, label: int) -> np.ndarray:
+        """Indices of the points of landmark `label` that form its VRF (all of them without flags)."""
+        ids = self.landmark_points(label)
+        return ids if self.point_in_vrf is None else ids[np.asarray(self.point_in_vrf, bool)[ids]]
 
     def vrf_camera(self, label: int):
         """pycolmap.Camera of the VRF of landmark `label`."""
@@ -119,8 +130,8 @@ def encode_map_descriptors(m: LandmarkMap, encoding: str, source: np.ndarray | N
     return m
 
 
-def _datasets(encoding: str) -> tuple[str, ...]:
-    return _DATASETS + EXTRA_DATASETS[check_encoding(encoding)]
+def _datasets(encoding: str, vrf_flags: bool = False) -> tuple[str, ...]:
+    return _DATASETS + EXTRA_DATASETS[check_encoding(encoding)] + (("point_in_vrf",) if vrf_flags else ())
 
 
 def _stored_descriptors(m: LandmarkMap, order: np.ndarray) -> dict[str, np.ndarray]:
@@ -148,7 +159,13 @@ def _stored_arrays(m: LandmarkMap) -> dict[str, np.ndarray]:
     if len(labels) and (labels.min() < 1 or labels.max() > L):
         raise PramError(f"map has point labels outside 1..{L}")
     counts = np.bincount(labels, minlength=L + 1)[1:L + 1]
+    flags = {}
+    if m.point_in_vrf is not None:
+        if len(m.point_in_vrf) != len(m.xyz):
+            raise PramError(f"the map flags {len(m.point_in_vrf)} points as VRF points for {len(m.xyz)} points")
+        flags["point_in_vrf"] = np.asarray(m.point_in_vrf, bool)[order].astype(np.uint8)
     return {
+        **flags,
         "xyz": np.asarray(m.xyz, dtype=np.float32)[order],
         **_stored_descriptors(m, order),
         "landmark_offsets": np.concatenate([[0], np.cumsum(counts)]).astype(np.int64),
@@ -168,7 +185,7 @@ def _checksum(arrays: dict[str, np.ndarray], encoding: str = "float16") -> str:
     h = hashlib.sha1()
     if encoding != "float16":  # float16 maps keep the checksum (and id) they had before encodings
         h.update(f"descriptor_encoding={encoding}".encode())
-    for k in _datasets(encoding):
+    for k in _datasets(encoding, "point_in_vrf" in arrays):
         a = arrays[k]
         h.update(k.encode())
         if a.dtype.kind == "O":
@@ -204,7 +221,8 @@ def save_map(m: LandmarkMap, path: Path | str) -> Path:
     with atomic_path(path) as tmp:
         with h5py.File(tmp, "w") as f:
             f.attrs["format"] = MAP_FORMAT
-            f.attrs["version"] = 1 if m.descriptor_encoding == "float16" else MAP_VERSION
+            f.attrs["version"] = (MAP_VERSION_VRF_FLAGS if "point_in_vrf" in arrays
+                                  else 1 if m.descriptor_encoding == "float16" else MAP_VERSION)
             f.attrs["descriptor_encoding"] = m.descriptor_encoding
             f.attrs["map_id"] = m.map_id
             f.attrs["landmarks_id"] = m.landmarks_id
@@ -213,7 +231,7 @@ def save_map(m: LandmarkMap, path: Path | str) -> Path:
             f.attrs["scene_names"] = json.dumps(list(m.scene_names))
             f.attrs["config"] = json.dumps(m.config, default=str)
             f.attrs["checksum"] = _checksum(arrays, m.descriptor_encoding)
-            for k in _datasets(m.descriptor_encoding):
+            for k in _datasets(m.descriptor_encoding, "point_in_vrf" in arrays):
                 f.create_dataset(k, data=arrays[k])
     return path
 
@@ -244,11 +262,12 @@ def load_map(path: Path | str) -> LandmarkMap:
             check_encoding(encoding)
         except PramError as e:
             raise PramError(f"{path}: {e} (a newer pram wrote it?)") from None
-        missing = [k for k in _datasets(encoding) if k not in f]
+        expected = _datasets(encoding, version >= MAP_VERSION_VRF_FLAGS)
+        missing = [k for k in expected if k not in f]
         if missing:
             raise PramError(f"{path} is an incomplete pram map (missing {', '.join(missing)})")
         try:
-            arrays = {k: f[k][()] for k in _datasets(encoding)}
+            arrays = {k: f[k][()] for k in expected}
             attrs = {k: f.attrs[k] for k in ("map_id", "feature_name", "descriptor_dim", "scene_names", "config",
                                              "checksum")}
             landmarks_id = f.attrs.get("landmarks_id", "")
@@ -261,6 +280,8 @@ def load_map(path: Path | str) -> LandmarkMap:
     P = len(arrays["xyz"])
     if len(off) != L + 1 or off[0] != 0 or off[-1] != P or np.any(np.diff(off) < 0):
         raise PramError(f"{path} is an inconsistent pram map (landmark offsets do not match {P} points)")
+    if "point_in_vrf" in arrays and arrays["point_in_vrf"].shape != (P,):
+        raise PramError(f"{path} is an inconsistent pram map ({len(arrays['point_in_vrf'])} VRF flags for {P} points)")
     labels = np.repeat(np.arange(1, L + 1, dtype=np.int32), np.diff(off))
     names = [s.decode() if isinstance(s, bytes) else str(s) for s in arrays["vrf_image_names"]]
     dim = int(attrs["descriptor_dim"])
@@ -281,7 +302,8 @@ def load_map(path: Path | str) -> LandmarkMap:
         vrf_qvec=arrays["vrf_qvec"], vrf_tvec=arrays["vrf_tvec"], covisibility=arrays["covisibility"],
         config=json.loads(attrs["config"]), vrf_image_names=names,
         landmarks_id=landmarks_id.decode() if isinstance(landmarks_id, bytes) else str(landmarks_id),
-        descriptor_encoding=encoding, descriptor_store=store)
+        descriptor_encoding=encoding, descriptor_store=store,
+        point_in_vrf=arrays["point_in_vrf"].astype(bool) if "point_in_vrf" in arrays else None)
 
 
 # ---------------------------------------------------------------------------------------------

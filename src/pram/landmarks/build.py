@@ -136,7 +136,8 @@ class SceneLandmarks:
     fidx: np.ndarray  # (F,) filtered points, indices into sd
     kept: np.ndarray  # (F,) bool, kept by the pruning
     kidx: np.ndarray  # (M,) kept points, indices into sd (sorted)
-    desc: np.ndarray  # (M, D) their descriptors
+    sidx: np.ndarray  # (S,) stored points (kidx, or fidx with keep_pruned_for_refinement), sorted
+    desc: np.ndarray  # (S, D) their descriptors
     vrf: np.ndarray  # (K,) VRF of each landmark, index into sd's images
     vrf_fields: list[tuple]  # (model, size, params, qvec, tvec) of each VRF
     counts: np.ndarray  # (I, K) filtered points of each landmark each image observes
@@ -207,7 +208,9 @@ def build_scene(scene: str, rec: pycolmap.Reconstruction, ff: h5py.File, cfg: La
             kept[pts] = keep_local
 
     kidx = fidx[kept]  # sorted indices into sd
-    desc = _medoid_descriptors(ff, scene, sd, kidx)
+    # the points the map stores: the kept ones, or every filtered one with `kept` as its VRF flag
+    sidx = fidx if cfg.keep_pruned_for_refinement else kidx
+    desc = _medoid_descriptors(ff, scene, sd, sidx)
     desc = reduce_dimension(desc, cfg.descriptor_dim)
 
     # VRF coverage: share of the landmark's points its VRF observes (filtered and kept points)
@@ -229,7 +232,7 @@ def build_scene(scene: str, rec: pycolmap.Reconstruction, ff: h5py.File, cfg: La
     vrf_f = [_vrf_fields(sd.cameras[v], sd.R[v], sd.t[v]) for v in vrf]
     return SceneLandmarks(
         scene=scene, sd=sd, up=up, up_method=up_method, labels=labels, fidx=fidx, kept=kept, kidx=kidx,
-        desc=desc, vrf=vrf, vrf_fields=vrf_f, counts=counts, num_landmarks=K, requested=n_req, trials=trials,
+        sidx=sidx, desc=desc, vrf=vrf, vrf_fields=vrf_f, counts=counts, num_landmarks=K, requested=n_req, trials=trials,
         radii_used=radii_used, cov_f=cov_f, cov_k=cov_k, in_view_k=in_view_k, support_k=support_k,
         n_obs=len(sd.obs_point))
 
@@ -260,14 +263,16 @@ def build_landmark_map(models: dict[str, pycolmap.Reconstruction], features_path
 
     # globally unique labels 1..L in scene order
     offset = 0
-    xyz, desc, plab, lscene, covis = [], [], [], [], []
+    xyz, desc, plab, lscene, covis, in_vrf = [], [], [], [], [], []
     vrf_model, vrf_size, vrf_params, vrf_q, vrf_t, vrf_names = [], [], [], [], [], []
     for s, r in enumerate(results):
         K = r.num_landmarks
         r.offset = offset
-        xyz.append(r.sd.xyz[r.kidx])
+        stored = np.isin(r.fidx, r.sidx)
+        xyz.append(r.sd.xyz[r.sidx])
         desc.append(r.desc)
-        plab.append(r.labels[r.kept] + 1 + offset)
+        plab.append(r.labels[stored] + 1 + offset)
+        in_vrf.append(r.kept[stored])
         lscene.append(np.full(K, s, np.int32))
         c = covisibility(r.counts, cfg.covisibility_min_points)
         c[:, :2] += offset
@@ -290,7 +295,8 @@ def build_landmark_map(models: dict[str, pycolmap.Reconstruction], features_path
         point_landmark=np.concatenate(plab).astype(np.int32), landmark_scene=np.concatenate(lscene),
         vrf_camera_model=vrf_model, vrf_camera_size=np.asarray(vrf_size, np.int32),
         vrf_camera_params=np.asarray(vrf_params), vrf_qvec=np.asarray(vrf_q), vrf_tvec=np.asarray(vrf_t),
-        covisibility=np.concatenate(covis), config=cfg_dict, vrf_image_names=vrf_names)
+        covisibility=np.concatenate(covis), config=cfg_dict, vrf_image_names=vrf_names,
+        point_in_vrf=np.concatenate(in_vrf) if cfg.keep_pruned_for_refinement else None)
     # quantized from the float32 medoids; matching uses what the file decodes to
     encode_map_descriptors(m, cfg.descriptor_encoding, desc_all, cfg.descriptor_pq_subvectors, cfg.seed)
     m.landmarks_id = compute_landmarks_id(feature_name, {
@@ -353,10 +359,12 @@ def _stats(m: LandmarkMap, results: list[SceneLandmarks], map_path: Path, full_d
             "auto_trials": r.trials,
         }
     filtered = sum(len(r.fidx) for r in results)
-    kept = m.num_points
+    kept = sum(len(r.kidx) for r in results)
     return {
         "landmarks": m.num_landmarks, "vrfs": int(len(m.vrf_qvec)), "points3d_reconstructed": n_pts,
-        "points3d_filtered": filtered, "points3d_kept": kept, "map_bytes": map_bytes,
+        "points3d_filtered": filtered, "points3d_kept": kept,
+        # kept (in a VRF) + the pruned ones kept for the refinement (LandmarkConfig.keep_pruned_for_refinement)
+        "points3d_stored": m.num_points, "map_bytes": map_bytes,
         "hierarchical_map_bytes": hier["total"], "ratio": map_bytes / hier["total"] if hier["total"] else None,
         "hierarchical_map_parts": hier,
         # what hloc's feature file really holds (a descriptor for every keypoint), the paper's baseline

@@ -42,12 +42,13 @@ class LandmarkView:
 
 
 def landmark_view(m, label: int) -> LandmarkView:
-    """Project the points of landmark `label` into its VRF; points behind it or outside its image are
-    dropped (they still take part in the refinement, which projects with the query pose)."""
+    """Project the VRF points of landmark `label` into its VRF; points behind it or outside its image
+    are dropped (they, and the points the pruning took out of the VRF, still take part in the
+    refinement, which projects with the query pose)."""
     i = label - 1
     cam = m.vrf_camera(label)
     R, t = qvec_to_rotmat(m.vrf_qvec[i]), np.asarray(m.vrf_tvec[i], np.float64)
-    ids = m.landmark_points(label)
+    ids = m.vrf_points(label)
     uv, z = project_points(m.xyz[ids], R, t, cam)
     keep = (z > 0) & in_image(uv, int(cam.width), int(cam.height))
     ids = ids[keep]

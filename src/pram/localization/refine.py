@@ -13,7 +13,6 @@ from dataclasses import dataclass
 from typing import Sequence
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from ..config import LocalizerConfig
 from ..geometry import in_image, project_points
@@ -52,30 +51,75 @@ def match_by_projection(keypoints: np.ndarray, descriptors: np.ndarray, xyz: np.
     vis = np.nonzero((z > 0) & in_image(uv, w, h, margin=radius))[0]
     if len(vis) == 0:
         return none
-    kp_xy = np.asarray(keypoints, np.float64)
-    pairs = cKDTree(uv[vis]).sparse_distance_matrix(cKDTree(kp_xy), radius, output_type="ndarray")
-    if len(pairs) == 0:
-        return none
-    pt, kp = vis[pairs["i"].astype(np.int64)], pairs["j"].astype(np.int64)
     dim = point_descriptors.shape[1] if point_descriptors.ndim == 2 else 0
+    p = q = None
     if dim > 0:
-        # normalising the full arrays once is cheaper than the (many more) gathered pairs
-        q = np.asarray(descriptors) if normalized else _unit(np.asarray(descriptors)[:, :dim])
-        p = point_descriptors if normalized else _unit(point_descriptors)
-        score = np.einsum("ij,ij->i", q[kp], p[pt])
-        ok = score >= min_sim
-        pt, kp, score = pt[ok], kp[ok], score[ok]
-    else:
-        score = -np.asarray(pairs["v"], np.float64)
-    if len(pt) == 0:
+        # normalising the full arrays once is cheaper than per tile
+        q = np.asarray(descriptors, np.float32) if normalized else _unit(np.asarray(descriptors)[:, :dim])
+        p = np.asarray(point_descriptors if normalized else _unit(point_descriptors), np.float32)[vis]
+    kp, pt = mutual_best_in_radius(uv[vis], np.asarray(keypoints, np.float64), p, q, radius, min_sim)
+    return kp, vis[pt]
+
+
+def mutual_best_in_radius(uv: np.ndarray, kp_xy: np.ndarray, p: np.ndarray | None, q: np.ndarray | None,
+                          radius: float, min_sim: float, tiles: int = 256) -> tuple[np.ndarray, np.ndarray]:
+    """Pairs (keypoint, point) that are each other's best partner among the pairs within `radius`
+    pixels whose score is at least min_sim. Score: the cosine of the unit descriptors p (points) and q
+    (keypoints), or minus the pixel distance when they are None (min_sim then unused).
+
+    The image is cut into about `tiles` square tiles, none smaller than the radius: the points of a
+    tile can only pair with keypoints of its 3 x 3 tiles, so each tile costs one small dense product.
+    A wide radius gives every point tens of keypoints, and these products cost far less than gathering
+    two descriptors per pair; few tiles keep the per-tile overhead small at narrow radii."""
+    none = (np.zeros(0, np.int64), np.zeros(0, np.int64))
+    M, N = len(uv), len(kp_xy)
+    if M == 0 or N == 0:
         return none
-    order = np.argsort(-score, kind="stable")
-    pt, kp = pt[order], kp[order]
-    # np.unique's return_index gives the first (= best scoring) pair of each point / keypoint
-    _, best_of_pt = np.unique(pt, return_index=True)
-    _, best_of_kp = np.unique(kp, return_index=True)
-    mutual = np.intersect1d(best_of_pt, best_of_kp)
-    return kp[mutual], pt[mutual]
+    both = np.concatenate([uv, kp_xy])
+    extent = np.maximum(both.max(0) - both.min(0), 1.0)
+    cell = max(float(radius), float(np.sqrt(extent[0] * extent[1] / tiles)), 1e-6)
+    origin = both.min(0)
+    pc = np.floor((uv - origin) / cell).astype(np.int64) + 1
+    kc = np.floor((kp_xy - origin) / cell).astype(np.int64) + 1
+    ny = int(max(pc[:, 1].max(), kc[:, 1].max())) + 2
+    nx = int(max(pc[:, 0].max(), kc[:, 0].max())) + 2
+    pkey, kkey = pc[:, 0] * ny + pc[:, 1], kc[:, 0] * ny + kc[:, 1]
+    k_order = np.argsort(kkey, kind="stable")
+    k_off = np.concatenate([[0], np.cumsum(np.bincount(kkey, minlength=nx * ny))])
+    p_order = np.argsort(pkey, kind="stable")
+    p_tiles, starts = np.unique(pkey[p_order], return_index=True)
+    ends = np.r_[starts[1:], M]
+    r2 = float(radius) ** 2
+    best_kp = np.full(M, -1, np.int64)  # of each point
+    best_pt = np.full(N, -1, np.int64)  # of each keypoint
+    best_pt_score = np.full(N, -np.inf)
+    neighbours = np.array([dx * ny + dy for dx in (-1, 0, 1) for dy in (-1, 0, 1)])
+    for tile, a, b in zip(p_tiles, starts, ends):
+        cells = tile + neighbours
+        cand = np.concatenate([k_order[k_off[c]:k_off[c + 1]] for c in cells])
+        if len(cand) == 0:
+            continue
+        pts = p_order[a:b]
+        dx = uv[pts, 0, None] - kp_xy[None, cand, 0]
+        dy = uv[pts, 1, None] - kp_xy[None, cand, 1]
+        d2 = dx * dx
+        d2 += dy * dy
+        if p is None:
+            score = np.where(d2 <= r2, -np.sqrt(d2), -np.inf)
+        else:
+            score = p[pts] @ q[cand].T
+            score[(d2 > r2) | (score < min_sim)] = -np.inf
+        j = score.argmax(1)
+        ok = np.isfinite(score[np.arange(len(pts)), j])
+        best_kp[pts[ok]] = cand[j[ok]]
+        i = score.argmax(0)
+        col = score[i, np.arange(len(cand))]
+        up = col > best_pt_score[cand]
+        best_pt_score[cand[up]] = col[up]
+        best_pt[cand[up]] = pts[i[up]]
+    pts = np.nonzero(best_kp >= 0)[0]
+    mutual = best_pt[best_kp[pts]] == pts
+    return best_kp[pts[mutual]], pts[mutual]
 
 
 @dataclass
