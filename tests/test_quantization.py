@@ -11,7 +11,7 @@ import pytest
 from pram import PramError
 from pram.config import LandmarkConfig
 from pram.mapfile import compute_map_id, encode_map_descriptors, load_map, save_map
-from pram.quantization import (decode_descriptors, decode_int8, decode_pq, encode_descriptors, encode_int8,
+from pram.quantization import (decode_descriptors, decode_int8, decode_pq, encode_descriptors, encode_int8, stored_bytes_per_point,
                                encode_pq)
 from test_localization import CAM, make_localizer, one_hot_probs, query_pose, synthetic_map, synthetic_query
 from test_mapfile import make_map
@@ -66,6 +66,12 @@ def test_encode_decode_dispatch_and_no_descriptors():
     assert decode_descriptors(st, "int8", 32).dtype == np.float32
     st = encode_descriptors(x, "pq", pq_subvectors=8)
     assert set(st) == {"descriptors", "descriptor_codebooks"} and st["descriptors"].shape == (300, 8)
+    # a dimension 16 does not divide: the largest divisor below it (40-d: 10 sub-vectors of 4)
+    x40 = unit_rows(rng, 300, 40)
+    st = encode_descriptors(x40, "pq")
+    assert st["descriptors"].shape == (300, 10) and decode_descriptors(st, "pq", 40).shape == (300, 40)
+    assert stored_bytes_per_point("pq", 40) == 10 and stored_bytes_per_point("pq", 64) == 16
+    assert encode_descriptors(unit_rows(rng, 50, 7), "pq")["descriptors"].shape == (50, 7)
     for enc in ("float16", "int8", "pq"):
         empty = encode_descriptors(np.zeros((10, 0)), enc)
         assert decode_descriptors(empty, enc, 0).shape == (10, 0)

@@ -99,9 +99,12 @@ class LandmarkConfig:
     descriptor_dim: int | None = None  # None: full dimension; fewer: truncated (ablation); 0: none
     # How map.h5 stores the point descriptors (pram.quantization): float16 | int8 (per-dimension scale) |
     # pq (product quantization trained on the map's descriptors, descriptor_pq_subvectors bytes a point).
-    # int8 halves the descriptor bytes (7Scenes map 7.0 -> 3.8 % of HM) with recall within 0.01 of
-    # float16 averaged over 3 RANSAC seeds (docs/benchmarks.md, 2026-12-16); float16 is the fallback.
-    descriptor_encoding: str = "int8"
+    # With the pruned points kept for the refinement (above), 7Scenes recall at (5 cm, 5 deg) shared /
+    # held-out: float16 0.84 / 0.86, int8 0.78 / 0.80, pq 0.82 / 0.82, (25 cm, 2 deg) 0.90-0.92 for all;
+    # temple 1.00 / 1.00 for all three. Map / HM: 14.5, 8.0 and 3.2 % on 7Scenes (docs/benchmarks.md,
+    # 2026-12-18): pq is the only one under the 5 % target; float16 is the exact fallback.
+    descriptor_encoding: str = "pq"
+    # Bytes per point with pq; the largest divisor of the descriptor dimension up to this is used.
     descriptor_pq_subvectors: int = 16
     # "auto" (docs/landmarks.md): the finest landmark count for which nearly every reference image
     # still sees >= auto_min_support points of a single landmark (enough for lambda_i PnP inliers).

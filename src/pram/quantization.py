@@ -129,7 +129,7 @@ def encode_descriptors(desc: np.ndarray, encoding: str, pq_subvectors: int = 16,
     if encoding == "int8":
         codes, scale = encode_int8(desc)
         return {"descriptors": codes, "descriptor_scale": scale}
-    codes, codebooks = encode_pq(desc, min(int(pq_subvectors), D), seed=seed)
+    codes, codebooks = encode_pq(desc, pq_subvector_count(D, pq_subvectors), seed=seed)
     return {"descriptors": codes, "descriptor_codebooks": codebooks}
 
 
@@ -154,9 +154,14 @@ def decode_descriptors(arrays: dict[str, np.ndarray], encoding: str, dim: int) -
     return out
 
 
+def pq_subvector_count(dim: int, requested: int = 16) -> int:
+    """The largest sub-vector count up to `requested` that divides `dim` (64 / 128-d: 16; 40-d: 10)."""
+    return max(m for m in range(1, max(1, min(int(requested), int(dim))) + 1) if dim % m == 0)
+
+
 def stored_bytes_per_point(encoding: str, dim: int, pq_subvectors: int = 16) -> int:
     """Bytes of one point's stored descriptor (without the per-map scale or codebooks)."""
     check_encoding(encoding)
     if dim == 0:
         return 0
-    return {"float16": 2 * dim, "int8": dim, "pq": pq_subvectors}[encoding]
+    return {"float16": 2 * dim, "int8": dim, "pq": pq_subvector_count(dim, pq_subvectors)}[encoding]
