@@ -211,6 +211,22 @@ def test_bad_inputs_give_one_line_errors(tmp_path):
         assert _nothing_finished(work), (what, sorted(p.name for p in work.iterdir()))
 
 
+def test_python_api_checks_like_the_command(tmp_path):
+    """map_own_place refuses what `pram map` refuses, before any work: a WORK holding a finished map
+    (unless force) and mapping images of different sizes without intrinsics."""
+    work = tmp_path / "W"
+    work.mkdir()
+    (work / "map.h5").write_bytes(b"a finished map")
+    folder = _noise_images(tmp_path / "imgs", [(320, 240)] * 3)
+    with pytest.raises(PramError, match="already holds a finished map"):
+        map_own_place([folder], work)
+    assert sorted(p.name for p in work.iterdir()) == ["map.h5"]
+    mixed = _noise_images(tmp_path / "mixed", [(320, 240), (300, 240)])
+    with pytest.raises(PramError, match="different sizes"):
+        map_own_place([mixed], tmp_path / "W2")
+    assert _nothing_finished(tmp_path / "W2")
+
+
 # COLMAP import -------------------------------------------------------------------------------
 def _tiny_kitchen(shared_data, root: Path, n: int = 6) -> Path:
     src = shared_data(KITCHEN)

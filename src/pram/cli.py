@@ -157,18 +157,13 @@ def print_metrics(m: dict) -> None:
 
 
 def cmd_map(args) -> int:
-    from .own_place import map_prepared, own_datasets
-    from .validation import check_map_target, keep_previous, validate_datasets
+    from .own_place import checked_datasets, map_prepared
     from .work import WorkDir
-    check_map_target(args.out, args.force)
-    datasets, made = own_datasets(args.datasets, Path(args.out), sfm=args.sfm, camera=args.camera,
-                                  colmap=args.colmap, images=args.images)
-    validate_datasets(datasets)
+    datasets, made = checked_datasets(args.datasets, Path(args.out), force=args.force, sfm=args.sfm,
+                                      camera=args.camera, colmap=args.colmap, images=args.images)
     cfg = _config(args, datasets)
-    if args.force:
-        keep_previous(WorkDir(args.out).map)
     summary = map_prepared(datasets, made, Path(args.out), cfg, imported=args.colmap is not None,
-                           metric=args.metric, known_distance=args.scale)
+                           metric=args.metric, known_distance=args.scale, force=args.force)
     print_map_summary(summary)
     if made is not None:
         print(f"dataset of the images: {made} (train / localize use it)")

@@ -109,12 +109,34 @@ def scale_to_known_distance(work: Path | str, cfg: PramConfig, a: str, b: str, m
     return factor
 
 
+def checked_datasets(inputs: Sequence[str | Path], work: Path | str, *, force: bool = False, **kinds
+                     ) -> tuple[list[PosedDataset], Path | None]:
+    """own_datasets after the checks that come before any work: WORK may be (re)built (a finished map
+    only with force), and the datasets' names, cameras and image sizes are valid. `kinds`: the
+    keyword arguments of own_datasets."""
+    from .validation import check_map_target, validate_datasets
+    check_map_target(work, force)
+    datasets, made = own_datasets(inputs, work, **kinds)
+    try:
+        validate_datasets(datasets)
+    except BaseException:
+        if made is not None:
+            shutil.rmtree(made, ignore_errors=True)
+        raise
+    return datasets, made
+
+
 def map_prepared(datasets: Sequence[PosedDataset], made: Path | None, work: Path | str, cfg: PramConfig, *,
-                 imported: bool = False, metric: bool = False, known_distance: str | None = None) -> dict:
-    """The map job on datasets from own_datasets; the dataset folder made in WORK is removed again if
-    the map fails (nothing half-made is left looking finished)."""
+                 imported: bool = False, metric: bool = False, known_distance: str | None = None,
+                 force: bool = False) -> dict:
+    """The map job on datasets from checked_datasets; the dataset folder made in WORK is removed again
+    if the map fails (nothing half-made is left looking finished). force: the finished map WORK holds is
+    kept as map.h5.prev."""
     from .pipeline import map_datasets
+    from .validation import keep_previous
     known = parse_known_distance(known_distance) if known_distance else None
+    if force:
+        keep_previous(WorkDir(work).map)
     try:
         summary = map_datasets(datasets, work, cfg)
         if known:
@@ -143,9 +165,11 @@ def map_prepared(datasets: Sequence[PosedDataset], made: Path | None, work: Path
 def map_own_place(inputs: Sequence[str | Path], work: Path | str, cfg: PramConfig | None = None, *,
                   sfm: bool = False, camera: str | None = None, colmap: str | Path | None = None,
                   images: str | Path | None = None, metric: bool = False,
-                  known_distance: str | None = None) -> dict:
-    """`pram map` for every kind of input (the Python API of the command)."""
+                  known_distance: str | None = None, force: bool = False) -> dict:
+    """`pram map` for every kind of input (the Python API of the command), with its checks: a WORK
+    holding a finished map is only rebuilt with force, and bad inputs fail before any work."""
     from .pipeline import config_for
-    datasets, made = own_datasets(inputs, work, sfm=sfm, camera=camera, colmap=colmap, images=images)
+    datasets, made = checked_datasets(inputs, work, force=force, sfm=sfm, camera=camera, colmap=colmap,
+                                      images=images)
     return map_prepared(datasets, made, work, cfg or config_for(datasets), imported=colmap is not None,
-                        metric=metric, known_distance=known_distance)
+                        metric=metric, known_distance=known_distance, force=force)
