@@ -100,6 +100,13 @@ def test_evaluate_align_recovers_the_gt_frame(shared_data, tmp_path):
              "--json", tmp_path / "plain.json")
     assert r.returncode == 0, r.stderr
     assert json.loads((tmp_path / "plain.json").read_text())["recall"]["0.05m_5deg"] == 0.0
+    # --align WORK reads the WORK's model: --json may not overwrite one of its files
+    model_file = next(p for p in (tmp_path / "W").rglob("*") if p.is_file())
+    before = model_file.read_bytes()
+    r = _cli("evaluate", tmp_path / "poses.txt", "--gt", src / "gt", "--queries", tmp_path / "queries.txt",
+             "--align", tmp_path / "W", "--json", model_file)
+    assert r.returncode == 1 and _one_line_error(r.stderr, "one of this command's inputs"), r.stderr
+    assert model_file.read_bytes() == before
 
 
 # from-video ----------------------------------------------------------------------------------

@@ -213,7 +213,10 @@ def cmd_evaluate(args) -> int:
     from .validation import check_output_file
     if args.json:
         gt = Path(args.gt)
-        check_output_file(args.json, [args.poses, args.queries, gt / "images.txt", gt / "cameras.txt"], "--json")
+        inputs = [args.poses, args.queries, gt / "images.txt", gt / "cameras.txt"]
+        if args.align and Path(args.align).is_dir():  # the WORK's files (its model, datasets.json, ...) too
+            inputs += [p for p in Path(args.align).rglob("*") if p.is_file()]
+        check_output_file(args.json, inputs, "--json")
     if args.align:
         from .evaluation_align import evaluate_pose_file_aligned
         m = evaluate_pose_file_aligned(Path(args.poses), Path(args.gt), Path(args.queries), Path(args.align))
