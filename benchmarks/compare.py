@@ -1,6 +1,9 @@
 """PRAM vs the hierarchical method (HM) on the same data, features and machine, in one process run.
 
-    python benchmarks/compare.py [DATASET_GROUP...] --work /tmp/bench [--max-minutes 15] [--out docs/bench.md]
+    python benchmarks/compare.py [DATASET_GROUP...] --work /tmp/bench [--max-steps N] [--max-minutes CAP] [--out docs/bench.md]
+
+Training runs as `pram run` trains (TrainConfig: a 10,000-step schedule or a validation plateau, 30
+minutes as a cap) unless --max-steps / --max-minutes say otherwise.
 
 A DATASET_GROUP is a dataset folder or several joined by '+', mapped as one multi-scene map. Without
 arguments: every dataset of ../shared/data, the Strecha scenes as one group. Prints a markdown table
@@ -45,8 +48,8 @@ def _cuda() -> bool:
     return torch.cuda.is_available()
 
 
-def run_group(group: list[Path], work: Path, max_minutes: float, features: str | None = None,
-              rerun: bool = False) -> dict:
+def run_group(group: list[Path], work: Path, max_minutes: float | None, features: str | None = None,
+              rerun: bool = False, max_steps: int | None = None) -> dict:
     """PRAM then HM on the same reference map; the pair is kept in WORK/compare.json and read back from
     there by a later run (unless rerun), so an interrupted benchmark continues with the next group."""
     import json
@@ -59,7 +62,7 @@ def run_group(group: list[Path], work: Path, max_minutes: float, features: str |
     cfg = config_for(datasets)
     if features:
         cfg = cfg.updated({"features": {"name": features}})
-    pram = run_pram(datasets, work, cfg, max_minutes=max_minutes, force=True)
+    pram = run_pram(datasets, work, cfg, max_minutes=max_minutes, max_steps=max_steps, force=True)
     hm = run_baseline([str(p) for p in group], work, features=features)
     out = {"pram": pram, "hierarchical": hm}
     (work / "compare.json").write_text(json.dumps(out, indent=1, default=str))
@@ -109,7 +112,10 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("groups", nargs="*", help="dataset folders; join several with '+' for one multi-scene map")
     ap.add_argument("--work", default="/tmp/pram-bench")
-    ap.add_argument("--max-minutes", type=float, default=15.0, help="recognizer training budget per map")
+    ap.add_argument("--max-minutes", type=float, default=None,
+                    help="cap on the recognizer's training per map (default: TrainConfig.max_minutes, 30)")
+    ap.add_argument("--max-steps", type=int, default=None,
+                    help="train exactly this many steps (default: the 10,000-step schedule or a plateau)")
     ap.add_argument("--features", default=None, choices=["xfeat", "aliked", "sift"],
                     help="features of both methods (default: the datasets' preset, XFeat)")
     ap.add_argument("--rerun", action="store_true", help="run groups again that have WORK/<group>/compare.json")
@@ -121,7 +127,7 @@ def main() -> None:
         name = group_name(g)
         print(f"== {name}", flush=True)
         rows.append((name, run_group(g, Path(args.work) / name.replace(" ", "_"), args.max_minutes, args.features,
-                                     args.rerun)))
+                                     args.rerun, args.max_steps)))
     md = table(rows)
     print(md)
     if args.out:
