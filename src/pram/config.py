@@ -93,8 +93,9 @@ class LandmarkConfig:
     # The points the pruning drops stay in the map, flagged out of their landmark's VRF: landmark-wise
     # matching sees the pruned VRF (the paper), the refinement projects every co-visible point. The
     # dropped points are redundant for matching but not for the final pose: 7Scenes recall at (5 cm,
-    # 5 deg) 0.62 -> 0.84 on the shared queries and 0.72 -> 0.84 on held-out frames, the map 3.0 -> 6.2 %
-    # of HM with int8 descriptors (docs/benchmarks.md, 2026-12-18). False: dropped points are deleted.
+    # 5 deg) 0.62 -> 0.78-0.84 on the shared queries and 0.72 -> 0.80-0.84 on held-out frames (same
+    # recognizer); with PQ descriptors the map is 2.6 % of HM, below the pruned int8 map's 3.0 %
+    # (docs/benchmarks.md, 2026-12-18). False: the dropped points are deleted (the paper's map).
     keep_pruned_for_refinement: bool = True
     descriptor_dim: int | None = None  # None: full dimension; fewer: truncated (ablation); 0: none
     # How map.h5 stores the point descriptors (pram.quantization): float16 | int8 (per-dimension scale) |
