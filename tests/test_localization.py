@@ -275,6 +275,8 @@ def test_mutual_best_in_radius_equals_brute_force(radius, with_descriptors):
     kp, pt = mutual_best_in_radius(uv, kp_xy, p, q, radius, 0.5)
     want = brute_force_mutual_best(uv, kp_xy, p, q, radius, 0.5)
     assert set(zip(kp.tolist(), pt.tolist())) == want
+    kp, pt = mutual_best_in_radius(uv, kp_xy, p, q, radius, 0.5, max_block=500)  # tiles cut in blocks
+    assert set(zip(kp.tolist(), pt.tolist())) == want
     assert len(want) > (20 if radius >= 15 else 5)
 
 

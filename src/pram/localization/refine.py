@@ -62,7 +62,8 @@ def match_by_projection(keypoints: np.ndarray, descriptors: np.ndarray, xyz: np.
 
 
 def mutual_best_in_radius(uv: np.ndarray, kp_xy: np.ndarray, p: np.ndarray | None, q: np.ndarray | None,
-                          radius: float, min_sim: float, tiles: int = 256) -> tuple[np.ndarray, np.ndarray]:
+                          radius: float, min_sim: float, tiles: int = 256, max_block: int = 1 << 21
+                          ) -> tuple[np.ndarray, np.ndarray]:
     """Pairs (keypoint, point) that are each other's best partner among the pairs within `radius`
     pixels whose score is at least min_sim. Score: the cosine of the unit descriptors p (points) and q
     (keypoints), or minus the pixel distance when they are None (min_sim then unused).
@@ -70,7 +71,9 @@ def mutual_best_in_radius(uv: np.ndarray, kp_xy: np.ndarray, p: np.ndarray | Non
     The image is cut into about `tiles` square tiles, none smaller than the radius: the points of a
     tile can only pair with keypoints of its 3 x 3 tiles, so each tile costs one small dense product.
     A wide radius gives every point tens of keypoints, and these products cost far less than gathering
-    two descriptors per pair; few tiles keep the per-tile overhead small at narrow radii."""
+    two descriptors per pair; few tiles keep the per-tile overhead small at narrow radii. A tile's
+    points are taken in blocks of at most max_block (point, keypoint) entries, so a radius as wide as
+    the image does not build one image-sized matrix."""
     none = (np.zeros(0, np.int64), np.zeros(0, np.int64))
     M, N = len(uv), len(kp_xy)
     if M == 0 or N == 0:
@@ -94,12 +97,13 @@ def mutual_best_in_radius(uv: np.ndarray, kp_xy: np.ndarray, p: np.ndarray | Non
     best_pt = np.full(N, -1, np.int64)  # of each keypoint
     best_pt_score = np.full(N, -np.inf)
     neighbours = np.array([dx * ny + dy for dx in (-1, 0, 1) for dy in (-1, 0, 1)])
+    blocks = []  # (points, candidate keypoints) per tile, the points cut so a block stays small
     for tile, a, b in zip(p_tiles, starts, ends):
-        cells = tile + neighbours
-        cand = np.concatenate([k_order[k_off[c]:k_off[c + 1]] for c in cells])
-        if len(cand) == 0:
-            continue
-        pts = p_order[a:b]
+        cand = np.concatenate([k_order[k_off[c]:k_off[c + 1]] for c in tile + neighbours])
+        if len(cand):
+            rows = max(1, max_block // len(cand))
+            blocks += [(p_order[r:min(r + rows, b)], cand) for r in range(a, b, rows)]
+    for pts, cand in blocks:
         dx = uv[pts, 0, None] - kp_xy[None, cand, 0]
         dy = uv[pts, 1, None] - kp_xy[None, cand, 1]
         d2 = dx * dx
