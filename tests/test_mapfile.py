@@ -27,6 +27,19 @@ def make_map(rng, P=300, L=5, D=32) -> LandmarkMap:
     return m
 
 
+def assert_edit_and_removal_detected(path, name: str, edit) -> None:
+    """load_map refuses the file after `edit(dataset)` changed the stored dataset `name` (checksum),
+    and after the dataset was removed (missing)."""
+    with h5py.File(path, "r+") as f:
+        edit(f[name])
+    with pytest.raises(PramError, match="checksum"):
+        load_map(path)
+    with h5py.File(path, "r+") as f:
+        del f[name]
+    with pytest.raises(PramError, match=f"missing {name}"):
+        load_map(path)
+
+
 def test_round_trip(tmp_path):
     m = make_map(np.random.default_rng(0))
     path = save_map(m, tmp_path / "map.h5")
@@ -97,16 +110,7 @@ def test_vrf_flags_round_trip(tmp_path):
     # a map without flags: every point is a VRF point
     plain = load_map(save_map(make_map(np.random.default_rng(3)), tmp_path / "plain.h5"))
     assert plain.point_in_vrf is None and np.array_equal(plain.vrf_points(2), plain.landmark_points(2))
-    with h5py.File(path, "r+") as f:  # a flipped flag is damage
-        flags = f["point_in_vrf"][()]
-        flags[0] ^= 1
-        f["point_in_vrf"][...] = flags
-    with pytest.raises(PramError, match="checksum"):
-        load_map(path)
-    with h5py.File(path, "r+") as f:
-        del f["point_in_vrf"]
-    with pytest.raises(PramError, match="missing point_in_vrf"):
-        load_map(path)
+    assert_edit_and_removal_detected(path, "point_in_vrf", lambda d: d.__setitem__(0, 1 - d[0]))  # a flipped flag
     m.point_in_vrf = m.point_in_vrf[:-1]
     with pytest.raises(PramError, match="VRF points"):
         save_map(m, tmp_path / "bad.h5")

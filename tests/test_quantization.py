@@ -14,7 +14,7 @@ from pram.mapfile import compute_map_id, encode_map_descriptors, load_map, save_
 from pram.quantization import (decode_descriptors, decode_int8, decode_pq, encode_descriptors, encode_int8, stored_bytes_per_point,
                                encode_pq)
 from test_localization import CAM, make_localizer, one_hot_probs, query_pose, synthetic_map, synthetic_query
-from test_mapfile import make_map
+from test_mapfile import assert_edit_and_removal_detected, make_map
 
 
 def unit_rows(rng, n, d):
@@ -125,14 +125,7 @@ def test_damaged_codes_and_stale_store(tmp_path):
     m = make_map(rng, P=300, D=32)
     encode_map_descriptors(m, "int8")
     path = save_map(m, tmp_path / "map.h5")
-    with h5py.File(path, "a") as f:
-        f["descriptor_scale"][0] = 5.0
-    with pytest.raises(PramError, match="checksum"):
-        load_map(path)
-    with h5py.File(path, "a") as f:
-        del f["descriptor_scale"]
-    with pytest.raises(PramError, match="missing descriptor_scale"):
-        load_map(path)
+    assert_edit_and_removal_detected(path, "descriptor_scale", lambda d: d.__setitem__(0, 5.0))
     with h5py.File(path, "a") as f:
         f.attrs["descriptor_encoding"] = "int3"
     with pytest.raises(PramError, match="unknown descriptor encoding"):

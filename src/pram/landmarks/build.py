@@ -136,8 +136,8 @@ class SceneLandmarks:
     fidx: np.ndarray  # (F,) filtered points, indices into sd
     kept: np.ndarray  # (F,) bool, kept by the pruning
     kidx: np.ndarray  # (M,) kept points, indices into sd (sorted)
-    sidx: np.ndarray  # (S,) stored points (kidx, or fidx with keep_pruned_for_refinement), sorted
-    desc: np.ndarray  # (S, D) their descriptors
+    stored: np.ndarray  # (F,) bool, in map.h5: `kept`, or every point with keep_pruned_for_refinement
+    desc: np.ndarray  # (S, D) descriptors of the stored points
     vrf: np.ndarray  # (K,) VRF of each landmark, index into sd's images
     vrf_fields: list[tuple]  # (model, size, params, qvec, tvec) of each VRF
     counts: np.ndarray  # (I, K) filtered points of each landmark each image observes
@@ -209,8 +209,8 @@ def build_scene(scene: str, rec: pycolmap.Reconstruction, ff: h5py.File, cfg: La
 
     kidx = fidx[kept]  # sorted indices into sd
     # the points the map stores: the kept ones, or every filtered one with `kept` as its VRF flag
-    sidx = fidx if cfg.keep_pruned_for_refinement else kidx
-    desc = _medoid_descriptors(ff, scene, sd, sidx)
+    stored = np.ones_like(kept) if cfg.keep_pruned_for_refinement else kept
+    desc = _medoid_descriptors(ff, scene, sd, fidx[stored])
     desc = reduce_dimension(desc, cfg.descriptor_dim)
 
     # VRF coverage: share of the landmark's points its VRF observes (filtered and kept points)
@@ -232,7 +232,7 @@ def build_scene(scene: str, rec: pycolmap.Reconstruction, ff: h5py.File, cfg: La
     vrf_f = [_vrf_fields(sd.cameras[v], sd.R[v], sd.t[v]) for v in vrf]
     return SceneLandmarks(
         scene=scene, sd=sd, up=up, up_method=up_method, labels=labels, fidx=fidx, kept=kept, kidx=kidx,
-        sidx=sidx, desc=desc, vrf=vrf, vrf_fields=vrf_f, counts=counts, num_landmarks=K, requested=n_req, trials=trials,
+        stored=stored, desc=desc, vrf=vrf, vrf_fields=vrf_f, counts=counts, num_landmarks=K, requested=n_req, trials=trials,
         radii_used=radii_used, cov_f=cov_f, cov_k=cov_k, in_view_k=in_view_k, support_k=support_k,
         n_obs=len(sd.obs_point))
 
@@ -268,11 +268,10 @@ def build_landmark_map(models: dict[str, pycolmap.Reconstruction], features_path
     for s, r in enumerate(results):
         K = r.num_landmarks
         r.offset = offset
-        stored = np.isin(r.fidx, r.sidx)
-        xyz.append(r.sd.xyz[r.sidx])
+        xyz.append(r.sd.xyz[r.fidx[r.stored]])
         desc.append(r.desc)
-        plab.append(r.labels[stored] + 1 + offset)
-        in_vrf.append(r.kept[stored])
+        plab.append(r.labels[r.stored] + 1 + offset)
+        in_vrf.append(r.kept[r.stored])
         lscene.append(np.full(K, s, np.int32))
         c = covisibility(r.counts, cfg.covisibility_min_points)
         c[:, :2] += offset
