@@ -1,6 +1,7 @@
 """PRAM vs the hierarchical method (HM) on the same data, features and machine, in one process run.
 
     python benchmarks/compare.py [DATASET_GROUP...] --work /tmp/bench [--max-steps N] [--max-minutes CAP] [--out docs/bench.md]
+        [--reuse]
 
 Training runs as `pram run` trains (TrainConfig: a 10,000-step schedule or a validation plateau, 30
 minutes as a cap) unless --max-steps / --max-minutes say otherwise.
@@ -9,6 +10,10 @@ A DATASET_GROUP is a dataset folder or several joined by '+', mapped as one mult
 arguments: every dataset of ../shared/data, the Strecha scenes as one group. Prints a markdown table
 (recall, median errors, time per stage, map bytes and the PRAM/HM ratio, training time) and writes it,
 with the command, machine and date, to --out; a PNG chart of accuracy vs time vs map size beside it.
+
+--reuse: a group whose WORK holds a finished map and recognizer (from an earlier run of this script)
+is not mapped and trained again: both methods localize and are evaluated again, side by side in this
+run, with the current code (the training columns are those of the run that trained the recognizer).
 """
 from __future__ import annotations
 
@@ -48,21 +53,48 @@ def _cuda() -> bool:
     return torch.cuda.is_available()
 
 
+def relocalize_pram(datasets, work: Path) -> dict:
+    """PRAM's metrics as run_pram reports them, from WORK's finished map and recognizer (not rebuilt)."""
+    import json
+    from pram.pipeline import localize_and_evaluate
+    from pram.work import WorkDir
+    w = WorkDir(work)
+    cfg = w.config()
+    metrics, results, _ = localize_and_evaluate(work, datasets, cfg)
+    st = json.loads((work / "map_stats.json").read_text())
+    train = json.loads((work / "training_summary.json").read_text())
+    previous = json.loads((work / "compare.json").read_text())["pram"] if (work / "compare.json").is_file() else {}
+    metrics.update({
+        "map_bytes": int(st["map_bytes"]), "hierarchical_map_bytes": int(st["hierarchical_map_bytes"]),
+        "map": {"landmarks": int(st["landmarks"]), "points3d": int(st["points3d_kept"]), "vrfs": int(st["vrfs"])},
+        "features": cfg.features.name, "method": "pram",
+        "map_build_s": previous.get("map_build_s"), "training_s": previous.get("training_s", 60 * train["train_minutes"]),
+        "training": {k: v for k, v in train.items() if not isinstance(v, (dict, list))},
+        "failures": {n: r.reason for n, r in results.items() if not r.success}, "reused_map_and_recognizer": True,
+    })
+    return metrics
+
+
 def run_group(group: list[Path], work: Path, max_minutes: float | None, features: str | None = None,
-              rerun: bool = False, max_steps: int | None = None) -> dict:
+              rerun: bool = False, max_steps: int | None = None, reuse: bool = False) -> dict:
     """PRAM then HM on the same reference map; the pair is kept in WORK/compare.json and read back from
-    there by a later run (unless rerun), so an interrupted benchmark continues with the next group."""
+    there by a later run (unless rerun or reuse), so an interrupted benchmark continues with the next
+    group. reuse: a finished map and recognizer in WORK are localized with again, not rebuilt."""
     import json
     from pram.baseline.run import run_baseline
     from pram.datasets.layout import load_datasets
     from pram.pipeline import config_for, run_pram
-    if (work / "compare.json").is_file() and not rerun:
+    if (work / "compare.json").is_file() and not (rerun or reuse):
         return json.loads((work / "compare.json").read_text())
     datasets = load_datasets(group)
     cfg = config_for(datasets)
     if features:
         cfg = cfg.updated({"features": {"name": features}})
-    pram = run_pram(datasets, work, cfg, max_minutes=max_minutes, max_steps=max_steps, force=True)
+    finished = all((work / f).is_file() for f in ("map.h5", "recognizer.pt", "map_stats.json", "training_summary.json"))
+    if reuse and finished:
+        pram = relocalize_pram(datasets, work)
+    else:
+        pram = run_pram(datasets, work, cfg, max_minutes=max_minutes, max_steps=max_steps, force=True)
     hm = run_baseline([str(p) for p in group], work, features=features)
     out = {"pram": pram, "hierarchical": hm}
     (work / "compare.json").write_text(json.dumps(out, indent=1, default=str))
@@ -119,6 +151,8 @@ def main() -> None:
     ap.add_argument("--features", default=None, choices=["xfeat", "aliked", "sift"],
                     help="features of both methods (default: the datasets' preset, XFeat)")
     ap.add_argument("--rerun", action="store_true", help="run groups again that have WORK/<group>/compare.json")
+    ap.add_argument("--reuse", action="store_true",
+                    help="localize again with a group's finished map and recognizer instead of rebuilding them")
     ap.add_argument("--out", default=None, help="markdown file to append the results to")
     args = ap.parse_args()
     groups = [[Path(x) for x in g.split("+")] for g in args.groups] if args.groups else default_groups()
@@ -127,7 +161,7 @@ def main() -> None:
         name = group_name(g)
         print(f"== {name}", flush=True)
         rows.append((name, run_group(g, Path(args.work) / name.replace(" ", "_"), args.max_minutes, args.features,
-                                     args.rerun, args.max_steps)))
+                                     args.rerun, args.max_steps, args.reuse)))
     md = table(rows)
     print(md)
     if args.out:

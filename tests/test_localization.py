@@ -232,6 +232,28 @@ def test_wide_first_refinement_round_recovers_a_pose_many_pixels_off(scene):
     assert dt < 0.05 and dr < 0.5
 
 
+def test_more_refinement_passes_finish_what_one_pass_left_halfway(scene):
+    from pram.localization.pose import PoseEstimate
+    from pram.localization.refine import refine_with_covisible
+    m, R, t, feats, labels = scene
+    a = np.radians(2.0)  # with a 5 cm shift: projections ~25 px off, at the edge of one 25 px round
+    Ry = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+    off = PoseEstimate(Ry @ R, Ry @ t + np.array([0.05, 0.0, 0.0]), np.ones(1, bool))
+    desc = np.asarray(m.descriptors, np.float32)
+
+    def refined(start, passes):
+        return refine_with_covisible(feats.keypoints, feats.descriptors, m.xyz, desc, start, CAM,
+                                     LocalizerConfig(min_matches=8), 25.0, passes=passes).pose
+
+    one, four = refined(off, 1), refined(off, 4)
+    assert one is not None and four is not None
+    assert four.num_inliers > 1.5 * one.num_inliers  # the first pass matched only part of the points
+    assert pose_error(four.R, four.t, R, t)[0] <= pose_error(one.R, one.t, R, t)[0]
+    # from the true pose the first pass is already complete: the extra passes change nothing
+    true = PoseEstimate(R, t, np.ones(1, bool))
+    assert refined(true, 4).num_inliers == refined(true, 1).num_inliers
+
+
 def test_match_by_projection_finds_true_pairs(scene):
     m, R, t, feats, labels = scene
     kp, pt = match_by_projection(feats.keypoints, feats.descriptors, m.xyz, np.asarray(m.descriptors, np.float32),

@@ -226,6 +226,12 @@ class LocalizerConfig:
     # tens of pixels elsewhere in the image. 7Scenes (100 frames) recall at (25 cm, 2 deg) 0.81 with
     # (25, 25), 0.87 with (60, 30, 15) (docs/benchmarks.md).
     refine_radius_px: tuple[float, ...] = (60.0, 30.0, 15.0)
+    # The rounds are run again from the refined pose while each pass ends with more inliers, up to
+    # this many passes: from a verified pose tens of cm off, one pass often stops in a pose ~30 cm /
+    # 6 deg off that explains the far points only. 7Scenes recall at (5 cm, 5 deg) / (25 cm, 2 deg),
+    # shared / held-out queries: 1 pass 0.80 / 0.90, 0.82 / 0.88; 4 passes 0.90 / 0.96, 0.88 / 0.96,
+    # ~300 ms more per query (docs/benchmarks.md, 2026-12-18 evening).
+    refine_passes: int = 4
     refine_descriptor_min_sim: float = 0.5
     # All query keypoints take part in the refinement, not only those kept by the outlier removal: a
     # keypoint the recognizer missed can still match a co-visible point (7Scenes: recall 0.46 -> 0.52).

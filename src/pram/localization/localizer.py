@@ -289,7 +289,8 @@ class Localizer(BaseLocalizer):
                 kp_ids = ref.keypoint_ids
             else:
                 ref = refine_with_covisible(query.keypoints[ref_kp], query.descriptors[ref_kp], self.xyz[pts],
-                                            self.point_descriptors_unit[pts], start, camera, cfg, normalized=True)
+                                            self.point_descriptors_unit[pts], start, camera, cfg, normalized=True,
+                                            passes=cfg.refine_passes)
                 kp_ids = ref_kp[ref.keypoint_ids]
             res.timings_ms["refinement"] = (time.perf_counter() - t0) * 1000
             if ref.pose is not None and ref.pose.num_inliers >= est.num_inliers:

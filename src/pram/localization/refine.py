@@ -136,32 +136,49 @@ class Refinement:
 
 def refine_with_covisible(keypoints: np.ndarray, descriptors: np.ndarray, xyz: np.ndarray,
                           point_descriptors: np.ndarray, initial: PoseEstimate, camera, cfg: LocalizerConfig,
-                          radius: float | Sequence[float] | None = None, normalized: bool = False) -> Refinement:
+                          radius: float | Sequence[float] | None = None, normalized: bool = False,
+                          passes: int = 1) -> Refinement:
     """Match the points to keypoints by projection with the current pose and re-estimate the pose, one
     round per radius of `radius` (default cfg.refine_radius_px; a number: one round): a wide first round
     can pull in a pose that is off by many pixels, the narrower ones then drop the wrong matches the wide
     one let in. Returns the last successful re-estimate (or pose None if the first fails). normalized:
-    point_descriptors are unit rows already (see match_by_projection)."""
-    radius = cfg.refine_radius_px if radius is None else radius
+    point_descriptors are unit rows already (see match_by_projection).
+
+    passes: the rounds are run again from the pose of the last pass, up to this many passes in all, as
+    long as each pass ends with more inliers than the one before (the first pass from a pose far off
+    often stops halfway; a start that is already right gains nothing and ends it after one more)."""
+    radii = [float(r) for r in np.atleast_1d(cfg.refine_radius_px if radius is None else radius)]
     dim = point_descriptors.shape[1] if np.ndim(point_descriptors) == 2 else 0
     if dim > 0:  # once for all rounds, not per round
         descriptors = _unit(np.asarray(descriptors)[:, :dim])
         if not normalized:
             point_descriptors = _unit(point_descriptors)
-    pose: PoseEstimate | None = None
-    current = initial
-    kp = pt = np.zeros(0, np.int64)
-    for radius_i in [float(r) for r in np.atleast_1d(radius)]:
-        kp_i, pt_i = match_by_projection(keypoints, descriptors, xyz, point_descriptors, current.R, current.t,
-                                         camera, radius_i, cfg.refine_descriptor_min_sim, normalized=True)
-        est = estimate_pose(np.asarray(keypoints)[kp_i], xyz[pt_i], camera, cfg.ransac, cfg.min_matches,
-                            cfg.pose_backend)
-        if est is None:
-            if pose is None:  # report what the failed first attempt had
-                kp, pt = kp_i, pt_i
+    keypoints = np.asarray(keypoints)
+
+    def one_pass(start: PoseEstimate) -> Refinement:
+        pose: PoseEstimate | None = None
+        current = start
+        kp = pt = np.zeros(0, np.int64)
+        for radius_i in radii:
+            kp_i, pt_i = match_by_projection(keypoints, descriptors, xyz, point_descriptors, current.R, current.t,
+                                             camera, radius_i, cfg.refine_descriptor_min_sim, normalized=True)
+            est = estimate_pose(keypoints[kp_i], xyz[pt_i], camera, cfg.ransac, cfg.min_matches, cfg.pose_backend)
+            if est is None:
+                if pose is None:  # report what the failed first attempt had
+                    kp, pt = kp_i, pt_i
+                break
+            pose, current, kp, pt = est, est, kp_i, pt_i
+        return Refinement(pose, len(kp), kp, pt)
+
+    result = one_pass(initial)
+    for _ in range(max(1, int(passes)) - 1):
+        if result.pose is None:
             break
-        pose, current, kp, pt = est, est, kp_i, pt_i
-    return Refinement(pose, len(kp), kp, pt)
+        again = one_pass(result.pose)
+        if again.pose is None or again.pose.num_inliers <= result.pose.num_inliers:
+            break
+        result = again
+    return result
 
 
 def refine_with_matcher(query, keypoint_ids: np.ndarray, xyz: np.ndarray, point_descriptors: np.ndarray,
