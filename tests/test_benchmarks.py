@@ -42,6 +42,17 @@ def test_compare_runs_both_methods_and_writes_the_table(tiny_scene, tmp_path, mo
     # the PRAM/HM map ratio in the table is the one of the two METRICS dicts
     ratio = 100 * pair["pram"]["map_bytes"] / pair["hierarchical"]["map_bytes"]
     assert f"{ratio:.1f} %" in text
+    # --reuse: both methods localize again, the map and the recognizer are not rebuilt
+    work = tmp_path / "w" / "scene"
+    built = {f: (work / f).stat().st_mtime_ns for f in ("map.h5", "recognizer.pt")}
+    monkeypatch.setattr(sys, "argv", ["compare.py", str(tiny_scene), "--work", str(tmp_path / "w"),
+                                      "--features", "sift", "--reuse"])
+    compare.main()
+    again = json.loads((work / "compare.json").read_text())
+    assert {f: (work / f).stat().st_mtime_ns for f in built} == built
+    assert again["pram"]["reused_map_and_recognizer"] and again["pram"]["map_bytes"] == pair["pram"]["map_bytes"]
+    assert again["pram"]["num_queries"] == again["hierarchical"]["num_queries"] == 3
+    assert again["pram"]["training"]["steps"] == pair["pram"]["training"]["steps"]
 
 
 def test_ablation_rows_reuse_or_retrain_as_their_switch_needs(tiny_scene, tmp_path, monkeypatch):

@@ -230,7 +230,7 @@ class LocalizerConfig:
     # this many passes: from a verified pose tens of cm off, one pass often stops in a pose ~30 cm /
     # 6 deg off that explains the far points only. 7Scenes recall at (5 cm, 5 deg) / (25 cm, 2 deg),
     # shared / held-out queries: 1 pass 0.80 / 0.90, 0.82 / 0.88; 4 passes 0.90 / 0.96, 0.88 / 0.96,
-    # ~300 ms more per query (docs/benchmarks.md, 2026-12-18 evening).
+    # ~300 ms more per query (docs/benchmarks.md, "Refinement passes").
     refine_passes: int = 4
     refine_descriptor_min_sim: float = 0.5
     # All query keypoints take part in the refinement, not only those kept by the outlier removal: a
