@@ -262,6 +262,10 @@ class TrackerConfig:
     # (kept when it has at least as many inliers). 0: none. 7Scenes recall at (5 cm, 5 deg) with 15 px:
     # queries in order 0.68 -> 0.64, dense run 1.00 -> 0.88, cut run 0.76 -> 0.82, at twice the time.
     polish_radius_px: float = 0.0
+    # As LocalizerConfig.refine_passes: the rounds again from the tracked pose while the inliers grow.
+    # 7Scenes with 3: recall at (5 cm, 5 deg) queries in order 0.88 -> 0.86, cut run 0.90 -> 0.92, at
+    # 0.35-0.37x single-image time instead of 0.25-0.27x (docs/benchmarks.md, tracking, 2026-12-18).
+    passes: int = 1
     min_inliers: int | None = None  # None: LocalizerConfig.min_inliers (lambda_i)
     # A tracked pose with fewer inliers than this share of the last frame's is checked by relocalizing
     # (Algorithm 1 on the same features; the tracked pose is kept if that fails). 7Scenes, the frame

@@ -215,7 +215,7 @@ class Tracker:
             pose, radii = est, radii[1:]
         pts = self._points(self._landmarks)
         ref = refine_with_covisible(kps, desc, loc.xyz[pts], loc.point_descriptors[pts], pose, camera, track_cfg,
-                                    radii)
+                                    radii, passes=cfg.passes)
         if ref.pose is None:
             return f"tracking found no pose ({ref.num_matches} matches by projection)"
         n_in = ref.pose.num_inliers
