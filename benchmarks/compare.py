@@ -87,13 +87,13 @@ def run_group(group: list[Path], work: Path, max_minutes: float | None, features
     if (work / "compare.json").is_file() and not (rerun or reuse):
         return json.loads((work / "compare.json").read_text())
     datasets = load_datasets(group)
-    cfg = config_for(datasets)
-    if features:
-        cfg = cfg.updated({"features": {"name": features}})
     finished = all((work / f).is_file() for f in ("map.h5", "recognizer.pt", "map_stats.json", "training_summary.json"))
     if reuse and finished:
         pram = relocalize_pram(datasets, work)
     else:
+        cfg = config_for(datasets)
+        if features:
+            cfg = cfg.updated({"features": {"name": features}})
         pram = run_pram(datasets, work, cfg, max_minutes=max_minutes, max_steps=max_steps, force=True)
     hm = run_baseline([str(p) for p in group], work, features=features)
     out = {"pram": pram, "hierarchical": hm}
