@@ -56,22 +56,16 @@ def _cuda() -> bool:
 def relocalize_pram(datasets, work: Path) -> dict:
     """PRAM's metrics as run_pram reports them, from WORK's finished map and recognizer (not rebuilt)."""
     import json
-    from pram.pipeline import localize_and_evaluate
+    from pram.pipeline import add_run_metrics, localize_and_evaluate
     from pram.work import WorkDir
-    w = WorkDir(work)
-    cfg = w.config()
+    cfg = WorkDir(work).config()
     metrics, results, _ = localize_and_evaluate(work, datasets, cfg)
     st = json.loads((work / "map_stats.json").read_text())
     train = json.loads((work / "training_summary.json").read_text())
     previous = json.loads((work / "compare.json").read_text())["pram"] if (work / "compare.json").is_file() else {}
-    metrics.update({
-        "map_bytes": int(st["map_bytes"]), "hierarchical_map_bytes": int(st["hierarchical_map_bytes"]),
-        "map": {"landmarks": int(st["landmarks"]), "points3d": int(st["points3d_kept"]), "vrfs": int(st["vrfs"])},
-        "features": cfg.features.name, "method": "pram",
-        "map_build_s": previous.get("map_build_s"), "training_s": previous.get("training_s", 60 * train["train_minutes"]),
-        "training": {k: v for k, v in train.items() if not isinstance(v, (dict, list))},
-        "failures": {n: r.reason for n, r in results.items() if not r.success}, "reused_map_and_recognizer": True,
-    })
+    add_run_metrics(metrics, results, st, train, cfg, previous.get("map_build_s"),
+                    previous.get("training_s", 60 * train["train_minutes"]))
+    metrics["reused_map_and_recognizer"] = True
     return metrics
 
 

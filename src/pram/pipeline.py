@@ -160,6 +160,24 @@ def localize_and_evaluate(work: Path | str, datasets: Sequence[PosedDataset], cf
 
 
 # run -----------------------------------------------------------------------------------------
+def add_run_metrics(metrics: dict, results: dict, map_stats: dict, train_summary: dict, cfg: PramConfig,
+                    map_build_s: float | None, training_s: float | None) -> dict:
+    """What `pram run` adds to localize_and_evaluate's metrics: map size, training and failures."""
+    st = map_stats
+    metrics.update({
+        "map_bytes": int(st["map_bytes"]),
+        "hierarchical_map_bytes": int(st["hierarchical_map_bytes"]),
+        "map": {"landmarks": int(st["landmarks"]), "points3d": int(st["points3d_kept"]), "vrfs": int(st["vrfs"])},
+        "features": cfg.features.name,
+        "method": "pram",
+        "map_build_s": map_build_s,
+        "training_s": training_s,
+        "training": {k: v for k, v in train_summary.items() if not isinstance(v, (dict, list))},
+        "failures": {n: r.reason for n, r in results.items() if not r.success},
+    })
+    return metrics
+
+
 def run_pram(datasets: Sequence[PosedDataset] | Sequence[str | Path], work: Path | str, cfg: PramConfig | None = None,
              preset: str = "cpu", max_minutes: float | None = None, max_steps: int | None = None,
              report: bool = False, force: bool = False) -> dict:
@@ -187,18 +205,7 @@ def run_pram(datasets: Sequence[PosedDataset] | Sequence[str | Path], work: Path
                                      force=force)
     t_train = time.perf_counter() - t0
     metrics, results, loc = localize_and_evaluate(work.root, datasets, cfg)
-    st = map_summary["map_stats"]
-    metrics.update({
-        "map_bytes": int(st["map_bytes"]),
-        "hierarchical_map_bytes": int(st["hierarchical_map_bytes"]),
-        "map": {"landmarks": int(st["landmarks"]), "points3d": int(st["points3d_kept"]), "vrfs": int(st["vrfs"])},
-        "features": cfg.features.name,
-        "method": "pram",
-        "map_build_s": t_map,
-        "training_s": t_train,
-        "training": {k: v for k, v in train_summary.items() if not isinstance(v, (dict, list))},
-        "failures": {n: r.reason for n, r in results.items() if not r.success},
-    })
+    add_run_metrics(metrics, results, map_summary["map_stats"], train_summary, cfg, t_map, t_train)
     write_json(work.metrics, metrics)
     if report:
         from .report import write_report
