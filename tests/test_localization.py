@@ -101,7 +101,7 @@ class FakeRecognizer:
         self.keypoints, self.prob = keypoints, prob
         self.num_classes = prob.shape[1]
 
-    def predict(self, keypoints, descriptors, image_size):
+    def predict(self, keypoints, descriptors, image_size, max_tokens=None):
         if len(keypoints) == len(self.keypoints) and np.array_equal(keypoints, self.keypoints):
             return self.prob
         out = np.zeros((len(keypoints), self.num_classes), np.float32)
@@ -156,11 +156,35 @@ def test_estimate_pose_conventions_exact():
     pc = X @ R.T + t
     manual = pc[:, :2] / pc[:, 2:] * [K[0, 0], K[1, 1]] + K[:2, 2] - 0.5
     np.testing.assert_allclose(uv, manual, atol=1e-9)
-    for backend in ("pycolmap", "poselib"):
+    for backend in ("pycolmap", "pycolmap-lm", "poselib"):
         est = estimate_pose(uv, X, CAM, backend=backend)
         dt, dr = pose_error(est.R, est.t, R, t)
         assert est.num_inliers == 200 and dt < 1e-6 and dr < 1e-5, backend
     assert estimate_pose(uv[:3], X[:3], CAM) is None
+
+
+@pytest.mark.parametrize("camera", [CAM, Camera("OPENCV", 640, 480, [500, 510, 320, 240, 0.1, -0.05, 1e-3, 2e-3])])
+def test_pose_refinement_reaches_the_minimum_pycolmap_reaches(camera):
+    """refine_pose minimises the objective of pycolmap's (Ceres) refinement: from the same start on the
+    same noisy inliers (10 % of them far off) both end at the same pose, which is not the start."""
+    import pycolmap
+    from pram.localization.pose import _rotation, refine_pose
+    rng = np.random.default_rng(3)
+    X = rng.uniform([-2, -2, 3], [2, 2, 7], (400, 3))
+    R, t = look_at([0.1, -0.2, 0.0], [0.3, 0.2, 6.0])
+    uv, _ = project_points(X, R, t, camera)
+    uv = uv + 0.5 + rng.normal(0, 2.0, uv.shape)  # COLMAP pixels
+    uv[:40] += rng.uniform(-15, 15, (40, 2))
+    R0, t0 = _rotation(np.array([0.004, -0.006, 0.003])) @ R, t + [0.01, -0.02, 0.015]
+    cam = camera.to_pycolmap()
+    R1, t1 = refine_pose(R0, t0, uv, X, cam)
+    ref = pycolmap.refine_absolute_pose(pycolmap.Rigid3d(pycolmap.Rotation3d(R0), t0), uv, X,
+                                        np.ones(len(X), bool), cam)
+    m = np.asarray(ref["cam_from_world"].matrix())
+    dt, dr = pose_error(R1, t1, m[:, :3], m[:, 3])
+    assert dt < 2e-4 and dr < 5e-3
+    moved, _ = pose_error(R0, t0, R1, t1)
+    assert moved > 10 * dt
 
 
 def test_rank_landmarks_orders_by_mean_confidence():
@@ -282,9 +306,10 @@ def brute_force_mutual_best(uv, kp_xy, p, q, radius, min_sim):
 @pytest.mark.parametrize("radius", [3.0, 15.0, 60.0, 400.0])
 @pytest.mark.parametrize("with_descriptors", [True, False])
 def test_mutual_best_in_radius_equals_brute_force(radius, with_descriptors):
-    """The tiled search returns exactly the mutual-best pairs of the all-pairs search, at radii below
-    and above the tile size, with points outside the image and clustered keypoints."""
-    from pram.localization.refine import mutual_best_in_radius
+    """Both searches (tiles, explicit pairs) return exactly the mutual-best pairs of the all-pairs
+    search, at radii below and above the tile size, with points outside the image and clustered
+    keypoints."""
+    from pram.localization.refine import mutual_best_in_radius, mutual_best_in_tiles, mutual_best_of_pairs
     rng = np.random.default_rng(int(radius) + with_descriptors)
     kp_xy = np.concatenate([rng.random((300, 2)) * [640, 480], 320 + rng.normal(size=(100, 2)) * 5])
     uv = np.concatenate([kp_xy[:250] + rng.normal(size=(250, 2)) * 4, rng.random((200, 2)) * [720, 560] - 40])
@@ -297,7 +322,9 @@ def test_mutual_best_in_radius_equals_brute_force(radius, with_descriptors):
     kp, pt = mutual_best_in_radius(uv, kp_xy, p, q, radius, 0.5)
     want = brute_force_mutual_best(uv, kp_xy, p, q, radius, 0.5)
     assert set(zip(kp.tolist(), pt.tolist())) == want
-    kp, pt = mutual_best_in_radius(uv, kp_xy, p, q, radius, 0.5, max_block=500)  # tiles cut in blocks
+    kp, pt = mutual_best_in_tiles(uv, kp_xy, p, q, radius, 0.5, max_block=500)  # tiles cut in blocks
+    assert set(zip(kp.tolist(), pt.tolist())) == want
+    kp, pt = mutual_best_of_pairs(uv, kp_xy, p, q, radius, 0.5)
     assert set(zip(kp.tolist(), pt.tolist())) == want
     assert len(want) > (20 if radius >= 15 else 5)
 
@@ -475,7 +502,7 @@ def test_one_localizer_serves_two_threads():
     class ByKeypoints:
         num_classes = m.num_landmarks + 1
 
-        def predict(self, keypoints, descriptors, image_size):
+        def predict(self, keypoints, descriptors, image_size, max_tokens=None):
             return next(p for f, p in queries if np.array_equal(f.keypoints, keypoints))
 
     loc = Localizer(m, ByKeypoints(), None, NearestNeighborMatcher(ratio_test=0.9), LocalizerConfig())

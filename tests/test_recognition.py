@@ -235,3 +235,22 @@ def test_predict_is_thread_safe_and_keeps_the_mode():
     assert m.training
     for a, b in zip(alone, during):
         np.testing.assert_array_equal(a, b)
+
+
+def test_predict_in_interleaved_sets_equals_predicting_each_set_alone():
+    """max_tokens cuts the keypoints into ceil(N / max_tokens) sets (keypoint i in set i mod k), seen
+    apart in one padded batch: each keypoint gets what the model gives it within its own set."""
+    torch.manual_seed(0)
+    m = Recognizer(recognizer_config("cpu", 16, 5, **TINY)).eval()
+    rng = np.random.default_rng(0)
+    n, size = 23, (640, 480)
+    kp = rng.uniform(0, 480, (n, 2)).astype(np.float32)
+    de = rng.normal(size=(n, 16)).astype(np.float32)
+    whole = m.predict(kp, de, size)
+    np.testing.assert_array_equal(m.predict(kp, de, size, max_tokens=n), whole)
+    sets = m.predict(kp, de, size, max_tokens=8)  # 3 sets of 8, 8 and 7 keypoints
+    assert sets.shape == whole.shape and np.allclose(sets.sum(1), 1, atol=1e-5)
+    for j in range(3):
+        alone = m.predict(kp[j::3], de[j::3], size)
+        np.testing.assert_allclose(sets[j::3], alone, atol=1e-5)
+    assert not np.allclose(sets, whole, atol=1e-3)  # attention across sets is really cut

@@ -80,7 +80,7 @@ class OracleRecognizer:
         prob[labels == 0, 0] = 0.95
         self.known[feats.keypoints.tobytes()] = prob
 
-    def predict(self, keypoints, descriptors, image_size):
+    def predict(self, keypoints, descriptors, image_size, max_tokens=None):
         self.calls += 1
         prob = self.known.get(np.asarray(keypoints).tobytes())
         if prob is None:

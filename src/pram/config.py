@@ -191,6 +191,9 @@ class TrainConfig:
 class LocalizerConfig:
     outlier_threshold: float = 0.9  # lambda_s: drop keypoints with label-0 confidence above it
     num_candidates: int = 20  # lambda_c
+    # The recognizer sees the query's keypoints in interleaved sets of at most this many (one batch);
+    # None: all at once.
+    recognition_max_keypoints: int | None = None
     min_inliers: int = 64  # lambda_i
     # When no candidate reaches lambda_i inliers, the best one with at least this share of lambda_i is
     # refined with its co-visible landmarks and accepted if the refined pose has lambda_i inliers
@@ -209,7 +212,7 @@ class LocalizerConfig:
     # None: the matcher's own setting.
     match_min_score: float | None = 0.3
     ransac: RansacConfig = field(default_factory=RansacConfig)
-    pose_backend: str = "pycolmap"  # pycolmap | poselib
+    pose_backend: str = "pycolmap"  # pycolmap | pycolmap-lm | poselib (localization.pose)
     min_matches: int = 8
     # Nearest-neighbour fallback when the map's descriptors are truncated (ablation), on the kept dims
     nn_ratio_test: float = 0.9

@@ -134,7 +134,8 @@ def recognition_precision_on_queries(loc, results: dict[str, LocalizationResult]
             p = recognition_precision(loc.recognizer, points, r.features, ds.cameras[q].K, pose.R, pose.t,
                                       scene=ds.name if len(datasets) > 1 else None,
                                       radius_px=cfg.evaluation.recognition_radius_px,
-                                      visibility_neighbors=cfg.evaluation.recognition_visibility_neighbors)
+                                      visibility_neighbors=cfg.evaluation.recognition_visibility_neighbors,
+                                      max_tokens=loc.cfg.recognition_max_keypoints)
             correct += p["correct"]
             total += p["keypoints"]
     return correct / total if total else None

@@ -30,7 +30,7 @@ from ..geometry import Camera, Pose
 from .base import (STAGES, BaseLocalizer, CandidateAttempt, LocalizationResult, check_camera,  # noqa: F401
                    pose_confidence, query_image, zero_timings)
 from .matching import LandmarkMatcher, landmark_views
-from .pose import PoseEstimate, estimate_pose
+from .pose import BACKENDS, PoseEstimate, estimate_pose
 from .refine import covisible_landmarks, refine_with_covisible, refine_with_matcher, unit_rows
 
 logger = logging.getLogger("pram")
@@ -81,8 +81,8 @@ class Localizer(BaseLocalizer):
         self.extractor = extractor
         self.matcher = matcher
         self.cfg = cfg or LocalizerConfig()
-        if self.cfg.pose_backend not in ("pycolmap", "poselib"):
-            raise PramError(f"unknown pose backend {self.cfg.pose_backend!r}; choose pycolmap or poselib")
+        if self.cfg.pose_backend not in BACKENDS:
+            raise PramError(f"unknown pose backend {self.cfg.pose_backend!r}; choose from {', '.join(BACKENDS)}")
         n = getattr(recognizer, "num_classes", None)
         if isinstance(n, int) and n != map.num_landmarks + 1:
             raise PramError(f"the recognizer predicts {n - 1} landmarks but the map has {map.num_landmarks}")
@@ -145,7 +145,8 @@ class Localizer(BaseLocalizer):
         if len(query) == 0:
             return done("no keypoints")
         t0 = time.perf_counter()
-        prob = np.asarray(self.recognizer.predict(query.keypoints, query.descriptors, query.image_size))
+        prob = np.asarray(self.recognizer.predict(query.keypoints, query.descriptors, query.image_size,
+                                                  max_tokens=self.cfg.recognition_max_keypoints))
         tm["recognition"] = (time.perf_counter() - t0) * 1000
         if prob.shape != (len(query), self.map.num_landmarks + 1):
             raise PramError(f"the recognizer returned probabilities of shape {prob.shape}, expected "

@@ -124,8 +124,11 @@ class Recognizer(nn.Module):
         return self.head(self.norm(x))
 
     @torch.inference_mode()
-    def predict(self, keypoints: np.ndarray, descriptors: np.ndarray, image_size: tuple[int, int]) -> np.ndarray:
-        """One image: keypoints (N, 2), descriptors (N, D), image_size (W, H) -> probabilities (N, L+1)."""
+    def predict(self, keypoints: np.ndarray, descriptors: np.ndarray, image_size: tuple[int, int],
+                max_tokens: int | None = None) -> np.ndarray:
+        """One image: keypoints (N, 2), descriptors (N, D), image_size (W, H) -> probabilities (N, L+1).
+        max_tokens: the keypoints are cut into ceil(N / max_tokens) interleaved sets (keypoint i goes to
+        set i mod k), each seen by the transformer on its own, in one batch; None: all together."""
         if len(keypoints) == 0:
             return np.zeros((0, self.num_classes), np.float32)
         if descriptors.shape[1] != self.config.descriptor_dim:
@@ -133,18 +136,27 @@ class Recognizer(nn.Module):
                             f"got {descriptors.shape[1]}-d")
         _THREAD.predicting = True  # as in eval mode, without changing the mode (thread-safe)
         try:
-            return self._probabilities(keypoints, descriptors, image_size)
+            return self._probabilities(keypoints, descriptors, image_size, max_tokens)
         finally:
             _THREAD.predicting = False
 
-    def _probabilities(self, keypoints: np.ndarray, descriptors: np.ndarray, image_size: tuple[int, int]
-                       ) -> np.ndarray:
+    def _probabilities(self, keypoints: np.ndarray, descriptors: np.ndarray, image_size: tuple[int, int],
+                       max_tokens: int | None = None) -> np.ndarray:
         dev = next(self.parameters()).device
-        kp = torch.as_tensor(np.asarray(keypoints, np.float32), device=dev)[None]
-        de = torch.as_tensor(np.asarray(descriptors, np.float32), device=dev)[None]
-        size = torch.tensor([image_size], dtype=torch.float32, device=dev)
-        prob = self(kp, de, size).softmax(-1)[0]
-        return prob.float().cpu().numpy()
+        n = len(keypoints)
+        k = 1 if not max_tokens or n <= max_tokens else -(-n // int(max_tokens))
+        m = -(-n // k)  # tokens per set
+        order = np.arange(m * k).reshape(m, k).T.reshape(-1)  # set j: keypoints j, j + k, j + 2k, ...
+        valid = order < n
+        take = np.where(valid, order, 0)
+        kp = torch.as_tensor(np.asarray(keypoints, np.float32)[take].reshape(k, m, 2), device=dev)
+        de = torch.as_tensor(np.asarray(descriptors, np.float32)[take].reshape(k, m, -1), device=dev)
+        size = torch.tensor([image_size] * k, dtype=torch.float32, device=dev)
+        mask = None if valid.all() else torch.as_tensor(valid.reshape(k, m), device=dev)
+        prob = self(kp, de, size, mask).softmax(-1).reshape(k * m, -1).float().cpu().numpy()
+        out = np.empty((n, prob.shape[1]), np.float32)
+        out[order[valid]] = prob[valid]
+        return out
 
     def predict_labels(self, keypoints: np.ndarray, descriptors: np.ndarray, image_size: tuple[int, int]
                        ) -> np.ndarray:

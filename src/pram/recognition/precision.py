@@ -160,16 +160,18 @@ def query_labels(keypoints: np.ndarray, xyz: np.ndarray, labels: np.ndarray, K: 
 def recognition_precision(model: Any, points: LabelledPoints | Any, query_features: Features, K: np.ndarray,
                           R: np.ndarray, t: np.ndarray, scene: str | int | None = None,
                           radius_px: float = 5.0, probabilities: np.ndarray | None = None,
-                          visibility_neighbors: int = 10) -> dict[str, Any]:
+                          visibility_neighbors: int = 10, max_tokens: int | None = None) -> dict[str, Any]:
     """Precision@1 of one query. points: LabelledPoints or a LandmarkMap; K, R, t: the query's GT
-    intrinsics and world->camera pose; probabilities: the model's output if already computed."""
+    intrinsics and world->camera pose; probabilities: the model's output if already computed, else
+    the model's prediction with max_tokens (as the localizer's recognition_max_keypoints)."""
     if not isinstance(points, LabelledPoints):
         points = LabelledPoints.from_map(points)
     xyz, lab = points.visible_from(scene, R, t, visibility_neighbors)
     f = query_features
     gt = query_labels(f.keypoints, xyz, lab, K, R, t, f.image_size, radius_px)
     if probabilities is None:
-        probabilities = model.predict(f.keypoints, f.descriptors, f.image_size)
+        probabilities = (model.predict(f.keypoints, f.descriptors, f.image_size, max_tokens=max_tokens)
+                         if max_tokens else model.predict(f.keypoints, f.descriptors, f.image_size))
     share = float(getattr(getattr(model, "config", None), "train_label0_share", 0.0))
     pred = predicted_labels(probabilities, share) if len(gt) else np.zeros(0, np.int64)
     ok = pred == gt
