@@ -306,10 +306,9 @@ def brute_force_mutual_best(uv, kp_xy, p, q, radius, min_sim):
 @pytest.mark.parametrize("radius", [3.0, 15.0, 60.0, 400.0])
 @pytest.mark.parametrize("with_descriptors", [True, False])
 def test_mutual_best_in_radius_equals_brute_force(radius, with_descriptors):
-    """Both searches (tiles, explicit pairs) return exactly the mutual-best pairs of the all-pairs
-    search, at radii below and above the tile size, with points outside the image and clustered
-    keypoints."""
-    from pram.localization.refine import mutual_best_in_radius, mutual_best_in_tiles, mutual_best_of_pairs
+    """The tiled search returns exactly the mutual-best pairs of the all-pairs search, at radii below
+    and above the tile size, with points outside the image and clustered keypoints."""
+    from pram.localization.refine import mutual_best_in_radius
     rng = np.random.default_rng(int(radius) + with_descriptors)
     kp_xy = np.concatenate([rng.random((300, 2)) * [640, 480], 320 + rng.normal(size=(100, 2)) * 5])
     uv = np.concatenate([kp_xy[:250] + rng.normal(size=(250, 2)) * 4, rng.random((200, 2)) * [720, 560] - 40])
@@ -322,9 +321,7 @@ def test_mutual_best_in_radius_equals_brute_force(radius, with_descriptors):
     kp, pt = mutual_best_in_radius(uv, kp_xy, p, q, radius, 0.5)
     want = brute_force_mutual_best(uv, kp_xy, p, q, radius, 0.5)
     assert set(zip(kp.tolist(), pt.tolist())) == want
-    kp, pt = mutual_best_in_tiles(uv, kp_xy, p, q, radius, 0.5, max_block=500)  # tiles cut in blocks
-    assert set(zip(kp.tolist(), pt.tolist())) == want
-    kp, pt = mutual_best_of_pairs(uv, kp_xy, p, q, radius, 0.5)
+    kp, pt = mutual_best_in_radius(uv, kp_xy, p, q, radius, 0.5, max_block=500)  # tiles cut in blocks
     assert set(zip(kp.tolist(), pt.tolist())) == want
     assert len(want) > (20 if radius >= 15 else 5)
 

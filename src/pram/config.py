@@ -191,9 +191,11 @@ class TrainConfig:
 class LocalizerConfig:
     outlier_threshold: float = 0.9  # lambda_s: drop keypoints with label-0 confidence above it
     num_candidates: int = 20  # lambda_c
-    # The recognizer sees the query's keypoints in interleaved sets of at most this many (one batch);
-    # None: all at once.
-    recognition_max_keypoints: int | None = None
+    # The recognizer sees the query's keypoints in interleaved sets of at most this many, one batch
+    # (it is trained on sets of 128-512, TrainConfig.max_keypoints). Attention costs the square of the
+    # set size: 7Scenes (2048 keypoints) recognition 337 -> 125 ms, precision@1 0.611 -> 0.609, recall
+    # the same within the RANSAC-seed spread (docs/benchmarks.md, "Hot path"). None: all at once.
+    recognition_max_keypoints: int | None = 512
     min_inliers: int = 64  # lambda_i
     # When no candidate reaches lambda_i inliers, the best one with at least this share of lambda_i is
     # refined with its co-visible landmarks and accepted if the refined pose has lambda_i inliers

@@ -61,65 +61,12 @@ def match_by_projection(keypoints: np.ndarray, descriptors: np.ndarray, xyz: np.
     return kp, vis[pt]
 
 
-# Narrow rounds go by explicit pairs, wide ones by tiles (mutual_best_in_radius); measured on 7Scenes
-# (docs/benchmarks.md): pairs are faster at 15 px, tiles at 60 px.
-PAIRS_MAX_SHARE = 0.0
-
-
 def mutual_best_in_radius(uv: np.ndarray, kp_xy: np.ndarray, p: np.ndarray | None, q: np.ndarray | None,
-                          radius: float, min_sim: float, tiles: int = 256, max_block: int = 1 << 21,
-                          max_pair_share: float = PAIRS_MAX_SHARE) -> tuple[np.ndarray, np.ndarray]:
+                          radius: float, min_sim: float, tiles: int = 256, max_block: int = 1 << 21
+                          ) -> tuple[np.ndarray, np.ndarray]:
     """Pairs (keypoint, point) that are each other's best partner among the pairs within `radius`
     pixels whose score is at least min_sim. Score: the cosine of the unit descriptors p (points) and q
     (keypoints), or minus the pixel distance when they are None (min_sim then unused).
-
-    Two ways to the same pairs: when a radius circle holds at most max_pair_share of the image area
-    (narrow rounds: a point has a handful of keypoints around it), the pairs within the radius come
-    from k-d trees and are scored one by one (mutual_best_of_pairs); else the image is cut into tiles.
-    """
-    if len(uv) and len(kp_xy):
-        both = np.concatenate([uv, kp_xy])
-        area = float(np.prod(np.maximum(both.max(0) - both.min(0), 1.0)))
-        if np.pi * float(radius) ** 2 <= max_pair_share * area:
-            return mutual_best_of_pairs(uv, kp_xy, p, q, radius, min_sim)
-    return mutual_best_in_tiles(uv, kp_xy, p, q, radius, min_sim, tiles, max_block)
-
-
-def mutual_best_of_pairs(uv: np.ndarray, kp_xy: np.ndarray, p: np.ndarray | None, q: np.ndarray | None,
-                         radius: float, min_sim: float) -> tuple[np.ndarray, np.ndarray]:
-    """mutual_best_in_radius from the explicit (point, keypoint) pairs within the radius."""
-    from scipy.spatial import cKDTree
-    none = (np.zeros(0, np.int64), np.zeros(0, np.int64))
-    if len(uv) == 0 or len(kp_xy) == 0:
-        return none
-    near = cKDTree(uv).sparse_distance_matrix(cKDTree(kp_xy), float(radius), output_type="ndarray")
-    i, j = near["i"].astype(np.int64), near["j"].astype(np.int64)
-    if p is None:
-        score = -near["v"]
-    else:
-        score = np.einsum("ij,ij->i", p[i], q[j])
-        keep = score >= min_sim
-        i, j, score = i[keep], j[keep], score[keep]
-    if len(i) == 0:
-        return none
-
-    def best_of(a: np.ndarray, b: np.ndarray, n: int) -> np.ndarray:  # per a, the b of its best score
-        order = np.lexsort((-score, a))
-        first = np.r_[True, a[order][1:] != a[order][:-1]]
-        best = np.full(n, -1, np.int64)
-        best[a[order][first]] = b[order][first]
-        return best
-
-    best_kp, best_pt = best_of(i, j, len(uv)), best_of(j, i, len(kp_xy))
-    pts = np.nonzero(best_kp >= 0)[0]
-    mutual = best_pt[best_kp[pts]] == pts
-    return best_kp[pts[mutual]], pts[mutual]
-
-
-def mutual_best_in_tiles(uv: np.ndarray, kp_xy: np.ndarray, p: np.ndarray | None, q: np.ndarray | None,
-                         radius: float, min_sim: float, tiles: int = 256, max_block: int = 1 << 21
-                         ) -> tuple[np.ndarray, np.ndarray]:
-    """mutual_best_in_radius, tile by tile.
 
     The image is cut into about `tiles` square tiles, none smaller than the radius: the points of a
     tile can only pair with keypoints of its 3 x 3 tiles, so each tile costs one small dense product.
