@@ -168,14 +168,14 @@ def test_pose_refinement_reaches_the_minimum_pycolmap_reaches(camera):
     """refine_pose minimises the objective of pycolmap's (Ceres) refinement: from the same start on the
     same noisy inliers (10 % of them far off) both end at the same pose, which is not the start."""
     import pycolmap
-    from pram.localization.pose import _rotation, refine_pose
+    from pram.localization.pose import refine_pose
     rng = np.random.default_rng(3)
     X = rng.uniform([-2, -2, 3], [2, 2, 7], (400, 3))
     R, t = look_at([0.1, -0.2, 0.0], [0.3, 0.2, 6.0])
     uv, _ = project_points(X, R, t, camera)
     uv = uv + 0.5 + rng.normal(0, 2.0, uv.shape)  # COLMAP pixels
     uv[:40] += rng.uniform(-15, 15, (40, 2))
-    R0, t0 = _rotation(np.array([0.004, -0.006, 0.003])) @ R, t + [0.01, -0.02, 0.015]
+    R0, t0 = cv2.Rodrigues(np.array([0.004, -0.006, 0.003]))[0] @ R, t + [0.01, -0.02, 0.015]
     cam = camera.to_pycolmap()
     R1, t1 = refine_pose(R0, t0, uv, X, cam)
     ref = pycolmap.refine_absolute_pose(pycolmap.Rigid3d(pycolmap.Rotation3d(R0), t0), uv, X,

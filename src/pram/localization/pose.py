@@ -18,6 +18,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from .. import PramError
@@ -103,23 +104,6 @@ def estimate_pose(points2d: np.ndarray, points3d: np.ndarray, camera, ransac: Ra
     raise PramError(f"unknown pose backend {backend!r}; choose from {', '.join(BACKENDS)}")
 
 
-def _skew(v: np.ndarray) -> np.ndarray:
-    """(..., 3) -> (..., 3, 3) cross-product matrices."""
-    S = np.zeros(v.shape[:-1] + (3, 3))
-    S[..., 0, 1], S[..., 0, 2], S[..., 1, 2] = -v[..., 2], v[..., 1], -v[..., 0]
-    S[..., 1, 0], S[..., 2, 0], S[..., 2, 1] = v[..., 2], -v[..., 1], v[..., 0]
-    return S
-
-
-def _rotation(w: np.ndarray) -> np.ndarray:
-    """Rodrigues: axis-angle (3,) -> 3x3 rotation."""
-    a = float(np.linalg.norm(w))
-    K = _skew(np.asarray(w, np.float64)[None])[0]
-    if a < 1e-12:
-        return np.eye(3) + K
-    return np.eye(3) + np.sin(a) / a * K + (1 - np.cos(a)) / a ** 2 * (K @ K)
-
-
 def refine_pose(R: np.ndarray, t: np.ndarray, points2d: np.ndarray, points3d: np.ndarray, camera,
                 loss_scale: float = 1.0, max_iterations: int = 100, function_tolerance: float = 1e-6
                 ) -> tuple[np.ndarray, np.ndarray]:
@@ -183,7 +167,7 @@ def refine_pose(R: np.ndarray, t: np.ndarray, points2d: np.ndarray, points3d: np
         H += (u * (along - rho1)[:, None]).T @ u
         while True:
             delta = np.linalg.solve(H + lam * np.diag(np.diag(H) + 1e-12), -g)
-            dR = _rotation(delta[:3])
+            dR = cv2.Rodrigues(delta[:3].reshape(3, 1))[0]
             R_new, t_new = dR @ R, dR @ t + delta[3:]
             pc_n, e_n, s_n, cost_n = residuals(R_new, t_new)
             if np.isfinite(cost_n) and cost_n <= cost:

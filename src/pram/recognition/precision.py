@@ -170,8 +170,7 @@ def recognition_precision(model: Any, points: LabelledPoints | Any, query_featur
     f = query_features
     gt = query_labels(f.keypoints, xyz, lab, K, R, t, f.image_size, radius_px)
     if probabilities is None:
-        probabilities = (model.predict(f.keypoints, f.descriptors, f.image_size, max_tokens=max_tokens)
-                         if max_tokens else model.predict(f.keypoints, f.descriptors, f.image_size))
+        probabilities = model.predict(f.keypoints, f.descriptors, f.image_size, max_tokens=max_tokens)
     share = float(getattr(getattr(model, "config", None), "train_label0_share", 0.0))
     pred = predicted_labels(probabilities, share) if len(gt) else np.zeros(0, np.int64)
     ok = pred == gt
