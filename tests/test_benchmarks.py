@@ -164,3 +164,32 @@ def test_descriptor_encodings_share_the_recognizer_and_shrink_the_map(tiny_scene
     assert all(v["metrics"]["num_queries"] == 3 for v in r.values())
     rows = [ln for ln in out.read_text().splitlines() if ln.startswith(("| float16", "| int8", "| pq"))]
     assert len(rows) == 3
+
+
+def test_gt_consistency_keeps_an_exact_gt_and_flags_inflated_rotations(tiny_scene, tiny_work, tmp_path):
+    import pycolmap
+    from scipy.spatial.transform import Rotation
+    gt_consistency = _script("gt_consistency")
+    rows = gt_consistency.rows_for(tiny_work, tiny_scene)
+    by_label = {r[1]: r for r in rows}
+    _, _, reproj, disc, ratio, _ = by_label["BA from the GT poses"]
+    assert disc < 0.5 and abs(ratio - 1) < 0.02 and reproj < 2.0  # the demo scene's GT is exact
+
+    # The same scene with every GT rotation turned 25 % further from the first camera's: the tracks
+    # (from the images) now disagree with the "GT", and the model's relative rotations show it.
+    bad = tmp_path / "inflated"
+    (bad / "gt").mkdir(parents=True)
+    rec = pycolmap.Reconstruction(str(tiny_scene / "gt"))
+    ids = sorted(rec.images)
+    R0 = rec.images[ids[0]].cam_from_world().rotation.matrix()
+    for image_id in ids:
+        image = rec.images[image_id]
+        pose = image.cam_from_world()
+        rel = Rotation.from_matrix(pose.rotation.matrix() @ R0.T).as_rotvec()
+        R = Rotation.from_rotvec(1.25 * rel).as_matrix() @ R0
+        rec.frames[image.frame_id].rig_from_world = pycolmap.Rigid3d(pycolmap.Rotation3d(R), pose.translation)
+    rec.write_text(str(bad / "gt"))
+    stats = gt_consistency.relative_rotation_stats(
+        pycolmap.Reconstruction(str(gt_consistency.model_dir(tiny_work))),
+        gt_consistency.load_gt_poses(bad / "gt"), min_angle=1.0)
+    assert stats["angle_ratio"] < 0.9
