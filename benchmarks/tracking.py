@@ -209,6 +209,26 @@ def table(summaries: list[tuple[str, dict]]) -> str:
     return "\n".join(lines)
 
 
+def seed_means(summaries: list[tuple[str, dict]], seeds: list[int]) -> list[tuple[str, dict]]:
+    """One row per sequence: each method's recalls and times averaged over the seeds."""
+    out = []
+    base = [n.rsplit(", seed ", 1)[0] for n, _ in summaries]
+    for name in dict.fromkeys(base):
+        runs = [r for b, (_, r) in zip(base, summaries) if b == name]
+        rows = {}
+        for meth in ("single", "tracker"):
+            ms = [r[meth] for r in runs]
+            m = dict(ms[0])
+            m["recall"] = {k: float(np.mean([x["recall"][k] for x in ms])) for k in ms[0]["recall"]}
+            for k in ("median_ms", "median_translation_m", "median_rotation_deg", "tracked_share",
+                      "relocalized_share", "lost_share"):
+                if k in m:
+                    m[k] = float(np.mean([x[k] for x in ms]))
+            rows[meth] = m
+        out.append((f"{name}, mean of seeds {'/'.join(map(str, seeds))}", rows))
+    return out
+
+
 def machine() -> str:
     import os
     return f"{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}"
@@ -221,6 +241,9 @@ def main() -> None:
     ap.add_argument("--demo", default=None, help="WORK of `pram demo` (its scene in DEMO/scene)")
     ap.add_argument("--demo-frames", type=int, default=60)
     ap.add_argument("--json", default=None, help="write every number (and per-frame errors) here")
+    ap.add_argument("--seeds", type=int, nargs="+", default=[None],
+                    help="RANSAC seeds (LocalizerConfig.ransac.seed) to run everything with, one after the "
+                         "other: the seed alone moves 7Scenes recall by a few frames (default: WORK's)")
     args = ap.parse_args()
     if not args.work7 and not args.demo:
         ap.error("give --work7 and/or --demo")
@@ -233,16 +256,22 @@ def main() -> None:
         jobs.append((Path(args.demo), lambda: demo_sequences(Path(args.demo), args.demo_frames)))
     t0 = time.perf_counter()
     for work, make in jobs:
-        loc = Localizer.from_work(work)
-        cache: dict = {}
-        for seq in make():
-            print(f"== {seq.name}: {len(seq.frames)} frames", flush=True)
-            rows = summarize(seq, run_sequence(loc, seq, cache))
-            summaries.append((seq.name, rows))
-            s, t = rows["single"], rows["tracker"]
-            print(f"   single {s['recall']['0.05m_5deg']:.2f} / {s['median_ms']:.0f} ms; tracker "
-                  f"{t['recall']['0.05m_5deg']:.2f} / {t['median_ms']:.0f} ms, tracked {t['tracked_share']:.2f}",
-                  flush=True)
+        for seed in args.seeds:
+            loc = Localizer.from_work(work)
+            if seed is not None:
+                loc.cfg.ransac.seed = seed
+            cache: dict = {}
+            for seq in make():
+                name = seq.name if seed is None else f"{seq.name}, seed {seed}"
+                print(f"== {name}: {len(seq.frames)} frames", flush=True)
+                rows = summarize(seq, run_sequence(loc, seq, cache))
+                summaries.append((name, rows))
+                s, t = rows["single"], rows["tracker"]
+                print(f"   single {s['recall']['0.05m_5deg']:.2f} / {s['median_ms']:.0f} ms; tracker "
+                      f"{t['recall']['0.05m_5deg']:.2f} / {t['median_ms']:.0f} ms, tracked {t['tracked_share']:.2f}",
+                      flush=True)
+    if len(args.seeds) > 1:
+        summaries += seed_means(summaries, args.seeds)
     md = table(summaries)
     print(md)
     print(f"\ncommand: python benchmarks/tracking.py {' '.join(sys.argv[1:])}\nmachine: {machine()}\n"
