@@ -1,6 +1,6 @@
 """Map bytes and recall per stored-descriptor encoding, with one recognizer, side by side.
 
-    python benchmarks/descriptors.py WORK DATASET [--encodings float16 int8 pq] [--maps DIR]
+    python benchmarks/descriptors.py WORK DATASET [--encodings float16 int8 pq] [--maps DIR] [--seeds 0 1 2]
                                      [--json OUT.json] [--out docs/benchmarks.md]
 
 WORK is a trained WORK folder (read only). For each encoding the landmark map is rebuilt from WORK's
@@ -39,7 +39,11 @@ def build_maps(work: Path, encodings: list[str], out_dir: Path) -> dict[str, dic
     return stats
 
 
-def localize_side_by_side(work: Path, dataset: Path, map_paths: dict[str, Path]) -> dict[str, dict]:
+def localize_side_by_side(work: Path, dataset: Path, map_paths: dict[str, Path],
+                          seeds: list[int | None] = (None,)) -> dict[str, dict]:
+    """Every query extracted once, localized with every map under every RANSAC seed (None: WORK's).
+    Recalls are means over the seeds (each seed's in `recall_per_seed`); errors and inliers are the
+    first seed's."""
     from pram.datasets.layout import Pose, load_datasets
     from pram.evaluation import pose_errors, pose_metrics
     from pram.io_utils import read_image
@@ -56,19 +60,26 @@ def localize_side_by_side(work: Path, dataset: Path, map_paths: dict[str, Path])
     extractor = base.extractor
     locs = {k: Localizer(m, base.recognizer, extractor, base.matcher, base.cfg) for k, m in maps.items()}
     ds = load_datasets([dataset])[0]
-    estimates = {k: {} for k in locs}
-    inliers = {k: [] for k in locs}
+    default_seed = base.cfg.ransac.seed
+    runs = [(k, s) for s in seeds for k in locs]
+    estimates = {r: {} for r in runs}
+    inliers = {r: [] for r in runs}
     for name in ds.queries:
         feats = extractor.extract(read_image(ds.image_path(name)))
-        for k, loc in locs.items():
-            r = loc.localize_features(feats, ds.cameras[name])
-            inliers[k].append(r.num_inliers)
+        for k, s in runs:
+            base.cfg.ransac.seed = default_seed if s is None else s  # the config all localizers share
+            r = locs[k].localize_features(feats, ds.cameras[name])
+            inliers[(k, s)].append(r.num_inliers)
             if r.success:
-                estimates[k][name] = Pose(r.R, r.t)
+                estimates[(k, s)][name] = Pose(r.R, r.t)
+    base.cfg.ransac.seed = default_seed
     out = {}
     for k in locs:
-        m = pose_metrics(pose_errors(estimates[k], ds.poses, list(ds.queries)))
-        m["median_inliers"] = float(np.median(inliers[k])) if inliers[k] else 0.0
+        per_seed = [pose_metrics(pose_errors(estimates[(k, s)], ds.poses, list(ds.queries))) for s in seeds]
+        m = per_seed[0]
+        m["recall_per_seed"] = {str(s): x["recall"] for s, x in zip(seeds, per_seed)}
+        m["recall"] = {t: float(np.mean([x["recall"][t] for x in per_seed])) for t in m["recall"]}
+        m["median_inliers"] = float(np.median(inliers[(k, seeds[0])])) if inliers[(k, seeds[0])] else 0.0
         out[k] = m
     return out
 
@@ -96,6 +107,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--maps", default=None, help="folder for the rebuilt maps (default: a temporary one)")
     ap.add_argument("--json", default=None)
     ap.add_argument("--out", default=None, help="markdown file to append the table to")
+    ap.add_argument("--seeds", type=int, nargs="+", default=[None],
+                    help="RANSAC seeds: recalls are their means (the seed alone moves 7Scenes recall)")
     args = ap.parse_args(argv)
     work, dataset = Path(args.work), Path(args.dataset)
     for f in ("map.h5", "recognizer.pt", "features.h5"):
@@ -104,7 +117,8 @@ def main(argv: list[str] | None = None) -> None:
     with tempfile.TemporaryDirectory() as tmp:
         out_dir = Path(args.maps) if args.maps else Path(tmp)
         stats = build_maps(work, args.encodings, out_dir)
-        metrics = localize_side_by_side(work, dataset, {e: out_dir / e / "map.h5" for e in args.encodings})
+        metrics = localize_side_by_side(work, dataset, {e: out_dir / e / "map.h5" for e in args.encodings},
+                                       args.seeds)
     text = table(stats, metrics)
     print(text)
     if args.json:

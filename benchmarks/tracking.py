@@ -47,11 +47,11 @@ class Sequence:
     results: dict = field(default_factory=dict)
 
 
-def run_sequence(loc, seq: Sequence, single_cache: dict) -> dict:
+def run_sequence(loc, seq: Sequence, single_cache: dict, tracker_cfg=None) -> dict:
     """Localize every frame both ways; the single-image results of a frame seen before are reused."""
     from pram.datasets.layout import read_image
     from pram.localization import Tracker
-    tracker = Tracker(loc)
+    tracker = Tracker(loc, tracker_cfg)
     single, tracked = {}, {}
     for name, source, camera in seq.frames:
         image = source() if callable(source) else source if isinstance(source, np.ndarray) else read_image(source)
@@ -209,6 +209,20 @@ def table(summaries: list[tuple[str, dict]]) -> str:
     return "\n".join(lines)
 
 
+def tracker_config(assignments: list[str]):
+    import ast
+    import dataclasses
+
+    from pram.config import TrackerConfig
+    fields = {}
+    for a in assignments:
+        key, _, value = a.partition("=")
+        if key not in {f.name for f in dataclasses.fields(TrackerConfig)}:
+            raise SystemExit(f"--tracker {a}: TrackerConfig has no field {key!r}")
+        fields[key] = ast.literal_eval(value)
+    return TrackerConfig(**fields)
+
+
 def seed_means(summaries: list[tuple[str, dict]], seeds: list[int]) -> list[tuple[str, dict]]:
     """One row per sequence: each method's recalls and times averaged over the seeds."""
     out = []
@@ -244,7 +258,10 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, nargs="+", default=[None],
                     help="RANSAC seeds (LocalizerConfig.ransac.seed) to run everything with, one after the "
                          "other: the seed alone moves 7Scenes recall by a few frames (default: WORK's)")
+    ap.add_argument("--tracker", action="append", default=[], metavar="FIELD=VALUE",
+                    help="a TrackerConfig field for this run, e.g. polish_radius_px=15 (repeatable)")
     args = ap.parse_args()
+    tracker_cfg = tracker_config(args.tracker)
     if not args.work7 and not args.demo:
         ap.error("give --work7 and/or --demo")
     from pram.localization import Localizer
@@ -264,7 +281,7 @@ def main() -> None:
             for seq in make():
                 name = seq.name if seed is None else f"{seq.name}, seed {seed}"
                 print(f"== {name}: {len(seq.frames)} frames", flush=True)
-                rows = summarize(seq, run_sequence(loc, seq, cache))
+                rows = summarize(seq, run_sequence(loc, seq, cache, tracker_cfg))
                 summaries.append((name, rows))
                 s, t = rows["single"], rows["tracker"]
                 print(f"   single {s['recall']['0.05m_5deg']:.2f} / {s['median_ms']:.0f} ms; tracker "

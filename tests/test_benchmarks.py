@@ -150,9 +150,13 @@ def test_descriptor_encodings_share_the_recognizer_and_shrink_the_map(tiny_scene
     descriptors = _script("descriptors")
     out, js = tmp_path / "desc.md", tmp_path / "desc.json"
     descriptors.main([str(tiny_work), str(tiny_scene), "--maps", str(tmp_path / "maps"), "--out", str(out),
-                      "--json", str(js)])
+                      "--json", str(js), "--seeds", "0", "1"])
     r = json.loads(js.read_text())
     assert set(r) == {"float16", "int8", "pq"}
+    for v in r.values():  # recalls are the means over the seeds
+        per_seed = v["metrics"]["recall_per_seed"]
+        assert set(per_seed) == {"0", "1"}
+        assert v["metrics"]["recall"]["0.25m_2deg"] == sum(x["0.25m_2deg"] for x in per_seed.values()) / 2
     assert len({v["map"]["landmarks_id"] for v in r.values()}) == 1  # one recognizer for all
     assert len({v["map"]["map_id"] for v in r.values()}) == 3
     b = {k: v["map"]["descriptor_bytes"] for k, v in r.items()}
