@@ -397,3 +397,10 @@ def test_tracking_benchmark_table_and_recovery(wall):
     assert r["tracker_mode_there"] == "relocalized"
     md = bench.table([(seq.name, rows)])
     assert "| wall with a cut | 10 | single image | 1.00 |" in md and "80 / 20 / 0 %" in md
+    # several seeds: one mean row per sequence; --tracker FIELD=VALUE sets TrackerConfig fields
+    means = bench.seed_means([(f"{seq.name}, seed 0", rows), (f"{seq.name}, seed 1", rows)], [0, 1])
+    assert [n for n, _ in means] == ["wall with a cut, mean of seeds 0/1"]
+    assert means[0][1]["tracker"]["recall"] == rows["tracker"]["recall"]
+    assert bench.tracker_config(["polish_radius_px=15", "passes=2"]).polish_radius_px == 15
+    with pytest.raises(SystemExit):
+        bench.tracker_config(["no_such_field=1"])
