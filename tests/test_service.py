@@ -189,6 +189,97 @@ def test_answered_poses_are_those_of_the_localizer_and_of_pram_localize(trained,
         assert capsys.readouterr().out.strip() == line
 
 
+def test_track_streams_are_those_of_a_local_tracker_and_stay_apart(trained, server, tmp_path, capsys):
+    """POST /v1/track: each track id gets its own Tracker; interleaved streams answer exactly what a
+    Tracker of their own answers frame by frame; reset starts a track again."""
+    from pram.datasets.layout import Pose, parse_camera, read_image
+    from pram.localization import Localizer, Tracker
+    import cv2
+    from pram.demo.scene import build_scene, render_view
+    from pram.evaluation import load_gt_poses
+    from pram.io_utils import read_json
+    scene, work = trained
+    cam = next(iter(camera_lines(scene).values()))
+    mapping = (scene / "mapping.txt").read_text().split()
+    # two short smooth sweeps rendered from the scene, starting at two mapping views
+    room, gt, camera = build_scene(int(read_json(scene / "scene.json")["seed"])), load_gt_poses(scene / "gt"), \
+        parse_camera(cam)
+    streams = {}
+    for track_id, start in (("a", mapping[2]), ("b.2", mapping[14])):
+        names = []
+        for i in range(6):
+            turn, _ = cv2.Rodrigues(np.array([0.0, np.radians(0.8 * i), 0.0]))
+            R = turn @ gt[start].R
+            c = gt[start].center + 0.01 * i * gt[start].R[0]  # 1 cm a frame along the camera's x axis
+            pose = Pose(R, -R @ c)
+            path = tmp_path / f"{track_id}_{i}.png"
+            cv2.imwrite(str(path), cv2.cvtColor(render_view(room, camera, pose).image, cv2.COLOR_RGB2BGR))
+            names.append(path)
+        streams[track_id] = names
+    loc = Localizer.from_work(work)
+    local = {k: Tracker(loc) for k in streams}
+    modes = []
+    for i in range(max(map(len, streams.values()))):
+        for track_id, frames in streams.items():  # interleaved, one frame of each in turn
+            if i >= len(frames):
+                continue
+            img = frames[i]
+            expected = local[track_id].track(read_image(img), parse_camera(cam))
+            answer = server.client.track(track_id, img, cam)
+            assert answer["track"] == track_id and answer["frame_index"] == i
+            assert answer["mode"] == expected.mode and answer["success"] == expected.success
+            assert answer["num_inliers"] == expected.num_inliers
+            if expected.success:
+                assert answer["qvec"] == [float(v) for v in expected.qvec]
+                assert answer["tvec"] == [float(v) for v in np.asarray(expected.t).reshape(3)]
+                assert answer["reason"] is None and answer["timings_ms"]["total"] >= 0
+            modes.append(answer["mode"])
+    assert "tracked" in modes and "relocalized" in modes  # both paths ran through the service
+
+    # reset: the next frame starts the track again (relocalized, never tracked)
+    img = streams["a"][-1]
+    again = server.client.track("a", img, cam, reset=True)
+    assert again["frame_index"] == 0 and again["mode"] in ("relocalized", "lost")
+    # the ids are checked
+    status, _, body = post(server.url + "/v1/track", {"camera": cam, "track": "no spaces"},
+                           {"image": ("x.png", img.read_bytes())})
+    assert status == 400 and body["error"] == "bad_track"
+    status, _, body = post(server.url + "/v1/track", {"camera": cam}, {"image": ("x.png", img.read_bytes())})
+    assert status == 400 and body["error"] == "bad_track"
+    # `pram query --track` prints the pose line of a localized frame
+    tf = tmp_path / "token"
+    tf.write_text(TOKEN)
+    capsys.readouterr()
+    first = streams["b.2"][0]
+    answer = server.client.track("c", first, cam)
+    if answer["success"]:
+        assert main(["query", server.url, str(first), "--camera", cam, "--token-file", str(tf),
+                     "--track", "d"]) == 0
+        assert capsys.readouterr().out.split()[0] == first.name
+
+
+def test_track_registry_is_bounded_and_forgets_idle_and_reloaded_tracks(trained):
+    from pram.localization import Localizer
+    from pram.service.maps import ServedMap
+    from pram.service.tracks import TrackRegistry
+    loc = Localizer.from_work(trained[1])
+    served = ServedMap(name="m", localizer=loc, work=trained[1], info={}, generation=1)
+    reg = TrackRegistry(max_tracks=2, idle_timeout_s=60)
+    a = reg.get(served, "a")
+    assert reg.get(served, "a") is a
+    reg.get(served, "b")
+    reg.get(served, "a")  # a is now the most recently used
+    reg.get(served, "c")  # over the bound: b (least recently used) goes
+    assert len(reg) == 2 and reg.get(served, "a") is a
+    assert reg.get(served, "a", reset=True) is not a
+    newer = ServedMap(name="m", localizer=loc, work=trained[1], info={}, generation=2)
+    assert reg.get(newer, "c").generation == 2  # a reloaded map starts its tracks again
+    idle = TrackRegistry(max_tracks=2, idle_timeout_s=0.0)
+    t = idle.get(served, "a")
+    time.sleep(0.01)
+    assert idle.get(served, "a") is not t
+
+
 def test_maps_health_and_metrics(trained, server):
     maps = server.client.maps()
     assert len(maps) == 1

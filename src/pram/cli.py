@@ -321,7 +321,7 @@ def cmd_serve(args) -> int:
     from .config import ServeConfig
     from .service import serve
     cfg = ServeConfig(host=args.host, port=args.port, workers=args.workers, queue_size=args.queue,
-                      max_upload_mb=args.max_upload_mb, max_pixels=args.max_pixels)
+                      max_upload_mb=args.max_upload_mb, max_pixels=args.max_pixels, max_tracks=args.max_tracks)
 
     def ready(url, names):
         print(f"pram serve: {len(names)} map(s) ({', '.join(names)}) at {url}", flush=True)
@@ -332,7 +332,11 @@ def cmd_serve(args) -> int:
 def cmd_query(args) -> int:
     from .client import PramClient, pose_line
     from .service import read_token
-    answer = PramClient(args.url, read_token(args.token_file)).localize(Path(args.image), args.camera, args.map)
+    client = PramClient(args.url, read_token(args.token_file))
+    if args.track:
+        answer = client.track(args.track, Path(args.image), args.camera, args.map)
+    else:
+        answer = client.localize(Path(args.image), args.camera, args.map)
     if not answer.get("success"):
         raise PramError(f"{Path(args.image).name} not localized: {answer.get('reason')}")
     print(pose_line(Path(args.image).name, answer))
@@ -475,6 +479,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="requests waiting for a worker; past it 503 with Retry-After")
     sp.add_argument("--max-upload-mb", type=float, default=serve_defaults.max_upload_mb)
     sp.add_argument("--max-pixels", type=int, default=serve_defaults.max_pixels)
+    sp.add_argument("--max-tracks", type=_positive, default=serve_defaults.max_tracks,
+                    help="streaming tracks (POST /v1/track) kept at once, least recently used out")
     sp.set_defaults(func=cmd_serve)
 
     sp = sub.add_parser("query", help="localize one image with a running pram serve")
@@ -483,6 +489,8 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--camera", required=True, help="'MODEL W H PARAMS...'")
     sp.add_argument("--map", default=None)
     sp.add_argument("--token-file", default=None)
+    sp.add_argument("--track", default=None, metavar="ID",
+                    help="the image is the next frame of the stream ID (POST /v1/track, one tracker per ID)")
     sp.set_defaults(func=cmd_query)
 
     sp = sub.add_parser("data", help="dataset tools")

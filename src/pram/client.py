@@ -70,6 +70,16 @@ class PramClient:
 
     def localize(self, image: Path | str | bytes, camera, map: str | None = None, name: str = "image") -> dict:
         """POST /v1/localize. `image` a path or encoded bytes; `camera` a Camera or 'MODEL W H PARAMS...'."""
+        return self._post_image("/v1/localize", image, camera, map, name, {})
+
+    def track(self, track: str, image: Path | str | bytes, camera, map: str | None = None, reset: bool = False,
+              name: str = "image") -> dict:
+        """POST /v1/track: the next frame of the stream `track` (the service keeps one Tracker per id;
+        reset: start the track again). The answer has `mode` (tracked / relocalized / lost)."""
+        return self._post_image("/v1/track", image, camera, map, name, {"track": track, "reset": "1" if reset else "0"})
+
+    def _post_image(self, path: str, image: Path | str | bytes, camera, map: str | None, name: str,
+                    extra: dict[str, str]) -> dict:
         if isinstance(image, (str, Path)):
             p = Path(image)
             if not p.is_file():
@@ -80,11 +90,11 @@ class PramClient:
         if hasattr(camera, "params"):  # full float precision: Camera.line() rounds to 6 decimals
             camera = f"{camera.model} {camera.width} {camera.height} " + " ".join(repr(float(v)) for v in camera.params)
         cam = str(camera)
-        fields = {"camera": cam}
+        fields = {"camera": cam, **extra}
         if map:
             fields["map"] = map
         body, ctype = encode_multipart(fields, {"image": (name, data)})
-        return self._request("POST", "/v1/localize", body, ctype)
+        return self._request("POST", path, body, ctype)
 
     def maps(self) -> list[dict]:
         return self._request("GET", "/v1/maps")["maps"]

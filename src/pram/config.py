@@ -400,6 +400,10 @@ class ServeConfig:
     max_upload_mb: float = 20.0
     max_pixels: int = 40_000_000  # decoded image area (an 8K photo is 33 MP)
     graceful_timeout_s: float = 30.0  # SIGTERM: in-flight requests get this long to finish
+    # POST /v1/track: streaming tracks kept at once (least recently used first out), and how long an
+    # idle one is kept. A Tracker holds a few poses and point ids: tracks cost little memory.
+    max_tracks: int = 64
+    track_idle_timeout_s: float = 300.0
 
 
 def _untuple(v: Any) -> Any:

@@ -28,10 +28,11 @@ from starlette.routing import Route
 
 from .. import PramError
 from ..config import ServeConfig
-from ..geometry import Camera, parse_camera
+from ..geometry import Camera, camera_center, parse_camera
 from ..io_utils import decode_image
 from .maps import MapRegistry, ServedMap
 from .metrics import CONTENT_TYPE_LATEST, ServiceMetrics
+from .tracks import TRACK_ID, ServedTrack, TrackRegistry
 from .workers import Overloaded, ShuttingDown, WorkerPool, default_workers
 
 logger = logging.getLogger("pram")
@@ -57,6 +58,7 @@ class ServiceState:
     admitted: int = 0  # localize requests in the service (event-loop thread only)
     closing: bool = False
     figures: dict[tuple[str, int], str] = field(default_factory=dict)  # (map, generation) -> plotly JSON
+    tracks: TrackRegistry = field(default_factory=lambda: TrackRegistry(64, 300.0))  # POST /v1/track
 
 
 # ------------------------------------------------------------------------------------------------
@@ -101,8 +103,9 @@ def image_pixels(data: bytes) -> int | None:
         return None
 
 
-def localize_job(served: ServedMap, data: bytes, camera: Camera, max_pixels: int):
-    """On a worker: decode, check, localize (as `pram localize` does: same decoding, same Localizer)."""
+def decode_checked(data: bytes, camera: Camera, max_pixels: int) -> tuple[np.ndarray, tuple[int, int], float]:
+    """On a worker: decode and check the upload as `pram localize` reads an image. Returns (image,
+    (w, h), decode ms)."""
     t0 = time.perf_counter()
     try:
         image = decode_image(data, "the uploaded 'image'")
@@ -115,9 +118,49 @@ def localize_job(served: ServedMap, data: bytes, camera: Camera, max_pixels: int
     if (camera.width, camera.height) != (w, h):
         raise RequestError(400, "camera_mismatch", f"the camera is for {camera.width}x{camera.height} images "
                                                    f"but the image is {w}x{h}")
-    decode_ms = (time.perf_counter() - t0) * 1000
-    res = served.localize(image, camera)
-    return res, (w, h), decode_ms
+    return image, (w, h), (time.perf_counter() - t0) * 1000
+
+
+def localize_job(served: ServedMap, data: bytes, camera: Camera, max_pixels: int):
+    """On a worker: decode, check, localize (as `pram localize` does: same decoding, same Localizer)."""
+    image, size, decode_ms = decode_checked(data, camera, max_pixels)
+    return served.localize(image, camera), size, decode_ms
+
+
+def track_job(served: ServedMap, track: ServedTrack, data: bytes, camera: Camera, max_pixels: int):
+    """On a worker: decode, check, and run the track's next frame (frames of one track in order)."""
+    image, size, decode_ms = decode_checked(data, camera, max_pixels)
+    with track.lock:
+        index = track.frames
+        with served.lock:  # the Tracker runs the map's shared Localizer
+            frame = track.tracker.track(image, camera, f"{track.track_id}/{index}")
+        track.frames += 1
+    return frame, index, size, decode_ms
+
+
+def frame_json(frame, index: int, track: ServedTrack, served: ServedMap, image_size: tuple[int, int],
+               timings: dict[str, float]) -> dict[str, Any]:
+    ok = frame.success
+    t = np.asarray(frame.t, np.float64).reshape(3) if ok else None
+    return {
+        "success": ok,
+        "map": served.name,
+        "map_generation": served.generation,
+        "track": track.track_id,
+        "frame_index": index,
+        "mode": frame.mode,  # tracked | relocalized | lost
+        "landmark": None if frame.landmark is None else int(frame.landmark),
+        "qvec": None if not ok else [float(v) for v in frame.qvec],  # world->camera, w x y z
+        "tvec": None if not ok else [float(v) for v in t],
+        "center": None if not ok else [float(v) for v in camera_center(frame.R, t)],
+        "num_inliers": int(frame.num_inliers),
+        "num_matches": int(frame.num_matches),
+        "num_keypoints": int(frame.num_keypoints),
+        "image_size": list(image_size),
+        "timings_ms": {**{k: float(v) for k, v in frame.timings_ms.items()}, **timings},
+        "reason": None if ok else (frame.reason or "lost"),
+        "note": frame.reason if ok and frame.reason else None,  # why a localized frame was relocalized
+    }
 
 
 async def read_body(request: Request, limit: int) -> bytes:
@@ -250,8 +293,11 @@ def lookup_map(state: ServiceState, name: str | None) -> ServedMap:
                                                f"{', '.join(state.maps.names())})") from None
 
 
-@endpoint("localize")
-async def localize(request: Request, state: ServiceState) -> Response:
+async def run_query(request: Request, state: ServiceState,
+                    make_job: Callable[[dict[str, Any], ServedMap, Camera, bytes], tuple]) -> tuple:
+    """Admission, upload and form checks shared by /v1/localize and /v1/track; then the job
+    `make_job(form, served, camera, data)` gives (a function and its arguments) runs on the pool.
+    Returns (its result, queue ms, served map, seconds since the request came in)."""
     t0 = time.perf_counter()
     overloaded = RequestError(503, "overloaded", "the service is at capacity; retry later",
                               {"Retry-After": str(state.pool.retry_after_s())})
@@ -288,21 +334,55 @@ async def localize(request: Request, state: ServiceState) -> Response:
         if pixels is not None and pixels > state.cfg.max_pixels:
             raise RequestError(413, "too_many_pixels", f"the image has {pixels:,} pixels, more than the "
                                                        f"{state.cfg.max_pixels:,} this service accepts")
+        job = make_job(form, served, camera, data)
         try:
-            fut = state.pool.submit(localize_job, served, data, camera, state.cfg.max_pixels)
+            fut = state.pool.submit(*job)
         except Overloaded:
             raise overloaded from None
         except ShuttingDown:
             raise RequestError(503, "shutting_down", "the service is shutting down", {"Retry-After": "5"}) from None
-        del data
-        (res, size, decode_ms), queue_ms = await fut
+        del data, job
+        result, queue_ms = await fut
     finally:
         state.admitted -= 1
-    elapsed = time.perf_counter() - t0
+    return result, queue_ms, served, time.perf_counter() - t0
+
+
+@endpoint("localize")
+async def localize(request: Request, state: ServiceState) -> Response:
+    (res, size, decode_ms), queue_ms, served, elapsed = await run_query(
+        request, state, lambda form, served, camera, data: (localize_job, served, data, camera, state.cfg.max_pixels))
     state.metrics.latency.observe(elapsed)
     state.metrics.localizations.labels(served.name, "success" if res.success else "failure").inc()
     return JSONResponse(result_json(res, served, size, {"decode": decode_ms, "queue": queue_ms,
                                                         "server": elapsed * 1000}))
+
+
+def _track_of(state: ServiceState, form: dict[str, Any], served: ServedMap) -> ServedTrack:
+    track_id = form.get("track")
+    if not isinstance(track_id, str) or not TRACK_ID.fullmatch(track_id.strip()):
+        raise RequestError(400, "bad_track", "the 'track' field must be 1-64 characters of A-Z a-z 0-9 . _ : - "
+                                             "(one id per video stream)")
+    reset = form.get("reset")
+    if reset is not None and (not isinstance(reset, str) or reset.strip().lower() not in ("", "0", "1", "true",
+                                                                                          "false")):
+        raise RequestError(400, "bad_form", "the 'reset' field must be 0 / 1 / true / false")
+    return state.tracks.get(served, track_id.strip(), reset=isinstance(reset, str)
+                            and reset.strip().lower() in ("1", "true"))
+
+
+@endpoint("track")
+async def track(request: Request, state: ServiceState) -> Response:
+    tracks: list[ServedTrack] = []
+
+    def make_job(form, served, camera, data):
+        tracks.append(_track_of(state, form, served))
+        return track_job, served, tracks[0], data, camera, state.cfg.max_pixels
+    (frame, index, size, decode_ms), queue_ms, served, elapsed = await run_query(request, state, make_job)
+    state.metrics.latency.observe(elapsed)
+    state.metrics.localizations.labels(served.name, "success" if frame.success else "failure").inc()
+    return JSONResponse(frame_json(frame, index, tracks[0], served, size, {"decode": decode_ms, "queue": queue_ms,
+                                                                            "server": elapsed * 1000}))
 
 
 @endpoint("maps")
@@ -387,7 +467,7 @@ def reload_all(state: ServiceState) -> None:
 def create_app(maps: MapRegistry, cfg: ServeConfig | None = None, token: str | None = None) -> Starlette:
     cfg = cfg or ServeConfig()
     pool = WorkerPool(cfg.workers or default_workers(), cfg.queue_size)
-    state = ServiceState(maps, pool, cfg, token)
+    state = ServiceState(maps, pool, cfg, token, tracks=TrackRegistry(cfg.max_tracks, cfg.track_idle_timeout_s))
 
     @asynccontextmanager
     async def lifespan(app):
@@ -411,6 +491,7 @@ def create_app(maps: MapRegistry, cfg: ServeConfig | None = None, token: str | N
         Route("/healthz", healthz, methods=["GET"]),
         Route("/metrics", metrics, methods=["GET"]),
         Route("/v1/localize", localize, methods=["POST"]),
+        Route("/v1/track", track, methods=["POST"]),
         Route("/v1/maps", list_maps, methods=["GET"]),
         Route("/v1/maps/{name}/figure", map_figure, methods=["GET"]),
         Route("/v1/maps/{name}/reload", reload_map, methods=["POST"]),
