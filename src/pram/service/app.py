@@ -55,10 +55,11 @@ class ServiceState:
     cfg: ServeConfig
     token: str | None
     metrics: ServiceMetrics = field(default_factory=ServiceMetrics)
-    admitted: int = 0  # localize requests in the service (event-loop thread only)
+    admitted: int = 0  # localize and track requests in the service (event-loop thread only)
     closing: bool = False
     figures: dict[tuple[str, int], str] = field(default_factory=dict)  # (map, generation) -> plotly JSON
-    tracks: TrackRegistry = field(default_factory=lambda: TrackRegistry(64, 300.0))  # POST /v1/track
+    tracks: TrackRegistry = field(default_factory=lambda: TrackRegistry(  # POST /v1/track
+        ServeConfig.max_tracks, ServeConfig.track_idle_timeout_s))
 
 
 # ------------------------------------------------------------------------------------------------
