@@ -107,6 +107,20 @@ def test_evaluate_align_recovers_the_gt_frame(shared_data, tmp_path):
              "--align", tmp_path / "W", "--json", model_file)
     assert r.returncode == 1 and _one_line_error(r.stderr, "one of this command's inputs"), r.stderr
     assert model_file.read_bytes() == before
+    # the aligned cameras' orientation error is printed; past EvalConfig.align_rotation_warn_deg the
+    # command says the map and the GT disagree on more than their frame
+    r = _cli("evaluate", tmp_path / "poses.txt", "--gt", src / "gt", "--queries", tmp_path / "queries.txt",
+             "--align", tmp_path / "W")
+    assert r.returncode == 0 and "camera orientation error after alignment" in r.stdout
+    assert "disagree on more than their frame" not in r.stderr
+    turn, _ = cv2.Rodrigues(np.array([0.0, np.radians(6.0), 0.0]))  # every camera turned on the spot
+    turned = {n: Pose(turn @ p.R, -(turn @ p.R) @ p.center) for n, p in moved.items()}
+    write_colmap_text_model(tmp_path / "text2", mapping, cams, turned)
+    (tmp_path / "W2" / "sfm").mkdir(parents=True)
+    pycolmap.Reconstruction(str(tmp_path / "text2")).write(str(tmp_path / "W2" / "sfm"))
+    r = _cli("evaluate", tmp_path / "poses.txt", "--gt", src / "gt", "--queries", tmp_path / "queries.txt",
+             "--align", tmp_path / "W2")
+    assert r.returncode == 0 and "disagree on more than their frame" in r.stderr, r.stderr
 
 
 # from-video ----------------------------------------------------------------------------------

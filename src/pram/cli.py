@@ -228,7 +228,9 @@ def cmd_evaluate(args) -> int:
         _print_table([("mapping images aligned", f"{a['inliers']} inliers / {a['images']}"),
                       ("scale", f"{a['scale']:.6g}"),
                       ("centre error after alignment (median / max)",
-                       f"{a['median_centre_error']:.4f} / {a['max_centre_error']:.4f} (GT units)")],
+                       f"{a['median_centre_error']:.4f} / {a['max_centre_error']:.4f} (GT units)"),
+                      ("camera orientation error after alignment (median / max)",
+                       f"{a['median_rotation_error_deg']:.2f} / {a['max_rotation_error_deg']:.2f} deg")],
                      title="alignment to the ground truth:")
     if args.json:  # before printing: a closed stdout must not lose the file
         write_json(args.json, m)

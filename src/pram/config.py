@@ -311,6 +311,10 @@ class EvalConfig:
     recognition_radius_px: float = 5.0
     # ... among the points seen by this many reference images nearest to the query (0: all points)
     recognition_visibility_neighbors: int = 10
+    # `evaluate --align`: past this median orientation error of the aligned mapping cameras, the map and
+    # the GT disagree on more than the frame (7Scenes' KinectFusion poses vs an SfM map: 8.6 deg, the
+    # images turn by 0.82x the GT's angles; benchmarks/gt_consistency.py), and it is said so.
+    align_rotation_warn_deg: float = 2.0
 
 
 @dataclass

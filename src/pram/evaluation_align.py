@@ -3,6 +3,7 @@ mapping-image camera centres to the ground truth's (same names), then the query 
 the GT frame and the usual recalls in metres and degrees (`pram evaluate --align WORK`)."""
 from __future__ import annotations
 
+import logging
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -13,6 +14,8 @@ from . import PramError
 from .evaluation import load_gt_poses, pose_errors, pose_metrics, read_query_list
 from .geometry import Pose
 from .posefile import read_poses
+
+logger = logging.getLogger("pram")
 
 
 @dataclass
@@ -167,7 +170,14 @@ def evaluate_pose_file_aligned(poses_path: Path | str, gt_dir: Path | str, queri
                                work: Path | str, thresholds=None, use_orientations: bool = False) -> dict:
     """`pram evaluate --align WORK`: METRICS.json's accuracy part after the alignment, with an
     `alignment` section (scale, inliers, median / max camera-centre error of the mapping images)."""
+    from .config import EvalConfig
     sim, stats = align_to_gt(work, gt_dir, use_orientations=use_orientations)
+    if stats["median_rotation_error_deg"] > EvalConfig.align_rotation_warn_deg:
+        logger.warning("after the alignment the map's mapping cameras are turned a median %.1f deg (max %.1f) "
+                       "from the GT's: the map and the GT disagree on more than their frame, and recall at "
+                       "the degree thresholds measures that too (benchmarks/gt_consistency.py tells whether "
+                       "the GT agrees with the images)", stats["median_rotation_error_deg"],
+                       stats["max_rotation_error_deg"])
     gt = load_gt_poses(gt_dir)
     est = read_poses(poses_path)
     queries = read_query_list(queries_path)
