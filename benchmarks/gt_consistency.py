@@ -18,10 +18,7 @@ import numpy as np
 import pycolmap
 
 from pram.evaluation import load_gt_poses
-
-
-def _angle_deg(R: np.ndarray) -> float:
-    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))))
+from pram.geometry import rotation_angle_deg
 
 
 def relative_rotation_stats(rec: pycolmap.Reconstruction, gt: dict, min_angle: float = 10.0) -> dict:
@@ -34,9 +31,9 @@ def relative_rotation_stats(rec: pycolmap.Reconstruction, gt: dict, min_angle: f
         for b in names[i + 1:]:
             r_model = rot[b] @ rot[a].T
             r_gt = gt[b].R @ gt[a].R.T
-            disc.append(_angle_deg(r_model.T @ r_gt))
-            if _angle_deg(r_gt) > min_angle:
-                ratio.append(_angle_deg(r_model) / _angle_deg(r_gt))
+            disc.append(rotation_angle_deg(r_model.T @ r_gt))
+            if rotation_angle_deg(r_gt) > min_angle:
+                ratio.append(rotation_angle_deg(r_model) / rotation_angle_deg(r_gt))
     return {"pairs": len(disc), "discrepancy_deg": float(np.median(disc)),
             "angle_ratio": float(np.median(ratio)) if ratio else float("nan")}
 

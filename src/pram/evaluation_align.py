@@ -12,7 +12,7 @@ import numpy as np
 
 from . import PramError
 from .evaluation import load_gt_poses, pose_errors, pose_metrics, read_query_list
-from .geometry import Pose
+from .geometry import Pose, rotation_angle_deg
 from .posefile import read_poses
 
 logger = logging.getLogger("pram")
@@ -115,7 +115,7 @@ def rotation_error_deg(sim: Sim3, src: Sequence[Pose], dst: Sequence[Pose]) -> n
     out = []
     for a, b in zip(src, dst):
         R = sim.transform_pose(a).R
-        out.append(np.degrees(np.arccos(np.clip((np.trace(R.T @ b.R) - 1) / 2, -1, 1))))
+        out.append(rotation_angle_deg(R.T @ b.R))
     return np.array(out)
 
 

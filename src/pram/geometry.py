@@ -82,12 +82,15 @@ def in_image(uv: np.ndarray, width: int, height: int, margin: float = 0.0) -> np
                 & (uv[:, 1] >= -0.5 - margin) & (uv[:, 1] <= height - 0.5 + margin))
 
 
+def rotation_angle_deg(R: np.ndarray) -> float:
+    """Angle of the rotation R in degrees."""
+    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1.0, 1.0))))
+
+
 def pose_error(R_est: np.ndarray, t_est: np.ndarray, R_gt: np.ndarray, t_gt: np.ndarray) -> tuple[float, float]:
     """(translation error of the camera centre in map units, rotation error in degrees)."""
     dt = float(np.linalg.norm(camera_center(R_est, t_est) - camera_center(R_gt, t_gt)))
-    cos = (np.trace(R_est.T @ R_gt) - 1) / 2
-    dr = float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
-    return dt, dr
+    return dt, rotation_angle_deg(np.asarray(R_est).T @ R_gt)
 
 
 # Camera models the pipeline handles, with their parameter counts (COLMAP names).

@@ -66,24 +66,33 @@ class ServiceState:
 # pieces of a localize request
 
 
-def result_json(res, served: ServedMap, image_size: tuple[int, int], timings: dict[str, float]) -> dict[str, Any]:
-    ok = bool(res.success)
-    t = np.asarray(res.t, np.float64).reshape(3) if ok else None
+def pose_answer(served: ServedMap, ok: bool, qvec, t, center, landmark: int | None, num_inliers: int,
+                num_matches: int, image_size: tuple[int, int], stage_ms: dict[str, float],
+                timings: dict[str, float]) -> dict[str, Any]:
+    """The fields /v1/localize and /v1/track answer alike (pose None when not localized)."""
     return {
         "success": ok,
         "map": served.name,
         "map_generation": served.generation,
+        "landmark": None if landmark is None else int(landmark),
+        "qvec": None if not ok else [float(v) for v in qvec],  # world->camera, w x y z
+        "tvec": None if not ok else [float(v) for v in np.asarray(t, np.float64).reshape(3)],
+        "center": None if not ok else [float(v) for v in center],  # camera centre in the map
+        "num_inliers": int(num_inliers),
+        "num_matches": int(num_matches),
+        "image_size": list(image_size),
+        "timings_ms": {**{k: float(v) for k, v in stage_ms.items()}, **timings},
+    }
+
+
+def result_json(res, served: ServedMap, image_size: tuple[int, int], timings: dict[str, float]) -> dict[str, Any]:
+    ok = bool(res.success)
+    return {
+        **pose_answer(served, ok, res.qvec if ok else None, res.t, res.center if ok else None, res.landmark,
+                      res.num_inliers, res.num_matches, image_size, res.timings_ms, timings),
         "scene": res.scene,
-        "landmark": None if res.landmark is None else int(res.landmark),
-        "qvec": None if not ok else [float(v) for v in res.qvec],  # world->camera, w x y z
-        "tvec": None if not ok else [float(v) for v in t],
-        "center": None if not ok else [float(v) for v in res.center],  # camera centre in the map
-        "num_inliers": int(res.num_inliers),
-        "num_matches": int(res.num_matches),
         "confidence": float(res.confidence),  # LocalizationResult.confidence
         "candidates": [int(c) for c in res.candidates],
-        "image_size": list(image_size),
-        "timings_ms": {**{k: float(v) for k, v in res.timings_ms.items()}, **timings},
         "reason": None if ok else (res.reason or "not localized"),
     }
 
@@ -142,23 +151,13 @@ def track_job(served: ServedMap, track: ServedTrack, data: bytes, camera: Camera
 def frame_json(frame, index: int, track: ServedTrack, served: ServedMap, image_size: tuple[int, int],
                timings: dict[str, float]) -> dict[str, Any]:
     ok = frame.success
-    t = np.asarray(frame.t, np.float64).reshape(3) if ok else None
     return {
-        "success": ok,
-        "map": served.name,
-        "map_generation": served.generation,
+        **pose_answer(served, ok, frame.qvec, frame.t, camera_center(frame.R, frame.t) if ok else None,
+                      frame.landmark, frame.num_inliers, frame.num_matches, image_size, frame.timings_ms, timings),
         "track": track.track_id,
         "frame_index": index,
         "mode": frame.mode,  # tracked | relocalized | lost
-        "landmark": None if frame.landmark is None else int(frame.landmark),
-        "qvec": None if not ok else [float(v) for v in frame.qvec],  # world->camera, w x y z
-        "tvec": None if not ok else [float(v) for v in t],
-        "center": None if not ok else [float(v) for v in camera_center(frame.R, t)],
-        "num_inliers": int(frame.num_inliers),
-        "num_matches": int(frame.num_matches),
         "num_keypoints": int(frame.num_keypoints),
-        "image_size": list(image_size),
-        "timings_ms": {**{k: float(v) for k, v in frame.timings_ms.items()}, **timings},
         "reason": None if ok else (frame.reason or "lost"),
         "note": frame.reason if ok and frame.reason else None,  # why a localized frame was relocalized
     }
