@@ -278,6 +278,35 @@ def test_more_refinement_passes_finish_what_one_pass_left_halfway(scene):
     assert refined(true, 4).num_inliers == refined(true, 1).num_inliers
 
 
+def test_a_pass_that_stays_put_ends_after_its_widest_round(scene, monkeypatch):
+    """From the true pose the second pass's widest round lands where the first pass ended: with
+    refine_still_px the pass stops there (one pose estimate instead of three) and the result is the
+    first pass's; without it every round runs."""
+    from pram.localization import refine
+    from pram.localization.pose import PoseEstimate
+    m, R, t, feats, labels = scene
+    desc = np.asarray(m.descriptors, np.float32)
+    calls = []
+    real = refine.estimate_pose
+    monkeypatch.setattr(refine, "estimate_pose", lambda *a, **k: calls.append(1) or real(*a, **k))
+    true = PoseEstimate(R, t, np.ones(1, bool))
+
+    def run(still_px, passes):
+        calls.clear()
+        cfg = LocalizerConfig(min_matches=8, refine_still_px=still_px)
+        out = refine.refine_with_covisible(feats.keypoints, feats.descriptors, m.xyz, desc, true, CAM, cfg,
+                                           (60.0, 30.0, 15.0), passes=passes)
+        return out, len(calls)
+
+    one, n_one = run(0.5, 1)
+    still, n_still = run(0.5, 4)
+    full, n_full = run(0.0, 4)
+    assert n_one == 3 and n_still == 4 and n_full >= 6
+    np.testing.assert_allclose(still.pose.t, one.pose.t)
+    assert still.pose.num_inliers == one.pose.num_inliers
+    assert pose_error(full.pose.R, full.pose.t, one.pose.R, one.pose.t)[0] < 0.01
+
+
 def test_match_by_projection_finds_true_pairs(scene):
     m, R, t, feats, labels = scene
     kp, pt = match_by_projection(feats.keypoints, feats.descriptors, m.xyz, np.asarray(m.descriptors, np.float32),
@@ -306,9 +335,9 @@ def brute_force_mutual_best(uv, kp_xy, p, q, radius, min_sim):
 @pytest.mark.parametrize("radius", [3.0, 15.0, 60.0, 400.0])
 @pytest.mark.parametrize("with_descriptors", [True, False])
 def test_mutual_best_in_radius_equals_brute_force(radius, with_descriptors):
-    """The tiled search returns exactly the mutual-best pairs of the all-pairs search, at radii below
-    and above the tile size, with points outside the image and clustered keypoints."""
-    from pram.localization.refine import mutual_best_in_radius
+    """The grid search returns exactly the mutual-best pairs of the all-pairs search, at radii from
+    narrow to wider than the image, with points outside the image and clustered keypoints."""
+    from pram.localization.radius_search import mutual_best_in_radius
     rng = np.random.default_rng(int(radius) + with_descriptors)
     kp_xy = np.concatenate([rng.random((300, 2)) * [640, 480], 320 + rng.normal(size=(100, 2)) * 5])
     uv = np.concatenate([kp_xy[:250] + rng.normal(size=(250, 2)) * 4, rng.random((200, 2)) * [720, 560] - 40])
@@ -320,8 +349,6 @@ def test_mutual_best_in_radius_equals_brute_force(radius, with_descriptors):
         q /= np.linalg.norm(q, axis=1, keepdims=True)
     kp, pt = mutual_best_in_radius(uv, kp_xy, p, q, radius, 0.5)
     want = brute_force_mutual_best(uv, kp_xy, p, q, radius, 0.5)
-    assert set(zip(kp.tolist(), pt.tolist())) == want
-    kp, pt = mutual_best_in_radius(uv, kp_xy, p, q, radius, 0.5, max_block=500)  # tiles cut in blocks
     assert set(zip(kp.tolist(), pt.tolist())) == want
     assert len(want) > (20 if radius >= 15 else 5)
 

@@ -17,6 +17,7 @@ import numpy as np
 from ..config import LocalizerConfig
 from ..geometry import in_image, project_points
 from .pose import PoseEstimate, estimate_pose
+from .radius_search import mutual_best_in_radius
 
 
 def covisible_landmarks(covisibility: np.ndarray, label: int, min_count: int = 1) -> np.ndarray:
@@ -61,71 +62,6 @@ def match_by_projection(keypoints: np.ndarray, descriptors: np.ndarray, xyz: np.
     return kp, vis[pt]
 
 
-def mutual_best_in_radius(uv: np.ndarray, kp_xy: np.ndarray, p: np.ndarray | None, q: np.ndarray | None,
-                          radius: float, min_sim: float, tiles: int = 256, max_block: int = 1 << 21
-                          ) -> tuple[np.ndarray, np.ndarray]:
-    """Pairs (keypoint, point) that are each other's best partner among the pairs within `radius`
-    pixels whose score is at least min_sim. Score: the cosine of the unit descriptors p (points) and q
-    (keypoints), or minus the pixel distance when they are None (min_sim then unused).
-
-    The image is cut into about `tiles` square tiles, none smaller than the radius: the points of a
-    tile can only pair with keypoints of its 3 x 3 tiles, so each tile costs one small dense product.
-    A wide radius gives every point tens of keypoints, and these products cost far less than gathering
-    two descriptors per pair; few tiles keep the per-tile overhead small at narrow radii. A tile's
-    points are taken in blocks of at most max_block (point, keypoint) entries, so a radius as wide as
-    the image does not build one image-sized matrix."""
-    none = (np.zeros(0, np.int64), np.zeros(0, np.int64))
-    M, N = len(uv), len(kp_xy)
-    if M == 0 or N == 0:
-        return none
-    both = np.concatenate([uv, kp_xy])
-    extent = np.maximum(both.max(0) - both.min(0), 1.0)
-    cell = max(float(radius), float(np.sqrt(extent[0] * extent[1] / tiles)), 1e-6)
-    origin = both.min(0)
-    pc = np.floor((uv - origin) / cell).astype(np.int64) + 1
-    kc = np.floor((kp_xy - origin) / cell).astype(np.int64) + 1
-    ny = int(max(pc[:, 1].max(), kc[:, 1].max())) + 2
-    nx = int(max(pc[:, 0].max(), kc[:, 0].max())) + 2
-    pkey, kkey = pc[:, 0] * ny + pc[:, 1], kc[:, 0] * ny + kc[:, 1]
-    k_order = np.argsort(kkey, kind="stable")
-    k_off = np.concatenate([[0], np.cumsum(np.bincount(kkey, minlength=nx * ny))])
-    p_order = np.argsort(pkey, kind="stable")
-    p_tiles, starts = np.unique(pkey[p_order], return_index=True)
-    ends = np.r_[starts[1:], M]
-    r2 = float(radius) ** 2
-    best_kp = np.full(M, -1, np.int64)  # of each point
-    best_pt = np.full(N, -1, np.int64)  # of each keypoint
-    best_pt_score = np.full(N, -np.inf)
-    neighbours = np.array([dx * ny + dy for dx in (-1, 0, 1) for dy in (-1, 0, 1)])
-    blocks = []  # (points, candidate keypoints) per tile, the points cut so a block stays small
-    for tile, a, b in zip(p_tiles, starts, ends):
-        cand = np.concatenate([k_order[k_off[c]:k_off[c + 1]] for c in tile + neighbours])
-        if len(cand):
-            rows = max(1, max_block // len(cand))
-            blocks += [(p_order[r:min(r + rows, b)], cand) for r in range(a, b, rows)]
-    for pts, cand in blocks:
-        dx = uv[pts, 0, None] - kp_xy[None, cand, 0]
-        dy = uv[pts, 1, None] - kp_xy[None, cand, 1]
-        d2 = dx * dx
-        d2 += dy * dy
-        if p is None:
-            score = np.where(d2 <= r2, -np.sqrt(d2), -np.inf)
-        else:
-            score = p[pts] @ q[cand].T
-            score[(d2 > r2) | (score < min_sim)] = -np.inf
-        j = score.argmax(1)
-        ok = np.isfinite(score[np.arange(len(pts)), j])
-        best_kp[pts[ok]] = cand[j[ok]]
-        i = score.argmax(0)
-        col = score[i, np.arange(len(cand))]
-        up = col > best_pt_score[cand]
-        best_pt_score[cand[up]] = col[up]
-        best_pt[cand[up]] = pts[i[up]]
-    pts = np.nonzero(best_kp >= 0)[0]
-    mutual = best_pt[best_kp[pts]] == pts
-    return best_kp[pts[mutual]], pts[mutual]
-
-
 @dataclass
 class Refinement:
     pose: PoseEstimate | None  # None: the re-estimation failed
@@ -155,11 +91,13 @@ def refine_with_covisible(keypoints: np.ndarray, descriptors: np.ndarray, xyz: n
             point_descriptors = _unit(point_descriptors)
     keypoints = np.asarray(keypoints)
 
-    def one_pass(start: PoseEstimate) -> Refinement:
+    still_px = float(cfg.refine_still_px)
+
+    def one_pass(start: PoseEstimate, again: bool = False) -> Refinement | None:
         pose: PoseEstimate | None = None
         current = start
         kp = pt = np.zeros(0, np.int64)
-        for radius_i in radii:
+        for i, radius_i in enumerate(radii):
             kp_i, pt_i = match_by_projection(keypoints, descriptors, xyz, point_descriptors, current.R, current.t,
                                              camera, radius_i, cfg.refine_descriptor_min_sim, normalized=True)
             est = estimate_pose(keypoints[kp_i], xyz[pt_i], camera, cfg.ransac, cfg.min_matches, cfg.pose_backend)
@@ -167,6 +105,9 @@ def refine_with_covisible(keypoints: np.ndarray, descriptors: np.ndarray, xyz: n
                 if pose is None:  # report what the failed first attempt had
                     kp, pt = kp_i, pt_i
                 break
+            if again and i == 0 and len(radii) > 1 and still_px > 0 and \
+                    projection_shift_px(xyz[pt_i[est.inliers]], start, est, camera) < still_px:
+                return None  # the widest round stays where the last pass ended: so would the narrower ones
             pose, current, kp, pt = est, est, kp_i, pt_i
         return Refinement(pose, len(kp), kp, pt)
 
@@ -174,11 +115,20 @@ def refine_with_covisible(keypoints: np.ndarray, descriptors: np.ndarray, xyz: n
     for _ in range(max(1, int(passes)) - 1):
         if result.pose is None:
             break
-        again = one_pass(result.pose)
-        if again.pose is None or again.pose.num_inliers <= result.pose.num_inliers:
+        again = one_pass(result.pose, again=True)
+        if again is None or again.pose is None or again.pose.num_inliers <= result.pose.num_inliers:
             break
         result = again
     return result
+
+
+def projection_shift_px(xyz: np.ndarray, a: PoseEstimate, b: PoseEstimate, camera) -> float:
+    """Median distance (pixels) between the projections of the points with pose a and with pose b."""
+    if len(xyz) == 0:
+        return float("inf")
+    ua, _ = project_points(xyz, a.R, a.t, camera)
+    ub, _ = project_points(xyz, b.R, b.t, camera)
+    return float(np.median(np.linalg.norm(ua - ub, axis=1)))
 
 
 def refine_with_matcher(query, keypoint_ids: np.ndarray, xyz: np.ndarray, point_descriptors: np.ndarray,
