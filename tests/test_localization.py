@@ -353,6 +353,25 @@ def test_mutual_best_in_radius_equals_brute_force(radius, with_descriptors):
     assert len(want) > (20 if radius >= 15 else 5)
 
 
+def test_radius_search_edge_cases():
+    from pram.localization.radius_search import mutual_best_in_radius
+    one = np.array([[10.0, 10.0]])
+    kp, pt = mutual_best_in_radius(one, one + 1.0, None, None, 2.0, 0.0)
+    assert kp.tolist() == [0] and pt.tolist() == [0]
+    assert len(mutual_best_in_radius(one, one + 5.0, None, None, 2.0, 0.0)[0]) == 0  # outside the radius
+    assert len(mutual_best_in_radius(np.zeros((0, 2)), one, None, None, 2.0, 0.0)[0]) == 0
+    d = np.ones((1, 4), np.float32) / 2
+    assert len(mutual_best_in_radius(one, one, d, -d, 2.0, 0.5)[0]) == 0  # under min_sim
+    assert len(mutual_best_in_radius(one, one, d, d, 2.0, 0.5)[0]) == 1
+    with pytest.raises(ValueError):
+        mutual_best_in_radius(one, one, d, np.ones((1, 3), np.float32), 2.0, 0.5)
+    with pytest.raises(ValueError):
+        mutual_best_in_radius(np.array([[np.nan, 0.0]]), one, None, None, 2.0, 0.0)
+    # equal distances: the lower keypoint index wins, as an all-pairs argmax would choose
+    kp, pt = mutual_best_in_radius(one, np.array([[12.0, 10.0], [8.0, 10.0]]), None, None, 3.0, 0.0)
+    assert kp.tolist() == [0]
+
+
 def test_progressive_verification_moves_on(scene):
     m, R, t, feats, labels = scene
     # the top-ranked landmark's keypoints carry wrong descriptors: its verification must fail
