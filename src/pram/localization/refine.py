@@ -82,7 +82,9 @@ def refine_with_covisible(keypoints: np.ndarray, descriptors: np.ndarray, xyz: n
 
     passes: the rounds are run again from the pose of the last pass, up to this many passes in all, as
     long as each pass ends with more inliers than the one before (the first pass from a pose far off
-    often stops halfway; a start that is already right gains nothing and ends it after one more)."""
+    often stops halfway; a start that is already right gains nothing and ends it after one more). A
+    pass after the first stops after its widest round when that round's pose moves the inliers'
+    projections by less than cfg.refine_still_px (median) from where the last pass ended."""
     radii = [float(r) for r in np.atleast_1d(cfg.refine_radius_px if radius is None else radius)]
     dim = point_descriptors.shape[1] if np.ndim(point_descriptors) == 2 else 0
     if dim > 0:  # once for all rounds, not per round
