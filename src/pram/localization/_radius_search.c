@@ -64,8 +64,13 @@ static void search(const double *uv, Py_ssize_t M, const double *kp, Py_ssize_t 
                     double s;
                     if (use_desc) {
                         const float *qk = qs + k * dim;
-                        float acc = 0.0f;
-                        for (Py_ssize_t d = 0; d < dim; d++) acc += pi[d] * qk[d];
+                        /* eight running sums: independent lanes the compiler can keep in one vector */
+                        float a[8] = {0.0f, 0.0f, 0.0f, 0.0f, 0.0f, 0.0f, 0.0f, 0.0f};
+                        Py_ssize_t d = 0;
+                        for (; d + 8 <= dim; d += 8)
+                            for (int l = 0; l < 8; l++) a[l] += pi[d + l] * qk[d + l];
+                        float acc = ((a[0] + a[4]) + (a[1] + a[5])) + ((a[2] + a[6]) + (a[3] + a[7]));
+                        for (; d < dim; d++) acc += pi[d] * qk[d];
                         s = (double)acc;
                         if (s < min_sim) continue;
                     } else {
