@@ -4,7 +4,7 @@ matching by projection), in C (`_radius_search.c`, built by pip install).
 The keypoints are bucketed in a grid of cells no smaller than the radius, so each point only visits
 the keypoints of its 3 x 3 cells and only pairs inside the radius cost a descriptor product. The
 dense per-tile products in numpy this replaces spent most of their work on pairs outside a narrow
-radius: on 7Scenes rounds 4-5x faster at 15 px, the same at 60 px, the same pairs
+radius: on 7Scenes rounds 5-6x faster at 15 px, 1.0-1.2x at 60 px, the same pairs
 (docs/benchmarks.md, 2026-12-18 evening).
 """
 from __future__ import annotations
@@ -18,7 +18,8 @@ try:
 except ImportError as e:  # pragma: no cover - a source tree that was never built
     raise PramError(f"pram's compiled radius search is missing ({e}): reinstall with `pip install -e .`") from None
 
-MAX_CELLS_PER_SIDE = 4096  # a tiny radius over a wide extent would otherwise allocate a huge grid
+# a tiny radius over a wide extent would otherwise allocate a huge grid (two int64 per cell)
+MAX_CELLS_PER_SIDE = 1024
 
 
 def mutual_best_in_radius(uv: np.ndarray, kp_xy: np.ndarray, p: np.ndarray | None, q: np.ndarray | None,
