@@ -145,7 +145,7 @@ def track_job(served: ServedMap, track: ServedTrack, data: bytes, camera: Camera
         with served.lock:  # the Tracker runs the map's shared Localizer
             frame = track.tracker.track(image, camera, f"{track.track_id}/{index}")
         track.frames += 1
-    return frame, index, size, decode_ms
+    return frame, track, index, size, decode_ms
 
 
 def frame_json(frame, index: int, track: ServedTrack, served: ServedMap, image_size: tuple[int, int],
@@ -363,26 +363,22 @@ def _track_of(state: ServiceState, form: dict[str, Any], served: ServedMap) -> S
     if not isinstance(track_id, str) or not TRACK_ID.fullmatch(track_id.strip()):
         raise RequestError(400, "bad_track", "the 'track' field must be 1-64 characters of A-Z a-z 0-9 . _ : - "
                                              "(one id per video stream)")
-    reset = form.get("reset")
-    if reset is not None and (not isinstance(reset, str) or reset.strip().lower() not in ("", "0", "1", "true",
-                                                                                          "false")):
+    reset = form.get("reset", "")
+    reset = reset.strip().lower() if isinstance(reset, str) else None
+    if reset not in ("", "0", "1", "true", "false"):
         raise RequestError(400, "bad_form", "the 'reset' field must be 0 / 1 / true / false")
-    return state.tracks.get(served, track_id.strip(), reset=isinstance(reset, str)
-                            and reset.strip().lower() in ("1", "true"))
+    return state.tracks.get(served, track_id.strip(), reset=reset in ("1", "true"))
 
 
 @endpoint("track")
 async def track(request: Request, state: ServiceState) -> Response:
-    tracks: list[ServedTrack] = []
-
-    def make_job(form, served, camera, data):
-        tracks.append(_track_of(state, form, served))
-        return track_job, served, tracks[0], data, camera, state.cfg.max_pixels
-    (frame, index, size, decode_ms), queue_ms, served, elapsed = await run_query(request, state, make_job)
+    (frame, served_track, index, size, decode_ms), queue_ms, served, elapsed = await run_query(
+        request, state, lambda form, served, camera, data: (track_job, served, _track_of(state, form, served), data,
+                                                            camera, state.cfg.max_pixels))
     state.metrics.latency.observe(elapsed)
     state.metrics.localizations.labels(served.name, "success" if frame.success else "failure").inc()
-    return JSONResponse(frame_json(frame, index, tracks[0], served, size, {"decode": decode_ms, "queue": queue_ms,
-                                                                            "server": elapsed * 1000}))
+    return JSONResponse(frame_json(frame, index, served_track, served, size, {"decode": decode_ms, "queue": queue_ms,
+                                                                               "server": elapsed * 1000}))
 
 
 @endpoint("maps")
