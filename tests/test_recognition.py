@@ -167,6 +167,32 @@ def test_batch_sampler_shift_and_rotation_move_the_whole_keypoint_set():
     assert all(np.allclose(np.sort(x, axis=0), np.sort(kp, axis=0)) for x in still)
 
 
+def test_batch_sampler_track_swap_takes_descriptors_of_the_same_point_only():
+    """With track_swap, a keypoint's descriptor may come from another image's keypoint of the same 3D
+    point (scenes apart: ids carry the scene); positions and labels stay; keypoints without a point,
+    and samples without point ids, keep their own."""
+    kp = np.zeros((3, 2), np.float32)
+    desc_a = np.array([[1, 0], [2, 0], [3, 0]], np.float32)
+    desc_b = np.array([[10, 0], [20, 0], [30, 0]], np.float32)
+    a = Sample("a", kp, desc_a, (10, 10), np.array([1, 2, 0]), np.array([5, 6, -1]))
+    b = Sample("b", kp, desc_b, (10, 10), np.array([2, 1, 1]), np.array([6, 5, (1 << 32) + 5]))
+    c = Sample("c", kp, desc_a * 100, (10, 10), np.array([1, 2, 0]))
+    s = BatchSampler([a, b, c])
+    allowed = {1: {1, 20}, 2: {2, 10}, 3: {3}, 10: {10, 2}, 20: {20, 1}, 30: {30}, 100: {100}, 200: {200},
+               300: {300}}
+    seen = set()
+    for seed in range(20):
+        out = s.batch(torch.Generator().manual_seed(seed), 3, 3, 3, track_swap=1.0)
+        plain = s.batch(torch.Generator().manual_seed(seed), 3, 3, 3)
+        assert torch.equal(out["labels"], plain["labels"])
+        for own, got in zip(plain["descriptors"][..., 0].flatten().tolist(),
+                            out["descriptors"][..., 0].flatten().tolist()):
+            assert got in allowed[int(own)]
+            seen.add((int(own), int(got)))
+    assert (1, 20) in seen and (20, 1) in seen and (2, 10) in seen  # swaps happen both ways
+    assert (30, 30) in seen  # the other scene's point 5 is not point 5 of the first scene
+
+
 def test_transfer_labels_under_warp():
     src = np.array([[10, 10], [50, 20], [30, 60]], np.float32)
     H = np.array([[1, 0, 5], [0, 1, -3], [0, 0, 1.0]])

@@ -165,6 +165,10 @@ class TrainConfig:
     # this about the image centre (7Scenes, 0.1 and 10 deg: no gain within the run-to-run spread)
     shift_range: float = 0.0
     rotation_deg: float = 0.0
+    # share of the keypoints with a 3D point whose descriptor is swapped, each step, for that of the
+    # same point in another reference image (or augmented view) that observes it: the descriptor
+    # changes a new viewpoint brings, which warped copies of one image do not show
+    track_swap: float = 0.0
     # photometric + homography copies per reference image, extracted once (7Scenes, 15 min: 2 copies
     # precision@1 0.548, recall 0.70; 4 copies 0.566-0.569, 0.72 in two runs; 17 s more extraction)
     num_augmented: int = 4

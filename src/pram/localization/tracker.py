@@ -32,7 +32,7 @@ from ..features.base import Features
 from ..geometry import pose_error, rotmat_to_qvec
 from .localizer import LocalizationResult, Localizer, check_camera, query_image
 from .pose import PoseEstimate, estimate_pose
-from .refine import match_by_projection, refine_with_covisible
+from .refine import match_by_projection, refine_with_covisible, unit_rows
 
 logger = logging.getLogger("pram")
 
@@ -204,18 +204,20 @@ class Tracker:
         # the projection matching's descriptor test is the tracker's own (stricter than the refinement's)
         track_cfg = dataclasses.replace(lcfg, refine_descriptor_min_sim=self.min_sim)
         seeds = self._seed_points
+        point_desc = loc.point_descriptors_unit  # normalised once per map, as the refinement's
         if len(seeds) and len(radii) > 1:
             # the wide first round only needs enough points for an intermediate pose: last frame's inliers
-            kp, pt = match_by_projection(kps, desc, loc.xyz[seeds], loc.point_descriptors[seeds], R_pred, t_pred,
-                                         camera, radii[0], self.min_sim)
+            query_desc = unit_rows(desc[:, :point_desc.shape[1]]) if point_desc.shape[1] else desc
+            kp, pt = match_by_projection(kps, query_desc, loc.xyz[seeds], point_desc[seeds], R_pred, t_pred,
+                                         camera, radii[0], self.min_sim, normalized=True)
             est = estimate_pose(kps[kp], loc.xyz[seeds[pt]], camera, lcfg.ransac, lcfg.min_matches,
                                 lcfg.pose_backend)
             if est is None:
                 return f"tracking found no pose ({len(kp)} matches by projection of last frame's inliers)"
             pose, radii = est, radii[1:]
         pts = self._points(self._landmarks)
-        ref = refine_with_covisible(kps, desc, loc.xyz[pts], loc.point_descriptors[pts], pose, camera, track_cfg,
-                                    radii, passes=cfg.passes)
+        ref = refine_with_covisible(kps, desc, loc.xyz[pts], point_desc[pts], pose, camera, track_cfg,
+                                    radii, normalized=True, passes=cfg.passes)
         if ref.pose is None:
             return f"tracking found no pose ({ref.num_matches} matches by projection)"
         n_in = ref.pose.num_inliers
@@ -227,8 +229,8 @@ class Tracker:
         if cfg.polish_radius_px:
             # the pose is verified: one more round with the refinement's looser descriptor test, as
             # Algorithm 1's refinement does after its verification
-            pol = refine_with_covisible(kps, desc, loc.xyz[pts], loc.point_descriptors[pts], ref.pose, camera,
-                                        lcfg, cfg.polish_radius_px)
+            pol = refine_with_covisible(kps, desc, loc.xyz[pts], point_desc[pts], ref.pose, camera,
+                                        lcfg, cfg.polish_radius_px, normalized=True)
             if pol.pose is not None and pol.pose.num_inliers >= n_in:
                 ref, n_in = pol, pol.pose.num_inliers
         frame.mode, frame.R, frame.t = "tracked", ref.pose.R, ref.pose.t

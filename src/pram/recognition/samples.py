@@ -37,6 +37,8 @@ class Sample:
     descriptors: np.ndarray  # (N, D) float32
     image_size: tuple[int, int]  # (W, H)
     labels: np.ndarray  # (N,) int64: 0..L, or IGNORE
+    # (N,) int64: the keypoint's 3D point, unique over the scenes of a WORK; -1 for none or unknown
+    point_ids: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.keypoints)
@@ -105,7 +107,7 @@ def load_reference_samples(work: Path | str, features_path: Path | str | None = 
     point_labels = read_point_labels(WorkDir(work).point_labels, list(models))
     samples = []
     with h5py.File(features_path, "r") as f:
-        for scene, model_dir in models.items():
+        for scene_index, (scene, model_dir) in enumerate(models.items()):
             labels_of = point_labels[scene]
             for name, (idx, pid) in sorted(_observations(model_dir).items()):
                 fname = name if name in f or not scene else f"{scene}/{name}"
@@ -116,7 +118,10 @@ def load_reference_samples(work: Path | str, features_path: Path | str | None = 
                 if len(idx) and idx.max() >= len(feats):
                     raise PramError(f"{model_dir}: image {name} has more 2D points than keypoints in features.h5")
                 labels[idx] = [labels_of.get(p, 0) for p in pid.tolist()]
-                samples.append(Sample(fname, feats.keypoints, feats.descriptors, feats.image_size, labels))
+                point_ids = np.full(len(feats), -1, np.int64)
+                point_ids[idx] = pid + (scene_index << 32)
+                samples.append(Sample(fname, feats.keypoints, feats.descriptors, feats.image_size, labels,
+                                      point_ids))
     if not samples:
         raise PramError(f"no reference images in {WorkDir(work).sfm}")
     n_lab = sum(int((s.labels > 0).sum()) for s in samples)
@@ -162,11 +167,12 @@ def warp_points(H: np.ndarray, pts: np.ndarray) -> np.ndarray:
 
 
 def transfer_labels(src_kpts: np.ndarray, src_labels: np.ndarray, H: np.ndarray, dst_kpts: np.ndarray,
-                    radius_px: float = 3.0) -> np.ndarray:
+                    radius_px: float = 3.0, fill: int = IGNORE) -> np.ndarray:
     """Labels of dst keypoints: the label of the nearest src keypoint warped by H within radius_px,
-    else IGNORE (a new detection, whose 3D point is unknown)."""
+    else `fill` (IGNORE: a new detection, whose 3D point is unknown). Any per-keypoint integer moves
+    over the same way (the point ids, with fill -1)."""
     from scipy.spatial import cKDTree
-    out = np.full(len(dst_kpts), IGNORE, np.int64)
+    out = np.full(len(dst_kpts), fill, np.int64)
     if len(src_kpts) == 0 or len(dst_kpts) == 0:
         return out
     dist, j = cKDTree(warp_points(H, src_kpts)).query(dst_kpts, k=1)
@@ -202,7 +208,9 @@ def build_views(samples: Sequence[Sample], locate: Callable[[str], Path], extrac
             g = f[key]
             feats = read_features_group(g)
             labels = transfer_labels(s.keypoints, s.labels, g["H"][()], feats.keypoints)
-            views.append(Sample(key, feats.keypoints, feats.descriptors, feats.image_size, labels))
+            point_ids = None if s.point_ids is None else \
+                transfer_labels(s.keypoints, s.point_ids, g["H"][()], feats.keypoints, fill=-1)
+            views.append(Sample(key, feats.keypoints, feats.descriptors, feats.image_size, labels, point_ids))
     return views
 
 
@@ -249,7 +257,7 @@ def training_data(work: Path | str, num_classes: int, num_augmented: int = 2, nu
 class BatchSampler:
     """All samples packed in flat tensors; a batch is `batch_size` samples with the same random number
     of keypoints (a random subset of each, padded and masked when an image has fewer), jittered and
-    rescaled."""
+    rescaled, and optionally with descriptors swapped along the 3D points' tracks."""
 
     def __init__(self, samples: Sequence[Sample], device: torch.device | str = "cpu"):
         if not samples:
@@ -258,14 +266,34 @@ class BatchSampler:
         self.kpts = torch.from_numpy(np.concatenate([s.keypoints for s in samples])).float()
         self.desc = torch.from_numpy(np.concatenate([s.descriptors for s in samples])).float()
         self.labels = torch.from_numpy(np.concatenate([s.labels for s in samples])).long()
+        self._index_tracks(samples)
         self.sizes = torch.tensor([s.image_size for s in samples], dtype=torch.float32)
         self.counts = torch.tensor([len(s) for s in samples])
         self.offsets = torch.cumsum(self.counts, 0) - self.counts
         self.num_samples = len(samples)
 
+    def _index_tracks(self, samples: Sequence[Sample]) -> None:
+        """For every row, where the other observations of its 3D point are: rows of one point are
+        contiguous in `track_rows` from `track_start[row]`, `track_count[row]` of them (1: itself)."""
+        pid = np.concatenate([s.point_ids if s.point_ids is not None else np.full(len(s), -1, np.int64)
+                              for s in samples])
+        rows = np.arange(len(pid))
+        has = pid >= 0
+        order = np.argsort(pid[has], kind="stable")
+        sorted_rows = rows[has][order]
+        _, first, count = np.unique(pid[has][order], return_index=True, return_counts=True)
+        start, cnt = rows.copy(), np.ones(len(pid), np.int64)
+        track_rows = np.concatenate([rows, sorted_rows])  # rows without a point point at themselves
+        group = np.repeat(np.arange(len(first)), count)
+        start[sorted_rows] = len(pid) + first[group]
+        cnt[sorted_rows] = count[group]
+        self.track_rows = torch.from_numpy(track_rows)
+        self.track_start = torch.from_numpy(start)
+        self.track_count = torch.from_numpy(cnt)
+
     def batch(self, gen: torch.Generator, batch_size: int, min_kpts: int, max_kpts: int,
               jitter_px: float = 0.0, scale_range: float = 0.0, shift_range: float = 0.0,
-              rotation_deg: float = 0.0) -> dict[str, torch.Tensor]:
+              rotation_deg: float = 0.0, track_swap: float = 0.0) -> dict[str, torch.Tensor]:
         ids = torch.randint(self.num_samples, (batch_size,), generator=gen)
         n = int(torch.randint(min_kpts, max_kpts + 1, (1,), generator=gen))
         n = min(n, int(self.counts[ids].max()))
@@ -297,7 +325,12 @@ class BatchSampler:
         if jitter_px > 0:
             kpts = kpts + torch.randn(kpts.shape, generator=gen) * jitter_px
         labels = self.labels[idx].masked_fill(~mask, IGNORE)
-        out = {"keypoints": kpts, "descriptors": self.desc[idx], "image_size": size, "labels": labels,
+        desc_rows = idx
+        if track_swap > 0:  # the descriptor of the same 3D point as another reference image saw it
+            pick = (torch.rand(idx.shape, generator=gen) * self.track_count[idx]).long()
+            other = self.track_rows[self.track_start[idx] + pick]
+            desc_rows = torch.where(torch.rand(idx.shape, generator=gen) < track_swap, other, idx)
+        out = {"keypoints": kpts, "descriptors": self.desc[desc_rows], "image_size": size, "labels": labels,
                "mask": None if bool(mask.all()) else mask}
         return {k: (v.to(self.device) if v is not None else None) for k, v in out.items()}
 

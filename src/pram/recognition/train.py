@@ -261,7 +261,7 @@ def train_recognizer(work: Path | str, preset: str = "cpu", max_minutes: float |
         for g in opt.param_groups:
             g["lr"] = lr
         b = sampler.batch(gen, cfg.batch_size, cfg.min_keypoints, cfg.max_keypoints, cfg.jitter_px,
-                          cfg.scale_range, cfg.shift_range, cfg.rotation_deg)
+                          cfg.scale_range, cfg.shift_range, cfg.rotation_deg, cfg.track_swap)
         logits = model(b["keypoints"], b["descriptors"], b["image_size"], b["mask"])
         loss = weighted_cross_entropy(logits, b["labels"], cfg.label_smoothing)
         opt.zero_grad(set_to_none=True)
