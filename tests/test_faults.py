@@ -258,6 +258,23 @@ def test_train_never_replaces_a_better_recognizer(capsys, work_copy):
     assert digests(work_copy) == before
 
 
+def test_train_follows_the_work_s_own_train_config(capsys, work_copy):
+    """`pram train WORK` trains with the train section WORK was built with, as `pram run` does; the
+    command line's --max-steps still wins."""
+    info = json.loads((work_copy / "datasets.json").read_text())
+    info["config"]["train"].update(max_steps=4, eval_every_steps=2)
+    (work_copy / "datasets.json").write_text(json.dumps(info))
+    for name in ("recognizer_last.pt", "training_summary.json"):
+        (work_copy / name).unlink()
+    code, out, err = run_cli(capsys, "train", work_copy, "--force", "--max-minutes", "0.3")  # cap: fails fast
+    assert code == 0, err
+    assert json.loads((work_copy / "training_summary.json").read_text())["steps"] == 4
+    (work_copy / "recognizer_last.pt").unlink()
+    code, out, err = run_cli(capsys, "train", work_copy, "--max-steps", "6", "--force")
+    assert code == 0, err
+    assert json.loads((work_copy / "training_summary.json").read_text())["steps"] == 6
+
+
 def test_better_model_replaces_and_old_is_kept(tmp_path):
     from test_recognition import TINY, fast_config, synthetic_data, tiny_map
     from pram.recognition.train import train_recognizer
