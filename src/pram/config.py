@@ -167,7 +167,8 @@ class TrainConfig:
     rotation_deg: float = 0.0
     # share of the keypoints with a 3D point whose descriptor is swapped, each step, for that of the
     # same point in another reference image (or augmented view) that observes it: the descriptor
-    # changes a new viewpoint brings, which warped copies of one image do not show
+    # changes a new viewpoint brings, which warped copies of one image do not show (7Scenes, 0.5, 4,000
+    # steps: query precision@1 0.607 -> 0.610, within the run-to-run spread; docs/benchmarks.md)
     track_swap: float = 0.0
     # photometric + homography copies per reference image, extracted once (7Scenes, 15 min: 2 copies
     # precision@1 0.548, recall 0.70; 4 copies 0.566-0.569, 0.72 in two runs; 17 s more extraction)

@@ -266,17 +266,18 @@ class BatchSampler:
         self.kpts = torch.from_numpy(np.concatenate([s.keypoints for s in samples])).float()
         self.desc = torch.from_numpy(np.concatenate([s.descriptors for s in samples])).float()
         self.labels = torch.from_numpy(np.concatenate([s.labels for s in samples])).long()
-        self._index_tracks(samples)
+        self.point_ids = np.concatenate([s.point_ids if s.point_ids is not None else np.full(len(s), -1, np.int64)
+                                         for s in samples])
+        self.track_rows: torch.Tensor | None = None  # built on the first batch that swaps (_index_tracks)
         self.sizes = torch.tensor([s.image_size for s in samples], dtype=torch.float32)
         self.counts = torch.tensor([len(s) for s in samples])
         self.offsets = torch.cumsum(self.counts, 0) - self.counts
         self.num_samples = len(samples)
 
-    def _index_tracks(self, samples: Sequence[Sample]) -> None:
+    def _index_tracks(self) -> None:
         """For every row, where the other observations of its 3D point are: rows of one point are
         contiguous in `track_rows` from `track_start[row]`, `track_count[row]` of them (1: itself)."""
-        pid = np.concatenate([s.point_ids if s.point_ids is not None else np.full(len(s), -1, np.int64)
-                              for s in samples])
+        pid = self.point_ids
         rows = np.arange(len(pid))
         has = pid >= 0
         order = np.argsort(pid[has], kind="stable")
@@ -327,6 +328,8 @@ class BatchSampler:
         labels = self.labels[idx].masked_fill(~mask, IGNORE)
         desc_rows = idx
         if track_swap > 0:  # the descriptor of the same 3D point as another reference image saw it
+            if self.track_rows is None:
+                self._index_tracks()
             pick = (torch.rand(idx.shape, generator=gen) * self.track_count[idx]).long()
             other = self.track_rows[self.track_start[idx] + pick]
             desc_rows = torch.where(torch.rand(idx.shape, generator=gen) < track_swap, other, idx)
