@@ -193,6 +193,25 @@ def test_batch_sampler_track_swap_takes_descriptors_of_the_same_point_only():
     assert (30, 30) in seen  # the other scene's point 5 is not point 5 of the first scene
 
 
+def test_densified_labels_fill_only_keypoints_without_a_point():
+    """A keypoint without a 3D point takes the landmark of the nearest point projecting within the
+    radius (in OpenCV pixels through the camera model); keypoints with a point keep their own label;
+    points behind the camera or farther than the radius give nothing."""
+    from pram.geometry import Camera
+    from pram.recognition.samples import densified_labels
+    cam = Camera("PINHOLE", 100, 80, np.array([50.0, 50.0, 50.5, 40.5]))  # COLMAP principal point
+    R, t = np.eye(3), np.zeros(3)
+    xyz = np.array([[0.0, 0.0, 1.0], [0.4, 0.0, 1.0], [0.0, 0.0, -1.0]])  # -> (50, 40), (70, 40), behind
+    point_labels = np.array([3, 5, 7])
+    kp = np.array([[50.0, 41.0], [69.0, 40.0], [90.0, 10.0], [50.0, 40.0], [50.2, 40.0]], np.float32)
+    labels = np.array([0, 0, 0, 2, 0])
+    has_point = np.array([False, False, False, True, False])
+    out = densified_labels(kp, labels, has_point, xyz, point_labels, R, t, cam, radius_px=2.0)
+    assert out.tolist() == [3, 5, 0, 2, 3]
+    assert labels.tolist() == [0, 0, 0, 2, 0]  # not changed in place
+    assert densified_labels(kp, labels, has_point, xyz, point_labels, R, t, cam, 0.5).tolist() == [0, 0, 0, 2, 3]
+
+
 def test_transfer_labels_under_warp():
     src = np.array([[10, 10], [50, 20], [30, 60]], np.float32)
     H = np.array([[1, 0, 5], [0, 1, -3], [0, 0, 1.0]])

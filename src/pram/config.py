@@ -170,6 +170,12 @@ class TrainConfig:
     # changes a new viewpoint brings, which warped copies of one image do not show (7Scenes, 0.5, 4,000
     # steps: query precision@1 0.607 -> 0.610, within the run-to-run spread; docs/benchmarks.md)
     track_swap: float = 0.0
+    # A reference keypoint without a 3D point takes the landmark of a map point (of the 10 reference
+    # views nearest to its image) projecting within this many pixels under the image's pose, as the
+    # evaluation labels query keypoints (EvalConfig.recognition_radius_px); 0: such keypoints are label 0.
+    # 4,000 / 3,500 steps: query precision@1 7Scenes 0.607 -> 0.621 (held-out 0.603 -> 0.621), temple
+    # 0.812 -> 0.862, recall the same over 3 RANSAC seeds (docs/benchmarks.md, 2026-12-19)
+    densify_labels_px: float = 5.0
     # photometric + homography copies per reference image, extracted once (7Scenes, 15 min: 2 copies
     # precision@1 0.548, recall 0.70; 4 copies 0.566-0.569, 0.72 in two runs; 17 s more extraction)
     num_augmented: int = 4

@@ -13,7 +13,7 @@ import dataclasses
 import logging
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Sequence
+from typing import Any, Callable, Sequence
 
 import h5py
 import numpy as np
@@ -81,8 +81,8 @@ def read_point_labels(path: Path, scenes: Sequence[str]) -> dict[str, dict[int, 
     return out
 
 
-def _observations(model_dir: Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    """image name -> (point2D indices with a 3D point, their point3D ids)."""
+def _observations(model_dir: Path) -> dict[str, tuple[np.ndarray, np.ndarray, Any, Any]]:
+    """image name -> (point2D indices with a 3D point, their point3D ids, cam_from_world (3, 4), camera)."""
     import pycolmap
     rec = pycolmap.Reconstruction(str(model_dir))
     out = {}
@@ -92,13 +92,38 @@ def _observations(model_dir: Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
             if p.has_point3D():
                 idx.append(i)
                 pid.append(p.point3D_id)
-        out[img.name] = (np.asarray(idx, np.int64), np.asarray(pid, np.int64))
+        out[img.name] = (np.asarray(idx, np.int64), np.asarray(pid, np.int64),
+                         np.asarray(img.cam_from_world().matrix()), rec.cameras[img.camera_id])
     return out
 
 
-def load_reference_samples(work: Path | str, features_path: Path | str | None = None) -> list[Sample]:
+def densified_labels(keypoints: np.ndarray, labels: np.ndarray, has_point: np.ndarray, xyz: np.ndarray,
+                     point_labels: np.ndarray, R: np.ndarray, t: np.ndarray, camera, radius_px: float) -> np.ndarray:
+    """Labels of a reference image's keypoints, where those without a 3D point take the landmark of the
+    nearest labelled point projecting within radius_px (points of the map only: the image's own pose)."""
+    from scipy.spatial import cKDTree
+
+    from ..geometry import project_points
+    out = labels.copy()
+    free = np.nonzero(~has_point)[0]
+    if len(free) == 0 or len(xyz) == 0:
+        return out
+    uv, z = project_points(xyz, R, t, camera)
+    ok = (z > 0) & np.isfinite(uv).all(1)
+    if not ok.any():
+        return out
+    dist, j = cKDTree(uv[ok]).query(keypoints[free], k=1)
+    near = dist <= radius_px
+    out[free[near]] = point_labels[ok][j[near]]
+    return out
+
+
+def load_reference_samples(work: Path | str, features_path: Path | str | None = None,
+                           densify_px: float = 0.0) -> list[Sample]:
     """One sample per registered reference image of WORK/sfm, labelled from WORK/point_labels.h5.
-    Sample names are the feature names (prefixed '<scene>/' in a multi-scene map)."""
+    Sample names are the feature names (prefixed '<scene>/' in a multi-scene map). densify_px > 0:
+    keypoints without a 3D point take the label of a point of the 10 nearest reference views projecting
+    within that many pixels (densified_labels), else 0."""
     work = Path(work)
     features_path = Path(features_path or WorkDir(work).features)
     if not features_path.is_file():
@@ -106,10 +131,14 @@ def load_reference_samples(work: Path | str, features_path: Path | str | None = 
     models = scene_models(work)
     point_labels = read_point_labels(WorkDir(work).point_labels, list(models))
     samples = []
+    points = None
+    if densify_px > 0:
+        from .precision import labelled_points  # the map's labelled points and reference views
+        points = labelled_points(work)
     with h5py.File(features_path, "r") as f:
         for scene_index, (scene, model_dir) in enumerate(models.items()):
             labels_of = point_labels[scene]
-            for name, (idx, pid) in sorted(_observations(model_dir).items()):
+            for name, (idx, pid, cam_from_world, camera) in sorted(_observations(model_dir).items()):
                 fname = name if name in f or not scene else f"{scene}/{name}"
                 if fname not in f:
                     raise PramError(f"reference image {name} of {model_dir} has no features in {features_path}")
@@ -118,6 +147,12 @@ def load_reference_samples(work: Path | str, features_path: Path | str | None = 
                 if len(idx) and idx.max() >= len(feats):
                     raise PramError(f"{model_dir}: image {name} has more 2D points than keypoints in features.h5")
                 labels[idx] = [labels_of.get(p, 0) for p in pid.tolist()]
+                if points is not None:
+                    R, t = cam_from_world[:, :3], cam_from_world[:, 3]
+                    xyz, lab = points.visible_from(scene_index, R, t, 10)
+                    has_point = np.zeros(len(feats), bool)
+                    has_point[idx] = True
+                    labels = densified_labels(feats.keypoints, labels, has_point, xyz, lab, R, t, camera, densify_px)
                 point_ids = np.full(len(feats), -1, np.int64)
                 point_ids[idx] = pid + (scene_index << 32)
                 samples.append(Sample(fname, feats.keypoints, feats.descriptors, feats.image_size, labels,
@@ -215,12 +250,12 @@ def build_views(samples: Sequence[Sample], locate: Callable[[str], Path], extrac
 
 
 def training_data(work: Path | str, num_classes: int, num_augmented: int = 2, num_validation_views: int = 40,
-                  extractor: Extractor | None = None, seed: int = 0) -> TrainingData:
+                  extractor: Extractor | None = None, seed: int = 0, densify_px: float = 0.0) -> TrainingData:
     """Reference samples + augmented views for training; held-out augmented views (of a spread of
     reference images, with their own warps) for model selection. Without images (no datasets.json or
     no extractor) training uses the reference samples only and validation re-uses them."""
     work = Path(work)
-    ref = load_reference_samples(work)
+    ref = load_reference_samples(work, densify_px=densify_px)
     top = max(int(s.labels.max()) for s in ref)
     if top >= num_classes:
         raise PramError(f"point labels go up to {top} but the map has {num_classes - 1} landmarks; "

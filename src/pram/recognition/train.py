@@ -135,7 +135,8 @@ def train_recognizer(work: Path | str, preset: str = "cpu", max_minutes: float |
     map_id, num_landmarks = _load_map_meta(work, landmark_map)
     t_data = time.perf_counter()
     if data is None:
-        data = training_data(work, num_landmarks + 1, cfg.num_augmented, cfg.num_validation_views, seed=cfg.seed)
+        data = training_data(work, num_landmarks + 1, cfg.num_augmented, cfg.num_validation_views, seed=cfg.seed,
+                             densify_px=cfg.densify_labels_px)
     t_data = time.perf_counter() - t_data
     if data.num_classes != num_landmarks + 1:
         raise PramError(f"training data has {data.num_classes} classes, the map {num_landmarks + 1}")
