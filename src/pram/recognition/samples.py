@@ -1,6 +1,8 @@
 """Training samples of the recognizer from the map's reference images.
 
-A reference keypoint takes the landmark label of its 3D point (WORK/point_labels.h5), else 0.
+A reference keypoint takes the landmark label of its 3D point (WORK/point_labels.h5); one without a 3D
+point takes the landmark of a map point projecting within TrainConfig.densify_labels_px (the rule the
+evaluation labels query keypoints with), else 0.
 Query-like inputs come from two sources:
 - once, at build time: photometric + homography copies of each reference image, features re-extracted
   (labels moved over by the nearest keypoint under the known warp; unmatched keypoints are ignored in
