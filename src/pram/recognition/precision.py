@@ -14,6 +14,9 @@ counts only keypoints with a GT landmark.
 
 The labelled points should be all points that label training keypoints (WORK/sfm + point_labels.h5,
 pruned ones included, see `labelled_points`): the pruned map alone would leave most keypoints at 0.
+`labelled_points` and `LabelledPoints` hold map data only (points, labels, reference views); training
+uses them too, to label the reference keypoints without a 3D point by the same rule under the
+reference images' own poses (`samples.densified_labels`). Only the query GT poses are evaluation-only.
 """
 from __future__ import annotations
 
