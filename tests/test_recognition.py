@@ -112,6 +112,21 @@ def test_checkpoint_resumes(tmp_path):
     assert summary["steps"] == 5
 
 
+def test_checkpoint_of_another_training_config_is_not_resumed(tmp_path):
+    """A checkpoint resumes only under the training configuration it was made with (caps such as
+    max_steps / max_minutes may change): otherwise a clear error, and with force a fresh start."""
+    torch.set_num_threads(1)
+    data = synthetic_data()
+    cfg = fast_config(max_steps=6)
+    kw = dict(model_overrides=TINY, data=data, landmark_map=tiny_map(), progress=False)
+    train_recognizer(tmp_path, config=cfg, **kw)
+    with pytest.raises(PramError, match="another training configuration.*jitter_px"):
+        train_recognizer(tmp_path, config=dataclasses.replace(cfg, jitter_px=2.0, max_steps=8), **kw)
+    summary = train_recognizer(tmp_path, config=dataclasses.replace(cfg, jitter_px=2.0, max_steps=3), force=True, **kw)
+    assert summary["steps"] == 3  # started afresh, not resumed at step 6
+    assert (tmp_path / "recognizer_last.pt.prev").is_file()
+
+
 def test_recognizer_refuses_other_map(tmp_path):
     model = Recognizer(recognizer_config("cpu", 16, 4, **TINY))
     path = save_recognizer(tmp_path / "r.pt", model, "map-a")

@@ -109,6 +109,20 @@ def _existing_precision(best_path: Path, map_id: str, data: TrainingData) -> flo
     return evaluate_samples(model, data.validation)["precision"]
 
 
+# TrainConfig fields a run may change when it resumes a checkpoint: caps and bookkeeping, not what
+# shapes the weights
+RESUMABLE_CHANGES = ("max_minutes", "max_steps", "checkpoint_every_s")
+
+
+def _changed_training_fields(saved: dict[str, Any] | None, cfg: TrainConfig) -> list[str]:
+    """Fields of cfg that differ from a checkpoint's training configuration (fields the checkpoint
+    does not record, from an older version, are not compared)."""
+    if not isinstance(saved, dict):
+        return []
+    now = dataclasses.asdict(cfg)
+    return [k for k in now if k in saved and k not in RESUMABLE_CHANGES and saved[k] != now[k]]
+
+
 def train_recognizer(work: Path | str, preset: str = "cpu", max_minutes: float | None = None, *,
                      config: TrainConfig | None = None, model_overrides: dict[str, Any] | None = None,
                      resume: bool = True, data: TrainingData | None = None, landmark_map: Any = None,
@@ -157,7 +171,8 @@ def train_recognizer(work: Path | str, preset: str = "cpu", max_minutes: float |
         except Exception as e:
             raise PramError(f"cannot resume from {last_path} ({type(e).__name__}); delete it to start afresh") from None
         same_map = isinstance(ck, dict) and ck.get("map_id") == map_id
-        if same_map and ck.get("config") == dataclasses.asdict(mcfg):
+        changed = _changed_training_fields(ck.get("train_config") if isinstance(ck, dict) else None, cfg)
+        if same_map and ck.get("config") == dataclasses.asdict(mcfg) and not changed:
             model.load_state_dict(ck["state_dict"])
             opt.load_state_dict(ck["optimizer"])
             gen.set_state(ck["generator"])
@@ -166,11 +181,13 @@ def train_recognizer(work: Path | str, preset: str = "cpu", max_minutes: float |
             state = {**state, **ck["state"]}
             logger.info("recognizer: resuming at step %d (%.1f min)", state["step"], state["elapsed_s"] / 60)
         elif same_map and not force:
-            raise PramError(f"{last_path} was trained with another model configuration (preset "
-                            f"{ck.get('preset', 'unknown') if isinstance(ck, dict) else 'unknown'}); give --force to "
-                            f"start afresh (the old checkpoints are kept as *.prev)")
+            what = (f"another model configuration (preset {ck.get('preset', 'unknown')})"
+                    if ck.get("config") != dataclasses.asdict(mcfg) else
+                    f"another training configuration ({', '.join(changed)})")
+            raise PramError(f"{last_path} was trained with {what}; give --force to start afresh (the old "
+                            f"checkpoints are kept as *.prev)")
         else:
-            logger.warning("recognizer: %s belongs to another map or model config; starting afresh "
+            logger.warning("recognizer: %s belongs to another map, model or training config; starting afresh "
                            "(kept as %s.prev)", last_path, last_path.name)
             keep_previous(last_path)
     # the recognizer already there sets the bar a new one must pass to replace it
