@@ -142,7 +142,7 @@ def labelled_points(work: Path | str) -> LabelledPoints:
 def query_labels(keypoints: np.ndarray, xyz: np.ndarray, labels: np.ndarray, K: np.ndarray, R: np.ndarray,
                  t: np.ndarray, image_size: tuple[int, int], radius_px: float = 5.0) -> np.ndarray:
     """GT label of each keypoint (OpenCV pixel convention, K in the same convention)."""
-    from scipy.spatial import cKDTree
+    from .samples import nearest_labels
     out = np.zeros(len(keypoints), np.int64)
     if len(xyz) == 0 or len(keypoints) == 0:
         return out
@@ -151,13 +151,7 @@ def query_labels(keypoints: np.ndarray, xyz: np.ndarray, labels: np.ndarray, K: 
     uv, lab = uv[front], labels[front]
     w, h = image_size
     inside = (uv[:, 0] > -radius_px) & (uv[:, 0] < w + radius_px) & (uv[:, 1] > -radius_px) & (uv[:, 1] < h + radius_px)
-    uv, lab = uv[inside], lab[inside]
-    if len(uv) == 0:
-        return out
-    dist, j = cKDTree(uv).query(keypoints, k=1)
-    ok = dist <= radius_px
-    out[ok] = lab[j[ok]]
-    return out
+    return nearest_labels(uv[inside], lab[inside], keypoints, radius_px)
 
 
 def recognition_precision(model: Any, points: LabelledPoints | Any, query_features: Features, K: np.ndarray,

@@ -99,12 +99,23 @@ def _observations(model_dir: Path) -> dict[str, tuple[np.ndarray, np.ndarray, An
     return out
 
 
+def nearest_labels(points_xy: np.ndarray, point_labels: np.ndarray, keypoints: np.ndarray, radius_px: float,
+                   fill: int = 0) -> np.ndarray:
+    """Per keypoint, the label of the nearest of points_xy within radius_px, else `fill`."""
+    from scipy.spatial import cKDTree
+    out = np.full(len(keypoints), fill, np.int64)
+    if len(points_xy) == 0 or len(keypoints) == 0:
+        return out
+    dist, j = cKDTree(points_xy).query(keypoints, k=1)
+    ok = dist <= radius_px
+    out[ok] = point_labels[j[ok]]
+    return out
+
+
 def densified_labels(keypoints: np.ndarray, labels: np.ndarray, has_point: np.ndarray, xyz: np.ndarray,
                      point_labels: np.ndarray, R: np.ndarray, t: np.ndarray, camera, radius_px: float) -> np.ndarray:
     """Labels of a reference image's keypoints, where those without a 3D point take the landmark of the
     nearest labelled point projecting within radius_px (points of the map only: the image's own pose)."""
-    from scipy.spatial import cKDTree
-
     from ..geometry import project_points
     out = labels.copy()
     free = np.nonzero(~has_point)[0]
@@ -112,11 +123,9 @@ def densified_labels(keypoints: np.ndarray, labels: np.ndarray, has_point: np.nd
         return out
     uv, z = project_points(xyz, R, t, camera)
     ok = (z > 0) & np.isfinite(uv).all(1)
-    if not ok.any():
-        return out
-    dist, j = cKDTree(uv[ok]).query(keypoints[free], k=1)
-    near = dist <= radius_px
-    out[free[near]] = point_labels[ok][j[near]]
+    found = nearest_labels(uv[ok], point_labels[ok], keypoints[free], radius_px, fill=-1)
+    near = found >= 0
+    out[free[near]] = found[near]
     return out
 
 
@@ -208,14 +217,9 @@ def transfer_labels(src_kpts: np.ndarray, src_labels: np.ndarray, H: np.ndarray,
     """Labels of dst keypoints: the label of the nearest src keypoint warped by H within radius_px,
     else `fill` (IGNORE: a new detection, whose 3D point is unknown). Any per-keypoint integer moves
     over the same way (the point ids, with fill -1)."""
-    from scipy.spatial import cKDTree
-    out = np.full(len(dst_kpts), fill, np.int64)
-    if len(src_kpts) == 0 or len(dst_kpts) == 0:
-        return out
-    dist, j = cKDTree(warp_points(H, src_kpts)).query(dst_kpts, k=1)
-    ok = dist <= radius_px
-    out[ok] = src_labels[j[ok]]
-    return out
+    if len(src_kpts) == 0:
+        return np.full(len(dst_kpts), fill, np.int64)
+    return nearest_labels(warp_points(H, src_kpts), src_labels, dst_kpts, radius_px, fill)
 
 
 def build_views(samples: Sequence[Sample], locate: Callable[[str], Path], extractor: Extractor,
