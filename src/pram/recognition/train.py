@@ -171,8 +171,9 @@ def train_recognizer(work: Path | str, preset: str = "cpu", max_minutes: float |
         except Exception as e:
             raise PramError(f"cannot resume from {last_path} ({type(e).__name__}); delete it to start afresh") from None
         same_map = isinstance(ck, dict) and ck.get("map_id") == map_id
-        changed = _changed_training_fields(ck.get("train_config") if isinstance(ck, dict) else None, cfg)
-        if same_map and ck.get("config") == dataclasses.asdict(mcfg) and not changed:
+        same_model = same_map and ck.get("config") == dataclasses.asdict(mcfg)
+        changed = _changed_training_fields(ck.get("train_config"), cfg) if same_map else []
+        if same_model and not changed:
             model.load_state_dict(ck["state_dict"])
             opt.load_state_dict(ck["optimizer"])
             gen.set_state(ck["generator"])
@@ -181,9 +182,8 @@ def train_recognizer(work: Path | str, preset: str = "cpu", max_minutes: float |
             state = {**state, **ck["state"]}
             logger.info("recognizer: resuming at step %d (%.1f min)", state["step"], state["elapsed_s"] / 60)
         elif same_map and not force:
-            what = (f"another model configuration (preset {ck.get('preset', 'unknown')})"
-                    if ck.get("config") != dataclasses.asdict(mcfg) else
-                    f"another training configuration ({', '.join(changed)})")
+            what = (f"another training configuration ({', '.join(changed)})" if same_model else
+                    f"another model configuration (preset {ck.get('preset', 'unknown')})")
             raise PramError(f"{last_path} was trained with {what}; give --force to start afresh (the old "
                             f"checkpoints are kept as *.prev)")
         else:
