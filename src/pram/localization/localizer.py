@@ -31,7 +31,7 @@ from .base import (STAGES, BaseLocalizer, CandidateAttempt, LocalizationResult, 
                    pose_confidence, query_image, zero_timings)
 from .matching import LandmarkMatcher, landmark_views
 from .pose import BACKENDS, PoseEstimate, estimate_pose
-from .refine import covisible_landmarks, refine_with_covisible, refine_with_matcher, unit_rows
+from .refine import covisible_landmarks, query_unit_rows, refine_with_covisible, refine_with_matcher, unit_rows
 
 logger = logging.getLogger("pram")
 
@@ -289,7 +289,8 @@ class Localizer(BaseLocalizer):
                                           self.matcher, cfg)
                 kp_ids = ref.keypoint_ids
             else:
-                ref = refine_with_covisible(query.keypoints[ref_kp], query.descriptors[ref_kp], self.xyz[pts],
+                query_desc = query_unit_rows(query.descriptors[ref_kp], self.point_descriptors_unit)
+                ref = refine_with_covisible(query.keypoints[ref_kp], query_desc, self.xyz[pts],
                                             self.point_descriptors_unit[pts], start, camera, cfg, normalized=True,
                                             passes=cfg.refine_passes)
                 kp_ids = ref_kp[ref.keypoint_ids]

@@ -33,6 +33,13 @@ def unit_rows(d: np.ndarray) -> np.ndarray:
     return _unit(d)
 
 
+def query_unit_rows(descriptors: np.ndarray, point_descriptors: np.ndarray) -> np.ndarray:
+    """Query descriptors as `normalized=True` takes them: cut to the points' dimension and unit rows
+    (unchanged when the points carry no descriptors)."""
+    dim = point_descriptors.shape[1] if np.ndim(point_descriptors) == 2 else 0
+    return _unit(np.asarray(descriptors)[:, :dim]) if dim > 0 else np.asarray(descriptors)
+
+
 def _unit(d: np.ndarray) -> np.ndarray:
     d = np.asarray(d, np.float32)
     return d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-8)
@@ -78,7 +85,8 @@ def refine_with_covisible(keypoints: np.ndarray, descriptors: np.ndarray, xyz: n
     round per radius of `radius` (default cfg.refine_radius_px; a number: one round): a wide first round
     can pull in a pose that is off by many pixels, the narrower ones then drop the wrong matches the wide
     one let in. Returns the last successful re-estimate (or pose None if the first fails). normalized:
-    point_descriptors are unit rows already (see match_by_projection).
+    both descriptor arrays are unit rows already, the query's cut to the points' dimension
+    (query_unit_rows), as in match_by_projection.
 
     passes: the rounds are run again from the pose of the last pass, up to this many passes in all, as
     long as each pass ends with more inliers than the one before (the first pass from a pose far off
@@ -86,10 +94,9 @@ def refine_with_covisible(keypoints: np.ndarray, descriptors: np.ndarray, xyz: n
     pass after the first stops after its widest round when that round's pose moves the inliers'
     projections by less than cfg.refine_still_px (median) from where the last pass ended."""
     radii = [float(r) for r in np.atleast_1d(cfg.refine_radius_px if radius is None else radius)]
-    dim = point_descriptors.shape[1] if np.ndim(point_descriptors) == 2 else 0
-    if dim > 0:  # once for all rounds, not per round
-        descriptors = _unit(np.asarray(descriptors)[:, :dim])
-        if not normalized:
+    if not normalized:  # once for all rounds, not per round
+        descriptors = query_unit_rows(descriptors, point_descriptors)
+        if np.ndim(point_descriptors) == 2 and point_descriptors.shape[1] > 0:
             point_descriptors = _unit(point_descriptors)
     keypoints = np.asarray(keypoints)
 

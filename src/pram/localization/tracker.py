@@ -32,7 +32,7 @@ from ..features.base import Features
 from ..geometry import pose_error, rotmat_to_qvec
 from .localizer import LocalizationResult, Localizer, check_camera, query_image
 from .pose import PoseEstimate, estimate_pose
-from .refine import match_by_projection, refine_with_covisible, unit_rows
+from .refine import match_by_projection, query_unit_rows, refine_with_covisible
 
 logger = logging.getLogger("pram")
 
@@ -205,10 +205,10 @@ class Tracker:
         track_cfg = dataclasses.replace(lcfg, refine_descriptor_min_sim=self.min_sim)
         seeds = self._seed_points
         point_desc = loc.point_descriptors_unit  # normalised once per map, as the refinement's
+        desc = query_unit_rows(desc, point_desc)  # once per frame, for every round below
         if len(seeds) and len(radii) > 1:
             # the wide first round only needs enough points for an intermediate pose: last frame's inliers
-            query_desc = unit_rows(desc[:, :point_desc.shape[1]]) if point_desc.shape[1] else desc
-            kp, pt = match_by_projection(kps, query_desc, loc.xyz[seeds], point_desc[seeds], R_pred, t_pred,
+            kp, pt = match_by_projection(kps, desc, loc.xyz[seeds], point_desc[seeds], R_pred, t_pred,
                                          camera, radii[0], self.min_sim, normalized=True)
             est = estimate_pose(kps[kp], loc.xyz[seeds[pt]], camera, lcfg.ransac, lcfg.min_matches,
                                 lcfg.pose_backend)
