@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from pram.cli import main
-from pram.config import LocalizerConfig
+from pram.config import LocalizerConfig, TrackerConfig
 from pram.datasets.layout import Camera
 from pram.features.base import Features
 from pram.features.sift import NearestNeighborMatcher
@@ -203,8 +203,7 @@ def test_inlier_drop_is_checked_by_relocalization(wall):
     frames = sequence(m, rec, [0.5, 0.6, 0.7, 0.8], seed=100)
     f3 = frames[3][0]
     few = f3.subset(np.arange(0, len(f3), 3))  # a third of the keypoints: the tracked inliers fall
-    for known, mode, reason in ((True, "relocalized", "tracked inliers fell from"),
-                                (False, "tracked", "relocalization failed, kept")):
+    for known, reason in ((True, "tracked inliers fell from"), (False, "relocalization failed, kept")):
         if known:
             uv, _ = project_points(m.xyz, frames[3][1], frames[3][2], CAM)
             near = np.linalg.norm(uv[None, :, :] - few.keypoints[:, None, :], axis=2)
@@ -214,8 +213,15 @@ def test_inlier_drop_is_checked_by_relocalization(wall):
             rec.known.pop(few.keypoints.tobytes(), None)
         tracker = Tracker(loc)
         out = [tracker.track_features(f, CAM) for f in [frames[0][0], frames[1][0], frames[2][0], few]]
-        assert [o.mode for o in out] == ["relocalized", "tracked", "tracked", mode], [o.reason for o in out]
+        assert [o.mode for o in out[:3]] == ["relocalized", "tracked", "tracked"], [o.reason for o in out]
         assert reason in out[3].reason and out[3].num_inliers < 0.6 * out[2].num_inliers
+        reloc = out[3].relocalization
+        assert reloc is not None and reloc.success == known  # Algorithm 1 checked the tracked pose
+        if known:  # the pose with more inliers of the two is kept
+            assert out[3].num_inliers >= reloc.num_inliers
+            assert out[3].mode == ("relocalized" if out[3].num_inliers == reloc.num_inliers else "tracked")
+        else:
+            assert out[3].mode == "tracked"
         assert pose_error(out[3].R, out[3].t, frames[3][1], frames[3][2])[0] < 0.01
         nxt = tracker.track_features(frames[3][0], CAM)  # the track goes on from the kept pose
         assert nxt.mode == "tracked"
@@ -404,3 +410,22 @@ def test_tracking_benchmark_table_and_recovery(wall):
     assert bench.tracker_config(["polish_radius_px=15", "passes=2"]).polish_radius_px == 15
     with pytest.raises(SystemExit):
         bench.tracker_config(["no_such_field=1"])
+
+
+def test_slow_inlier_loss_is_checked_against_the_last_relocalization(wall):
+    """7/8, then 5/8 of the keypoints: never under min_inlier_ratio of the last frame, but the second
+    falls under check_inlier_ratio of the relocalized frame, so Algorithm 1 runs on it."""
+    m, rec, loc = wall
+    frames = sequence(m, rec, [0.5, 0.6, 0.7], seed=100)
+    f1, f2 = frames[1][0], frames[2][0]
+    thin1 = f1.subset(np.arange(len(f1))[np.arange(len(f1)) % 8 != 0])  # 7/8
+    thin2 = f2.subset(np.arange(len(f2))[np.arange(len(f2)) % 8 < 5])  # 5/8
+    tracker = Tracker(loc, TrackerConfig(check_inlier_ratio=0.8))
+    out = [tracker.track_features(f, CAM) for f in (frames[0][0], thin1, thin2)]
+    assert out[0].mode == "relocalized" and out[1].mode == "tracked" and out[1].relocalization is None
+    assert out[2].num_inliers >= 0.6 * out[1].num_inliers
+    assert out[2].relocalization is not None and "of the last relocalization" in out[2].reason
+    assert pose_error(out[2].R, out[2].t, frames[2][1], frames[2][2])[0] < 0.01
+    off = Tracker(loc, TrackerConfig(check_inlier_ratio=0.0))
+    out = [off.track_features(f, CAM) for f in (frames[0][0], thin1, thin2)]
+    assert out[2].mode == "tracked" and out[2].relocalization is None

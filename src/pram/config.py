@@ -293,6 +293,12 @@ class TrackerConfig:
     # (Algorithm 1 on the same features; the tracked pose is kept if that fails). 7Scenes, the frame
     # after a 55-frame gap: tracked 27 cm / 5.5 deg off with 485 inliers after 896; Algorithm 1: 964.
     min_inlier_ratio: float = 0.6
+    # A tracked pose with fewer inliers than this share of those of the last frame Algorithm 1 ran on
+    # is checked the same way. Drift into a wrong pose loses inliers slowly, frame by frame, so the
+    # last frame's count does not show it: 7Scenes frames 452-497 (queries in order, 5 frames
+    # apart), tracked 727 -> 598 -> 677 inliers at 9-12 cm while Algorithm 1 found 804-874 at 3-6 cm.
+    # A checked frame keeps whichever pose has more inliers. 0: no such check.
+    check_inlier_ratio: float = 0.8
     # A tracked pose farther than this from the prediction is a tracking failure, not motion.
     max_translation_m: float = 0.5
     max_rotation_deg: float = 20.0

@@ -103,6 +103,7 @@ class Tracker:
         self._landmarks: tuple[int, ...] = ()  # landmarks whose points are projected into the next frame
         self._seed_points = np.zeros(0, np.int64)  # last frame's inlier points (a subset), if it was tracked
         self._last_inliers = 0
+        self._anchor_inliers = 0  # inliers of the last frame Algorithm 1 ran on
         self._pending: tuple = ()
 
     @property
@@ -144,17 +145,22 @@ class Tracker:
                     why = "no previous pose"
                 if frame.mode != "tracked" or why:
                     # a tracked pose that lost many inliers is checked against Algorithm 1, and kept if
-                    # that fails
-                    kept = (frame.R, frame.t, frame.num_inliers, frame.num_matches, self._pending) \
-                        if frame.mode == "tracked" else None
+                    # that fails or finds fewer inliers
+                    kept = (frame.R, frame.t, frame.num_inliers, frame.num_matches, self._pending,
+                            list(self._history)) if frame.mode == "tracked" else None
                     frame.mode, frame.R, frame.t, frame.num_inliers, frame.num_matches = "lost", None, None, 0, 0
                     t0 = time.perf_counter()
                     self._relocalize(features, camera, frame, why)
                     tm["relocalization"] = (time.perf_counter() - t0) * 1000
-                    if frame.mode == "lost" and kept is not None:
-                        frame.mode, frame.reason = "tracked", f"{why}; relocalization failed, kept"
+                    if kept is not None and (frame.mode == "lost" or frame.num_inliers < kept[2]):
+                        worse = "failed" if frame.mode == "lost" else f"gave {frame.num_inliers} inliers"
+                        frame.mode, frame.reason = "tracked", f"{why}; relocalization {worse}, kept"
                         frame.R, frame.t, frame.num_inliers, frame.num_matches = kept[:4]
+                        frame.landmark = None
+                        self._history = kept[5]  # the relocalization's restart is undone
                         self._accept(*kept[4])
+                    if frame.mode != "lost":
+                        self._anchor_inliers = frame.num_inliers
         tm["total"] = (time.perf_counter() - t_start) * 1000
         logger.debug("%s: %s, %d inliers%s", name, frame.mode, frame.num_inliers,
                      f" ({frame.reason})" if frame.reason else "")
@@ -239,6 +245,8 @@ class Tracker:
         self._pending = (ref.pose.R, ref.pose.t, self._landmarks_seen(inlier_points), n_in, inlier_points)
         if n_in < cfg.min_inlier_ratio * self._last_inliers:
             return f"tracked inliers fell from {self._last_inliers} to {n_in}"
+        if n_in < cfg.check_inlier_ratio * self._anchor_inliers:
+            return f"tracked inliers {n_in} < {cfg.check_inlier_ratio:g} x {self._anchor_inliers} of the last relocalization"
         self._accept(*self._pending)
         return ""
 
