@@ -70,6 +70,7 @@ def summarize(seq: Sequence, out: dict) -> dict:
         errs = pose_errors(est, seq.gt, names)
         m = pose_metrics(errs, ((0.05, 5.0), (0.25, 2.0)))
         m["median_ms"] = float(np.median([res[n].timings_ms["total"] for n in names]))
+        m["mean_ms"] = float(np.mean([res[n].timings_ms["total"] for n in names]))
         m["median_stage_ms"] = {k: float(np.median([res[n].timings_ms.get(k, 0.0) for n in names]))
                                 for k in res[names[0]].timings_ms}
         if method == "tracker":
@@ -184,18 +185,20 @@ def demo_sequences(demo_work: Path, num_frames: int) -> list[Sequence]:
 
 def table(summaries: list[tuple[str, dict]]) -> str:
     lines = ["| sequence | frames | method | recall 5 cm, 5° | recall 25 cm, 2° | median error | median ms / frame "
-             "| tracked / relocalized / lost |", "|---|---|---|---|---|---|---|---|"]
+             "| mean ms / frame | tracked / relocalized / lost |", "|---|---|---|---|---|---|---|---|---|"]
     for name, rows in summaries:
         for meth in ("single", "tracker"):
             m = rows[meth]
             share = (f"{100 * m['tracked_share']:.0f} / {100 * m['relocalized_share']:.0f} / "
                      f"{100 * m['lost_share']:.0f} %" if meth == "tracker" else "")
             ratio = (f" ({m['median_ms'] / rows['single']['median_ms']:.2f}x)" if meth == "tracker" else "")
+            mean_ratio = (f" ({m['mean_ms'] / rows['single']['mean_ms']:.2f}x)" if meth == "tracker" else "")
             err = (f"{100 * m['median_translation_m']:.1f} cm, {m['median_rotation_deg']:.2f}°"
                    if np.isfinite(m["median_translation_m"]) else "-")
             lines.append(f"| {name if meth == 'single' else ''} | {m['num_queries'] if meth == 'single' else ''} "
                          f"| {'single image' if meth == 'single' else 'tracker'} | {m['recall']['0.05m_5deg']:.2f} "
-                         f"| {m['recall']['0.25m_2deg']:.2f} | {err} | {m['median_ms']:.0f}{ratio} | {share} |")
+                         f"| {m['recall']['0.25m_2deg']:.2f} | {err} | {m['median_ms']:.0f}{ratio} "
+                         f"| {m['mean_ms']:.0f}{mean_ratio} | {share} |")
     rec = [(n, r["recovery"]) for n, r in summaries if "recovery" in r]
     if rec:
         lines += ["", "| sequence with a cut | first frame after the cut | first one single-image localizes "
@@ -234,7 +237,7 @@ def seed_means(summaries: list[tuple[str, dict]], seeds: list[int]) -> list[tupl
             ms = [r[meth] for r in runs]
             m = dict(ms[0])
             m["recall"] = {k: float(np.mean([x["recall"][k] for x in ms])) for k in ms[0]["recall"]}
-            for k in ("median_ms", "median_translation_m", "median_rotation_deg", "tracked_share",
+            for k in ("median_ms", "mean_ms", "median_translation_m", "median_rotation_deg", "tracked_share",
                       "relocalized_share", "lost_share"):
                 if k in m:
                     m[k] = float(np.mean([x[k] for x in ms]))
@@ -284,8 +287,9 @@ def main() -> None:
                 rows = summarize(seq, run_sequence(loc, seq, cache, tracker_cfg))
                 summaries.append((name, rows))
                 s, t = rows["single"], rows["tracker"]
-                print(f"   single {s['recall']['0.05m_5deg']:.2f} / {s['median_ms']:.0f} ms; tracker "
-                      f"{t['recall']['0.05m_5deg']:.2f} / {t['median_ms']:.0f} ms, tracked {t['tracked_share']:.2f}",
+                print(f"   single {s['recall']['0.05m_5deg']:.2f} / {s['median_ms']:.0f} ms (mean {s['mean_ms']:.0f}); "
+                      f"tracker {t['recall']['0.05m_5deg']:.2f} / {t['median_ms']:.0f} ms (mean {t['mean_ms']:.0f}), "
+                      f"tracked {t['tracked_share']:.2f}",
                       flush=True)
     if len(args.seeds) > 1:
         summaries += seed_means(summaries, args.seeds)
