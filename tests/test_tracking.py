@@ -429,3 +429,23 @@ def test_slow_inlier_loss_is_checked_against_the_last_relocalization(wall):
     off = Tracker(loc, TrackerConfig(check_inlier_ratio=0.0))
     out = [off.track_features(f, CAM) for f in (frames[0][0], thin1, thin2)]
     assert out[2].mode == "tracked" and out[2].relocalization is None
+
+
+def test_pose_far_from_the_prediction_is_checked(wall):
+    """The camera moves 0.02 per frame along the path, then 0.12: the tracked pose lands farther from
+    the constant-velocity prediction than check_translation_m and 3x the recent motion, so Algorithm 1
+    checks it (the better pose is kept); the smooth frames before are not checked."""
+    m, rec, loc = wall
+    cfg = TrackerConfig(check_translation_m=0.05)  # the synthetic track holds a 0.10 miss, not 0.15
+    frames = sequence(m, rec, [0.5, 0.52, 0.54, 0.56, 0.68], seed=100)
+    steps = [pose_error(*frames[i][1:], *frames[i - 1][1:])[0] for i in range(1, 4)]
+    miss = pose_error(*frames[4][1:], *predict_pose([frames[2][1:], frames[3][1:]]))[0]
+    assert max(cfg.check_translation_m, 3 * max(steps)) < miss < cfg.max_translation_m
+    tracker = Tracker(loc, cfg)
+    out = [tracker.track_features(f, CAM) for f, _, _ in frames]
+    assert [o.relocalization is None for o in out] == [False, True, True, True, False], [o.reason for o in out]
+    assert "from the prediction" in out[4].reason and out[4].success
+    assert pose_error(out[4].R, out[4].t, frames[4][1], frames[4][2])[0] < 0.01
+    off = Tracker(loc, TrackerConfig(check_translation_m=10.0, check_rotation_deg=180.0))  # no such check
+    out = [off.track_features(f, CAM) for f, _, _ in frames]
+    assert out[4].mode == "tracked" and out[4].relocalization is None

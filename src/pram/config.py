@@ -299,6 +299,12 @@ class TrackerConfig:
     # apart), tracked 727 -> 598 -> 677 inliers at 9-12 cm while Algorithm 1 found 804-874 at 3-6 cm.
     # A checked frame keeps whichever pose has more inliers. 0: no such check.
     check_inlier_ratio: float = 0.8
+    # A tracked pose farther from the prediction than this, and than 3x the camera's median motion per
+    # frame over the last 5 frames, is checked the same way. 7Scenes queries in order (5 frames apart):
+    # the prediction missed by at most 6.6 cm / 3.3 deg, while the one step into a wrong pose (frame
+    # 467, seed 2) moved 41 cm / 6.3 deg from it, with 656 inliers where Algorithm 1 found 872.
+    check_translation_m: float = 0.15
+    check_rotation_deg: float = 5.0
     # A tracked pose farther than this from the prediction is a tracking failure, not motion.
     max_translation_m: float = 0.5
     max_rotation_deg: float = 20.0

@@ -104,6 +104,8 @@ class Tracker:
         self._seed_points = np.zeros(0, np.int64)  # last frame's inlier points (a subset), if it was tracked
         self._last_inliers = 0
         self._anchor_inliers = 0  # inliers of the last frame Algorithm 1 ran on
+        self._last_pose: tuple[np.ndarray, np.ndarray] | None = None  # also across relocalizations
+        self._steps: list[tuple[float, float]] = []  # the camera's last motions (m, deg) between frames
         self._pending: tuple = ()
 
     @property
@@ -147,7 +149,8 @@ class Tracker:
                     # a tracked pose that lost many inliers is checked against Algorithm 1, and kept if
                     # that fails or finds fewer inliers
                     kept = (frame.R, frame.t, frame.num_inliers, frame.num_matches, self._pending,
-                            list(self._history)) if frame.mode == "tracked" else None
+                            (list(self._history), self._last_pose, list(self._steps))) \
+                        if frame.mode == "tracked" else None
                     frame.mode, frame.R, frame.t, frame.num_inliers, frame.num_matches = "lost", None, None, 0, 0
                     t0 = time.perf_counter()
                     self._relocalize(features, camera, frame, why)
@@ -157,7 +160,7 @@ class Tracker:
                         frame.mode, frame.reason = "tracked", f"{why}; relocalization {worse}, kept"
                         frame.R, frame.t, frame.num_inliers, frame.num_matches = kept[:4]
                         frame.landmark = None
-                        self._history = kept[5]  # the relocalization's restart is undone
+                        self._history, self._last_pose, self._steps = kept[5]  # the relocalization is undone
                         self._accept(*kept[4])
                     if frame.mode != "lost":
                         self._anchor_inliers = frame.num_inliers
@@ -247,6 +250,10 @@ class Tracker:
             return f"tracked inliers fell from {self._last_inliers} to {n_in}"
         if n_in < cfg.check_inlier_ratio * self._anchor_inliers:
             return f"tracked inliers {n_in} < {cfg.check_inlier_ratio:g} x {self._anchor_inliers} of the last relocalization"
+        if self._steps:
+            step_t, step_r = np.median(np.asarray(self._steps), axis=0)
+            if dt > max(cfg.check_translation_m, 3 * step_t) or dr > max(cfg.check_rotation_deg, 3 * step_r):
+                return f"tracked pose moved {dt:.2f} m / {dr:.1f} deg from the prediction"
         self._accept(*self._pending)
         return ""
 
@@ -275,7 +282,11 @@ class Tracker:
 
     def _accept(self, R: np.ndarray, t: np.ndarray, landmarks: tuple[int, ...], num_inliers: int,
                 inlier_points: np.ndarray | None = None) -> None:
-        self._history = (self._history + [(np.asarray(R, np.float64), np.asarray(t, np.float64).reshape(3))])[-2:]
+        pose = (np.asarray(R, np.float64), np.asarray(t, np.float64).reshape(3))
+        if self._last_pose is not None:
+            self._steps = (self._steps + [pose_error(*pose, *self._last_pose)])[-5:]
+        self._last_pose = pose
+        self._history = (self._history + [pose])[-2:]
         self._landmarks = landmarks
         self._last_inliers = int(num_inliers)
         seeds = np.zeros(0, np.int64) if inlier_points is None else np.asarray(inlier_points, np.int64)
