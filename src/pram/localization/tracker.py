@@ -8,6 +8,9 @@ gave most, or after a relocalization the accepted landmark and its co-visible on
 prediction; match them to the keypoints by projection and descriptor; estimate the pose and verify it
 (at least lambda_i inliers, and no jump from the prediction). A frame without a usable prediction, or
 whose tracked pose fails verification, is relocalized by the full Algorithm 1 on the same features.
+A tracked pose that lost many inliers (against the last frame, or the last frame Algorithm 1 ran on),
+or that landed far from the prediction, is checked by Algorithm 1 too, and the pose with more inliers
+is kept.
 A frame that neither gives is "lost" and the next one starts again from relocalization.
 """
 from __future__ import annotations
@@ -146,8 +149,8 @@ class Tracker:
                 else:
                     why = "no previous pose"
                 if frame.mode != "tracked" or why:
-                    # a tracked pose that lost many inliers is checked against Algorithm 1, and kept if
-                    # that fails or finds fewer inliers
+                    # a tracked pose that failed a check (inliers, distance from the prediction) is compared
+                    # with Algorithm 1 on the same features, and kept if that fails or finds fewer inliers
                     kept = (frame.R, frame.t, frame.num_inliers, frame.num_matches, self._pending,
                             (list(self._history), self._last_pose, list(self._steps))) \
                         if frame.mode == "tracked" else None
