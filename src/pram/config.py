@@ -291,8 +291,8 @@ class TrackerConfig:
     min_inliers: int | None = None  # None: LocalizerConfig.min_inliers (lambda_i)
     # A tracked pose with fewer inliers than this share of the last frame's is checked by relocalizing
     # (Algorithm 1 on the same features; the tracked pose is kept if that fails or finds fewer
-    # inliers). 7Scenes, the frame
-    # after a 55-frame gap: tracked 27 cm / 5.5 deg off with 485 inliers after 896; Algorithm 1: 964.
+    # inliers). 7Scenes, the frame after a 55-frame gap: tracked 27 cm / 5.5 deg off with 485 inliers
+    # after 896; Algorithm 1: 964.
     min_inlier_ratio: float = 0.6
     # A tracked pose with fewer inliers than this share of those of the last frame Algorithm 1 ran on
     # is checked the same way. Drift into a wrong pose loses inliers slowly, frame by frame, so the
