@@ -69,8 +69,8 @@ def summarize(seq: Sequence, out: dict) -> dict:
         est = {n: Pose(r.R, np.asarray(r.t).reshape(3)) for n, r in res.items() if r.success}
         errs = pose_errors(est, seq.gt, names)
         m = pose_metrics(errs, ((0.05, 5.0), (0.25, 2.0)))
-        m["median_ms"] = float(np.median([res[n].timings_ms["total"] for n in names]))
-        m["mean_ms"] = float(np.mean([res[n].timings_ms["total"] for n in names]))
+        totals = [res[n].timings_ms["total"] for n in names]
+        m["median_ms"], m["mean_ms"] = float(np.median(totals)), float(np.mean(totals))
         m["median_stage_ms"] = {k: float(np.median([res[n].timings_ms.get(k, 0.0) for n in names]))
                                 for k in res[names[0]].timings_ms}
         if method == "tracker":

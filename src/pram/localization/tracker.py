@@ -151,9 +151,8 @@ class Tracker:
                 if frame.mode != "tracked" or why:
                     # a tracked pose that failed a check (inliers, distance from the prediction) is compared
                     # with Algorithm 1 on the same features, and kept if that fails or finds fewer inliers
-                    kept = (frame.R, frame.t, frame.num_inliers, frame.num_matches, self._pending,
-                            (list(self._history), self._last_pose, list(self._steps))) \
-                        if frame.mode == "tracked" else None
+                    kept = (frame.R, frame.t, frame.num_inliers, frame.num_matches) if frame.mode == "tracked" else None
+                    state = (self._pending, list(self._history), self._last_pose, list(self._steps))
                     frame.mode, frame.R, frame.t, frame.num_inliers, frame.num_matches = "lost", None, None, 0, 0
                     t0 = time.perf_counter()
                     self._relocalize(features, camera, frame, why)
@@ -161,10 +160,10 @@ class Tracker:
                     if kept is not None and (frame.mode == "lost" or frame.num_inliers < kept[2]):
                         worse = "failed" if frame.mode == "lost" else f"gave {frame.num_inliers} inliers"
                         frame.mode, frame.reason = "tracked", f"{why}; relocalization {worse}, kept"
-                        frame.R, frame.t, frame.num_inliers, frame.num_matches = kept[:4]
+                        frame.R, frame.t, frame.num_inliers, frame.num_matches = kept
                         frame.landmark = None
-                        self._history, self._last_pose, self._steps = kept[5]  # the relocalization is undone
-                        self._accept(*kept[4])
+                        pending, self._history, self._last_pose, self._steps = state  # the relocalization is undone
+                        self._accept(*pending)
                     if frame.mode != "lost":
                         self._anchor_inliers = frame.num_inliers
         tm["total"] = (time.perf_counter() - t_start) * 1000
@@ -252,7 +251,8 @@ class Tracker:
         if n_in < cfg.min_inlier_ratio * self._last_inliers:
             return f"tracked inliers fell from {self._last_inliers} to {n_in}"
         if n_in < cfg.check_inlier_ratio * self._anchor_inliers:
-            return f"tracked inliers {n_in} < {cfg.check_inlier_ratio:g} x {self._anchor_inliers} of the last relocalization"
+            return (f"tracked inliers {n_in} < {cfg.check_inlier_ratio:g} x {self._anchor_inliers} "
+                    "of the last relocalization")
         if self._steps:
             step_t, step_r = np.median(np.asarray(self._steps), axis=0)
             if dt > max(cfg.check_translation_m, 3 * step_t) or dr > max(cfg.check_rotation_deg, 3 * step_r):
