@@ -21,7 +21,9 @@ share within `radius` is the share of true correspondences the projection rule c
 nearest reference images with the mapping matcher (confidence >= 0.1), matches are verified with the
 epipolar constraint under the GT poses (4 px, as in mapping), and a query keypoint takes the landmark
 its matched reference keypoints' 3D points vote for, else 0. It then reports how well the projection
-rule agrees with these labels for each visibility neighbour count and radius.
+rule agrees with these labels for each visibility neighbour count and radius, and (`--recognizer`) how
+often WORK's recognizer predicts each of the two labels: against the projection rule (the precision@1 of
+`pram evaluate`), against the matched labels, and on the keypoints where the two rules agree.
 """
 from __future__ import annotations
 
@@ -177,6 +179,35 @@ def rule_agreement(work: Path, queries: list[dict], neighbors: list[int], radii:
     return rows
 
 
+def recognizer_agreement(work: Path, queries: list[dict]) -> dict[str, float]:
+    """Precision@1 of WORK's recognizer (the localizer's keypoint sets, the evaluation's label rule)
+    against the projection labels, against the matched labels, and on the keypoints where they agree."""
+    from pram.config import PramConfig
+    from pram.localization.localizer import Localizer
+    from pram.recognition.model import predicted_labels
+    from pram.recognition.precision import labelled_points, query_labels
+    loc = Localizer.from_work(work)
+    ev = PramConfig().evaluation
+    points = labelled_points(work)
+    share = float(getattr(loc.recognizer.config, "train_label0_share", 0.0))
+    rule, truth, pred = [], [], []
+    for q in queries:
+        f, pose = q["features"], q["pose"]
+        xyz, lab = points.visible_from(q["scene"], pose.R, pose.t, ev.recognition_visibility_neighbors)
+        rule.append(query_labels(f.keypoints, xyz, lab, q["K"], pose.R, pose.t, f.image_size,
+                                 ev.recognition_radius_px))
+        truth.append(q["truth"])
+        prob = loc.recognizer.predict(f.keypoints, f.descriptors, f.image_size,
+                                      max_tokens=loc.cfg.recognition_max_keypoints)
+        pred.append(np.asarray(predicted_labels(prob, share)))
+    rule, truth, pred = map(np.concatenate, (rule, truth, pred))
+    same = rule == truth
+    return {"vs_rule": float(np.mean(pred == rule)), "vs_matched": float(np.mean(pred == truth)),
+            "rules_agree_share": float(np.mean(same)), "where_rules_agree": float(np.mean(pred[same] == rule[same])),
+            "where_rules_agree_labelled": float(np.mean((pred == rule)[same & (rule > 0)])),
+            "keypoints": int(len(rule))}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("work", type=Path)
@@ -185,6 +216,8 @@ def main() -> None:
     ap.add_argument("--queries", type=Path, nargs="*", default=[], help="dataset folders of the WORK's queries")
     ap.add_argument("--match-truth", action="store_true", help="compare the rule with matched labels (needs --queries)")
     ap.add_argument("--radii", type=float, nargs="+", default=[3, 4, 5, 6, 8])
+    ap.add_argument("--recognizer", action="store_true",
+                    help="with --match-truth: the recognizer's precision@1 against both labellings")
     args = ap.parse_args()
     from pram import PramError
     try:
@@ -218,6 +251,13 @@ def main() -> None:
             print("|---|---|---|---|")
             for r in rule_agreement(args.work, queries, args.neighbors, args.radii):
                 print(f"| {r['neighbors'] or 'all points'} | {r['radius']:g} | {r['agreement']:.3f} | {r['zero_share']:.3f} |")
+            if args.recognizer:
+                a = recognizer_agreement(args.work, queries)
+                print("\n| recognizer precision@1 against | value |\n|---|---|")
+                print(f"| the projection rule (pram evaluate) | {a['vs_rule']:.3f} |")
+                print(f"| the matched labels | {a['vs_matched']:.3f} |")
+                print(f"| both, on the {a['rules_agree_share']:.1%} of keypoints where they agree | "
+                      f"{a['where_rules_agree']:.3f} (labelled ones: {a['where_rules_agree_labelled']:.3f}) |")
 
 
 if __name__ == "__main__":

@@ -94,6 +94,19 @@ def tiny_work(tiny_scene, tmp_path_factory):
     return work
 
 
+def _evaluated_precision(work, queries) -> float:
+    """precision@1 as the evaluation computes it (recognition_precision per query, pooled)."""
+    from pram.config import PramConfig
+    from pram.localization import Localizer
+    from pram.recognition.precision import aggregate_precision, labelled_points, recognition_precision
+    loc, ev, pts = Localizer.from_work(work), PramConfig().evaluation, labelled_points(work)
+    res = [recognition_precision(loc.recognizer, pts, q["features"], q["K"], q["pose"].R, q["pose"].t,
+                                 radius_px=ev.recognition_radius_px,
+                                 visibility_neighbors=ev.recognition_visibility_neighbors,
+                                 max_tokens=loc.cfg.recognition_max_keypoints) for q in queries]
+    return aggregate_precision(res)["precision_at_1"]
+
+
 def test_labelling_checks_the_precision_labels_on_a_tiny_run(tiny_scene, tiny_work):
     labelling = _script("labelling")
     work = tiny_work
@@ -111,6 +124,11 @@ def test_labelling_checks_the_precision_labels_on_a_tiny_run(tiny_scene, tiny_wo
     # a wider radius labels more keypoints; with exact GT poses a tight one agrees better
     assert rows[1]["zero_share"] <= rows[0]["zero_share"]
     assert rows[0]["agreement"] > rows[1]["agreement"]
+    a = labelling.recognizer_agreement(work, queries)
+    assert a["keypoints"] == sum(len(q["truth"]) for q in queries)
+    assert all(0 <= a[k] <= 1 for k in ("vs_rule", "vs_matched", "rules_agree_share", "where_rules_agree"))
+    # the precision@1 against the projection rule is the one the evaluation reports
+    assert abs(a["vs_rule"] - _evaluated_precision(work, queries)) < 1e-9
 
     # benchmarks/misses.py on the same run: every query gets a cause or none, consistent with its error
     misses = _script("misses")
