@@ -12,8 +12,10 @@ same machine load: by the single-image Localizer (Algorithm 1 on every frame) an
   (every 2nd frame of 250-299, what a tracker sees); and a run with a cut (every 2nd frame of 150-199,
   then of 350-399: the camera jumps about 1.4 m to another part of the kitchen).
 - the demo room (WORK `--demo`, built on the generated scene in DEMO/scene): views rendered along a
-  smooth path at the mapping height (about 2 cm and 2 deg per frame), and a run with a cut (half the
-  path, then the same path turned 180 deg about the room centre, facing the opposite walls).
+  smooth path at the mapping height (about 2 cm and 2 deg per frame), a run with a cut (half the
+  path, then the same path turned 180 deg about the room centre, facing the opposite walls), the path
+  at 4x the speed (about 9 cm and 7 deg per frame: a fast camera or a low frame rate) and the path
+  with a hand-held camera's jitter (1 cm and 1 deg, independent per frame, on top of the motion).
 
 Recall is over all frames of a sequence (a lost frame is not recalled). Recovery after a cut: the
 first frame after it that the single-image localizer localizes within (25 cm, 2 deg) must be localized
@@ -131,19 +133,23 @@ def _look(scene_mod, centre_room, yaw_deg, pitch_deg, roll_deg) -> Pose:
     return Pose(R, -R @ C)
 
 
-def demo_path(num_frames: int, start_deg: float, span_deg: float) -> list[Pose]:
+def demo_path(num_frames: int, start_deg: float, span_deg: float, shake_m: float = 0.0, shake_deg: float = 0.0,
+              seed: int = 0) -> list[Pose]:
     """A smooth path between the mapping loop (radius ~0.9 m, looking outwards) and the room centre,
-    with a slowly varying height, heading, pitch and roll."""
+    with a slowly varying height, heading, pitch and roll; shake_m / shake_deg: a hand-held camera's
+    jitter, independent Gaussian offsets of every frame's position (m, per axis) and angles (deg)."""
     from pram.demo import scene as scene_mod
     c = np.array([scene_mod.ROOM_SIZE[0] / 2, scene_mod.ROOM_SIZE[1] / 2])
     poses = []
+    rng = np.random.default_rng(seed)
     for k in range(num_frames):
         s = k / max(num_frames - 1, 1)
         th = np.radians(start_deg + span_deg * s)
         r = 0.75 + 0.08 * np.sin(2 * np.pi * s)
         pos = np.array([*(c + r * np.array([np.cos(th), np.sin(th)])), 1.5 + 0.08 * np.sin(3 * np.pi * s)])
-        poses.append(_look(scene_mod, pos, np.degrees(th) + 8 * np.sin(2 * np.pi * s), -20 + 4 * np.sin(np.pi * s),
-                           1.5 * np.sin(4 * np.pi * s)))
+        dp, da = rng.normal(0.0, shake_m, 3), rng.normal(0.0, shake_deg, 3)
+        poses.append(_look(scene_mod, pos + dp, np.degrees(th) + 8 * np.sin(2 * np.pi * s) + da[0],
+                           -20 + 4 * np.sin(np.pi * s) + da[1], 1.5 * np.sin(4 * np.pi * s) + da[2]))
     return poses
 
 
@@ -173,11 +179,15 @@ def demo_sequences(demo_work: Path, num_frames: int) -> list[Sequence]:
     span = 1.7 * num_frames  # degrees of the loop: ~1.7 deg and ~2.2 cm per frame
     a = demo_path(num_frames, 15.0, span)
     b = demo_path(num_frames, 195.0, span)
-    fa, fb = frames("path_a", a), frames("path_b", b)
-    gt = {n: p for (n, _, _), p in zip(fa + fb, a + b)}
+    fast = demo_path(num_frames, 15.0, 4 * span)  # ~9 cm and ~7 deg per frame
+    shaky = demo_path(num_frames, 15.0, span, shake_m=0.01, shake_deg=1.0, seed=3)
+    fa, fb, ff, fs = frames("path_a", a), frames("path_b", b), frames("path_fast", fast), frames("path_shaky", shaky)
+    gt = {n: p for (n, _, _), p in zip(fa + fb + ff + fs, a + b + fast + shaky)}
     half = num_frames // 2
     return [Sequence(f"demo smooth path ({num_frames} frames)", fa, gt),
-            Sequence("demo cut (half a path -> the opposite side)", fa[:half] + fb[:num_frames - half], gt, cut=half)]
+            Sequence("demo cut (half a path -> the opposite side)", fa[:half] + fb[:num_frames - half], gt, cut=half),
+            Sequence("demo fast path (4x the speed)", ff, gt),
+            Sequence("demo hand-held path (1 cm, 1 deg of jitter per frame)", fs, gt)]
 
 
 # ----------------------------------------------------------------------------------------------

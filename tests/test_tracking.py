@@ -166,6 +166,25 @@ def test_cut_is_recovered_by_relocalization(wall):
         assert dt < 0.01 and dr < 0.1, (o.name, o.mode, dt, dr)
 
 
+def test_fast_camera_is_tracked_once_its_motion_is_known(wall):
+    """35 cm a frame moves the wall's points ~60 px, beyond the first radius (40 px) from the last pose:
+    the second frame is relocalized, and the motion between the two relocalized frames predicts the
+    third well enough to track from there on."""
+    m, rec, loc = wall
+    frames = sequence(m, rec, np.linspace(-3.0, 1.2, 13), seed=60)
+    tracker = Tracker(loc)
+    out = [tracker.track_features(f, CAM, f"f{i}") for i, (f, _, _) in enumerate(frames)]
+    modes = [o.mode for o in out]
+    assert modes[:3] == ["relocalized"] * 2 + ["tracked"], [(o.mode, o.reason) for o in out]
+    # from then on tracking never fails; Algorithm 1 runs only where an inlier check asks for it, and
+    # the frame after such a check is predicted from the motion again
+    assert all(o.mode == "tracked" or o.reason.startswith("tracked ") for o in out[2:]), [o.reason for o in out]
+    assert modes.count("tracked") >= 9
+    for o, (_, R, t) in zip(out, frames):
+        dt, dr = pose_error(o.R, o.t, R, t)
+        assert dt < 0.01 and dr < 0.1, (o.name, o.mode, dt, dr)
+
+
 def test_motion_check_refuses_a_jump(wall):
     """A pose far from the prediction is not accepted as tracked even with many inliers."""
     from pram.config import TrackerConfig
