@@ -307,14 +307,13 @@ class TrackerConfig:
     check_translation_m: float = 0.15
     check_rotation_deg: float = 5.0
     # A tracked pose farther than this from the prediction is a tracking failure, not motion; a
-    # relocalized frame farther than this from the frame before it followed a cut.
+    # relocalized frame farther than this from the relocalized frame before it followed a cut.
     max_translation_m: float = 0.5
     max_rotation_deg: float = 20.0
     # Predict with the motion between the two previous frames when the last was tracked from the one
-    # before, or relocalized not a cut (max_translation_m) after a relocalized frame, or relocalized by
-    # a check that agreed with its tracked pose (within check_translation_m / check_rotation_deg);
-    # otherwise, and with False, the last pose itself. A camera too fast for radius_px from the last
-    # pose (the demo room at 9 cm and 7 deg per frame) was relocalized on every frame before.
+    # before, or when both were relocalized and are not a cut apart (max_translation_m); otherwise,
+    # and with False, the last pose itself. A camera too fast for radius_px from the last pose (the
+    # demo room at 9 cm and 7 deg per frame) was relocalized on every frame without the second case.
     constant_velocity: bool = True
 
 

@@ -156,7 +156,7 @@ class Tracker:
                     state = (self._pending, list(self._history), self._last_pose, list(self._steps))
                     frame.mode, frame.R, frame.t, frame.num_inliers, frame.num_matches = "lost", None, None, 0, 0
                     t0 = time.perf_counter()
-                    self._relocalize(features, camera, frame, why, None if kept is None else kept[:2])
+                    self._relocalize(features, camera, frame, why)
                     tm["relocalization"] = (time.perf_counter() - t0) * 1000
                     if kept is not None and (frame.mode == "lost" or frame.num_inliers < kept[2]):
                         worse = "failed" if frame.mode == "lost" else f"gave {frame.num_inliers} inliers"
@@ -270,9 +270,7 @@ class Tracker:
         dominant = int(np.argmax(counts))
         return tuple(int(x) for x in np.union1d(seen, self.localizer.covisible.get(dominant, [dominant])))
 
-    def _relocalize(self, features: Features, camera: Camera, frame: TrackedFrame, why: str,
-                    tracked: tuple[np.ndarray, np.ndarray] | None = None) -> None:
-        """Algorithm 1 on the frame; tracked: the frame's tracked pose when a check sent it here."""
+    def _relocalize(self, features: Features, camera: Camera, frame: TrackedFrame, why: str) -> None:
         res = self.localizer.localize_features(features, camera)
         frame.relocalization = res
         if not res.success:
@@ -282,15 +280,11 @@ class Tracker:
         frame.mode, frame.R, frame.t = "relocalized", res.R, res.t
         frame.num_inliers, frame.num_matches, frame.landmark = res.num_inliers, res.num_matches, res.landmark
         frame.reason = why
-        # the motion into a relocalized frame is extrapolated when it is the camera's own: not across a
-        # cut, and from a tracked frame only when this frame's tracked pose agrees with Algorithm 1's
-        # (else the motion holds the correction of a drifted pose). A camera too fast for the radii
-        # from the last pose would otherwise be relocalized frame after frame, never tracked again.
-        cfg = self.cfg
-        own_motion = self._history and self._plausible_step(res.R, res.t) and (
-            self._last_relocalized or (tracked is not None and _within(
-                pose_error(res.R, res.t, *tracked), cfg.check_translation_m, cfg.check_rotation_deg)))
-        if not own_motion:
+        # the motion into a relocalized frame is extrapolated only between two relocalized frames (from
+        # a tracked frame it may hold the correction of a drifted pose) that are not a cut apart: a
+        # camera too fast for the radii from the last pose is relocalized frame after frame, and
+        # predicted from the last pose alone it would never be tracked again
+        if not (self._history and self._last_relocalized and self._plausible_step(res.R, res.t)):
             self._history = []
         self._accept(res.R, res.t, tuple(int(x) for x in self.localizer.covisible[res.landmark]), res.num_inliers,
                      relocalized=True)
@@ -298,8 +292,8 @@ class Tracker:
     def _plausible_step(self, R: np.ndarray, t: np.ndarray) -> bool:
         """Whether the motion from the last frame's pose to (R, t) is within what the tracker accepts
         as motion (TrackerConfig.max_translation_m / max_rotation_deg)."""
-        step = pose_error(np.asarray(R, np.float64), np.asarray(t, np.float64).reshape(3), *self._history[-1])
-        return _within(step, self.cfg.max_translation_m, self.cfg.max_rotation_deg)
+        dt, dr = pose_error(np.asarray(R, np.float64), np.asarray(t, np.float64).reshape(3), *self._history[-1])
+        return dt <= self.cfg.max_translation_m and dr <= self.cfg.max_rotation_deg
 
     def _accept(self, R: np.ndarray, t: np.ndarray, landmarks: tuple[int, ...], num_inliers: int,
                 inlier_points: np.ndarray | None = None, relocalized: bool = False) -> None:
@@ -316,10 +310,6 @@ class Tracker:
         if len(seeds) > n:  # evenly over the list (deterministic)
             seeds = seeds[np.linspace(0, len(seeds) - 1, n).round().astype(np.int64)]
         self._seed_points = seeds
-
-
-def _within(error: tuple[float, float], max_m: float, max_deg: float) -> bool:
-    return error[0] <= max_m and error[1] <= max_deg
 
 
 def tracking_stats(frames: list[TrackedFrame]) -> dict[str, Any]:
