@@ -79,6 +79,10 @@ def summarize(seq: Sequence, out: dict) -> dict:
             modes = [res[n].mode for n in names]
             for k in ("tracked", "relocalized", "lost"):
                 m[f"{k}_share"] = modes.count(k) / len(modes)
+            m["frames"] = {n: {"mode": res[n].mode, "inliers": int(res[n].num_inliers), "reason": res[n].reason}
+                           for n in names}
+        else:
+            m["frames"] = {n: {"inliers": int(res[n].num_inliers)} for n in names}
         m["errors"] = errs
         rows[method] = m
     if seq.cut is not None:
@@ -267,7 +271,8 @@ def main() -> None:
     ap.add_argument("--data7", default=str(ROOT.parent / "shared" / "data" / "7scenes-redkitchen-a"))
     ap.add_argument("--demo", default=None, help="WORK of `pram demo` (its scene in DEMO/scene)")
     ap.add_argument("--demo-frames", type=int, default=60)
-    ap.add_argument("--json", default=None, help="write every number (and per-frame errors) here")
+    ap.add_argument("--json", default=None,
+                    help="write every number here, and per frame the errors, inliers and the tracker's mode")
     ap.add_argument("--seeds", type=int, nargs="+", default=[None],
                     help="RANSAC seeds (LocalizerConfig.ransac.seed) to run everything with, one after the "
                          "other: the seed alone moves 7Scenes recall by a few frames (default: WORK's)")

@@ -423,6 +423,9 @@ def test_tracking_benchmark_table_and_recovery(wall):
     r = rows["recovery"]
     assert r["first_single_localized"] == "f5" and r["tracker_localizes_it"]
     assert r["tracker_mode_there"] == "relocalized"
+    per_frame = rows["tracker"]["frames"]  # the JSON's per-frame record
+    assert [per_frame[f"f{i}"]["mode"] for i in (0, 1, 5)] == ["relocalized", "tracked", "relocalized"]
+    assert all(v["inliers"] >= 64 for v in per_frame.values()) and rows["single"]["frames"]["f3"]["inliers"] >= 64
     md = bench.table([(seq.name, rows)])
     assert "| wall with a cut | 10 | single image | 1.00 |" in md and "80 / 20 / 0 %" in md
     # several seeds: one mean row per sequence; --tracker FIELD=VALUE sets TrackerConfig fields
