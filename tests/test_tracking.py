@@ -169,7 +169,7 @@ def test_cut_is_recovered_by_relocalization(wall):
 def test_fast_camera_is_tracked_once_its_motion_is_known(wall):
     """35 cm a frame moves the wall's points ~60 px, beyond the first radius (40 px) from the last pose:
     the second frame is relocalized, and the motion between the two relocalized frames predicts the
-    third well enough to track from there on."""
+    third well enough to track it, and the frames after it."""
     m, rec, loc = wall
     frames = sequence(m, rec, np.linspace(-3.0, 1.2, 13), seed=60)
     tracker = Tracker(loc)
@@ -181,7 +181,8 @@ def test_fast_camera_is_tracked_once_its_motion_is_known(wall):
     reasons = [(o.mode, o.reason) for o in out]
     for i in range(2, len(out)):
         if out[i].reason.startswith("tracking"):
-            assert out[i - 1].reason.startswith("tracked ") and out[i + 1:i + 2][0].mode == "tracked", reasons
+            assert out[i - 1].reason.startswith("tracked "), reasons
+            assert i + 1 == len(out) or out[i + 1].mode == "tracked", reasons
     assert modes.count("tracked") >= 8, reasons
     for o, (_, R, t) in zip(out, frames):
         dt, dr = pose_error(o.R, o.t, R, t)
