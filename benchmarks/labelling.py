@@ -184,22 +184,19 @@ def recognizer_agreement(work: Path, queries: list[dict]) -> dict[str, float]:
     against the projection labels, against the matched labels, and on the keypoints where they agree."""
     from pram.config import PramConfig
     from pram.localization.localizer import Localizer
-    from pram.recognition.model import predicted_labels
-    from pram.recognition.precision import labelled_points, query_labels
+    from pram.recognition.precision import labelled_points, labels_and_predictions
     loc = Localizer.from_work(work)
     ev = PramConfig().evaluation
     points = labelled_points(work)
-    share = float(getattr(loc.recognizer.config, "train_label0_share", 0.0))
     rule, truth, pred = [], [], []
     for q in queries:
-        f, pose = q["features"], q["pose"]
-        xyz, lab = points.visible_from(q["scene"], pose.R, pose.t, ev.recognition_visibility_neighbors)
-        rule.append(query_labels(f.keypoints, xyz, lab, q["K"], pose.R, pose.t, f.image_size,
-                                 ev.recognition_radius_px))
+        gt, p = labels_and_predictions(loc.recognizer, points, q["features"], q["K"], q["pose"].R, q["pose"].t,
+                                       q["scene"], radius_px=ev.recognition_radius_px,
+                                       visibility_neighbors=ev.recognition_visibility_neighbors,
+                                       max_tokens=loc.cfg.recognition_max_keypoints)
+        rule.append(gt)
         truth.append(q["truth"])
-        prob = loc.recognizer.predict(f.keypoints, f.descriptors, f.image_size,
-                                      max_tokens=loc.cfg.recognition_max_keypoints)
-        pred.append(np.asarray(predicted_labels(prob, share)))
+        pred.append(p)
     rule, truth, pred = map(np.concatenate, (rule, truth, pred))
     same = rule == truth
     return {"vs_rule": float(np.mean(pred == rule)), "vs_matched": float(np.mean(pred == truth)),

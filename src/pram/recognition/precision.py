@@ -154,13 +154,12 @@ def query_labels(keypoints: np.ndarray, xyz: np.ndarray, labels: np.ndarray, K: 
     return nearest_labels(uv[inside], lab[inside], keypoints, radius_px)
 
 
-def recognition_precision(model: Any, points: LabelledPoints | Any, query_features: Features, K: np.ndarray,
-                          R: np.ndarray, t: np.ndarray, scene: str | int | None = None,
-                          radius_px: float = 5.0, probabilities: np.ndarray | None = None,
-                          visibility_neighbors: int = 10, max_tokens: int | None = None) -> dict[str, Any]:
-    """Precision@1 of one query. points: LabelledPoints or a LandmarkMap; K, R, t: the query's GT
-    intrinsics and world->camera pose; probabilities: the model's output if already computed, else
-    the model's prediction with max_tokens (as the localizer's recognition_max_keypoints)."""
+def labels_and_predictions(model: Any, points: LabelledPoints | Any, query_features: Features, K: np.ndarray,
+                           R: np.ndarray, t: np.ndarray, scene: str | int | None = None,
+                           radius_px: float = 5.0, probabilities: np.ndarray | None = None,
+                           visibility_neighbors: int = 10, max_tokens: int | None = None
+                           ) -> tuple[np.ndarray, np.ndarray]:
+    """The GT label and the predicted label of every keypoint of one query (see recognition_precision)."""
     if not isinstance(points, LabelledPoints):
         points = LabelledPoints.from_map(points)
     xyz, lab = points.visible_from(scene, R, t, visibility_neighbors)
@@ -169,7 +168,19 @@ def recognition_precision(model: Any, points: LabelledPoints | Any, query_featur
     if probabilities is None:
         probabilities = model.predict(f.keypoints, f.descriptors, f.image_size, max_tokens=max_tokens)
     share = float(getattr(getattr(model, "config", None), "train_label0_share", 0.0))
-    pred = predicted_labels(probabilities, share) if len(gt) else np.zeros(0, np.int64)
+    pred = np.asarray(predicted_labels(probabilities, share)) if len(gt) else np.zeros(0, np.int64)
+    return gt, pred
+
+
+def recognition_precision(model: Any, points: LabelledPoints | Any, query_features: Features, K: np.ndarray,
+                          R: np.ndarray, t: np.ndarray, scene: str | int | None = None,
+                          radius_px: float = 5.0, probabilities: np.ndarray | None = None,
+                          visibility_neighbors: int = 10, max_tokens: int | None = None) -> dict[str, Any]:
+    """Precision@1 of one query. points: LabelledPoints or a LandmarkMap; K, R, t: the query's GT
+    intrinsics and world->camera pose; probabilities: the model's output if already computed, else
+    the model's prediction with max_tokens (as the localizer's recognition_max_keypoints)."""
+    gt, pred = labels_and_predictions(model, points, query_features, K, R, t, scene, radius_px, probabilities,
+                                      visibility_neighbors, max_tokens)
     ok = pred == gt
     lab_mask = gt > 0
     return {"keypoints": int(len(gt)), "labelled": int(lab_mask.sum()), "correct": int(ok.sum()),
