@@ -96,7 +96,7 @@ def run_group(group: list[Path], work: Path, max_minutes: float | None, features
 
 
 def table(rows: list[tuple[str, dict]]) -> str:
-    head = ("| dataset | method | recall 5cm/5° | 25cm/2° | 50cm/5° | median err | features | recog./retr. | matching "
+    head = ("| dataset | method | recall 1cm/1° | 2cm/2° | 5cm/5° | 25cm/2° | 50cm/5° | median err | features | recog./retr. | matching "
             "| pose | refine | total | map bytes | PRAM/HM map | PRAM/HM time | training |")
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for name, r in rows:
@@ -108,8 +108,9 @@ def table(rows: list[tuple[str, dict]]) -> str:
             ratio_t = f"{p['timing_ms']['total'] / h['timing_ms']['total']:.2f}" if label == "PRAM" else ""
             train = f"{m.get('training_s', 0) / 60:.1f} min" if label == "PRAM" else "-"
             lines.append(
-                f"| {name} | {label} | {rec['0.05m_5deg']:.2f} | {rec['0.25m_2deg']:.2f} | {rec['0.5m_5deg']:.2f} "
-                f"| {100 * m['median_translation_m']:.1f} cm, {m['median_rotation_deg']:.2f}° "
+                f"| {name} | {label} | {rec.get('0.01m_1deg', float('nan')):.2f} | {rec.get('0.02m_2deg', float('nan')):.2f} "
+                f"| {rec['0.05m_5deg']:.2f} | {rec['0.25m_2deg']:.2f} | {rec['0.5m_5deg']:.2f} "
+                f"| {100 * m['median_translation_m']:.2f} cm, {m['median_rotation_deg']:.2f}° "
                 f"| {t['features']:.0f} | {t['recognition']:.0f} | {t['matching']:.0f} | {t['pose']:.0f} "
                 f"| {t['refinement']:.0f} | {t['total']:.0f} | {m['map_bytes']:,} | {ratio_map} | {ratio_t} | {train} |")
     return "\n".join(lines)

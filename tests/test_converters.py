@@ -457,3 +457,123 @@ def test_detect_preset_untagged(tmp_path):
     assert detect_preset(tmp_path) is None
     (tmp_path / "pram.json").write_text('{"preset": "moon"}')
     assert detect_preset(tmp_path) is None
+
+
+# ---------------------------------------------------------------------------------------------
+# pseudo ground truth (--pgt)
+
+SHARED_KITCHEN = Path(__file__).resolve().parents[2] / "shared" / "data" / "7scenes-redkitchen-a"
+
+
+def pgt_line(name: str, R: np.ndarray, t: np.ndarray, f: float) -> str:
+    q = rotmat_to_qvec(R)
+    return f"{name} {' '.join(f'{v:.9f}' for v in q)} {' '.join(f'{v:.9f}' for v in t)} {f:g}\n"
+
+
+def test_7scenes_pgt_gives_poses_and_focal(tmp_path):
+    src = tmp_path / "7scenes"
+    kf = make_7scenes(src, "redkitchen", train=(1,), test=(2,), frames=3)
+    for n in kf:  # the pGT's frames need no KinectFusion pose files
+        (src / "redkitchen" / n.replace(".color.png", ".pose.txt")).unlink()
+    truth, lines = {}, {"train": "", "test": ""}
+    for i, n in enumerate(sorted(kf)):
+        R, t, f = random_rotation(), RNG.uniform(-2, 2, 3), 520.0 + i
+        truth[n] = (R, t, f)
+        lines["train" if n.startswith("seq-01") else "test"] += pgt_line(n, R, t, f)
+    pgt = tmp_path / "pgt"
+    pgt.mkdir()
+    for split, text in lines.items():
+        (pgt / f"redkitchen_{split}.txt").write_text(text)
+    out = tmp_path / "out"
+    prepare_dataset("7scenes", src, out, pgt=pgt)
+    ds = load_dataset(out / "redkitchen")
+    assert sorted(ds.mapping + ds.queries) == sorted(kf)
+    for n, (R, t, f) in truth.items():
+        np.testing.assert_allclose(ds.poses[n].R, R, atol=1e-7)
+        np.testing.assert_allclose(ds.poses[n].t, t, atol=1e-7)
+        np.testing.assert_allclose(ds.cameras[n].params, [f, f, 320, 240])
+        X = (R.T @ (np.array([0.1, -0.2, 3.0]) - t))  # 3 m in front of the pGT camera
+        np.testing.assert_allclose(project_converted(ds, n, X), [320 + f * 0.1 / 3, 240 - f * 0.2 / 3], atol=1e-6)
+    rec = json.loads((out / "redkitchen" / "pram.json").read_text())
+    assert rec["truth"] == "pgt" and len(rec["pgt"]) == 2
+    # one pGT file for every frame works the same
+    (pgt / "all.txt").write_text(lines["train"] + lines["test"])
+    prepare_dataset("7scenes", src, tmp_path / "out2", pgt=pgt / "all.txt")
+    assert load_dataset(tmp_path / "out2" / "redkitchen").poses.keys() == ds.poses.keys()
+
+
+def test_7scenes_pgt_errors_leave_nothing_behind(tmp_path):
+    src = tmp_path / "7scenes"
+    kf = make_7scenes(src, "chess", frames=2)
+    names = sorted(kf)
+    good = "".join(pgt_line(n, random_rotation(), np.zeros(3), 525.0) for n in names)
+    pgt = tmp_path / "chess.txt"
+    cases = {
+        "lacks a frame": ("".join(good.splitlines(True)[:-1]), f"no pseudo ground truth pose for frame {names[-1]}"),
+        "too few fields": (good + "seq-02/frame-000009.color.png 1 0 0 0 0 0\n", r"chess.txt:5: expected"),
+        "not a number": (good.replace(" 525", " f525", 1), r"chess.txt:1: .*not a number"),
+        "zero quaternion": (f"{names[0]} 0 0 0 0 1 2 3 525\n" + good, r"chess.txt:1: zero quaternion"),
+        "negative focal": (good.replace(" 525", " -525", 1), r"chess.txt:1: focal"),
+        "twice": (good + good.splitlines(True)[0], r"chess.txt:5: .*already given at .*chess.txt:1"),
+    }
+    for what, (text, msg) in cases.items():
+        pgt.write_text(text)
+        with pytest.raises(PramError, match=msg):
+            prepare_dataset("7scenes", src, tmp_path / "out", pgt=pgt)
+        assert not (tmp_path / "out").exists(), what
+    with pytest.raises(PramError, match="not found"):
+        prepare_dataset("7scenes", src, tmp_path / "out", pgt=tmp_path / "missing.txt")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(PramError, match="chess_train.txt"):
+        prepare_dataset("7scenes", src, tmp_path / "out", pgt=tmp_path / "empty")
+    pgt.write_text(good)
+    with pytest.raises(PramError, match="only"):
+        prepare_dataset("cambridge", src, tmp_path / "out", pgt=pgt)
+
+
+def test_12scenes_pgt_scales_focal_to_the_frame(tmp_path):
+    scene = tmp_path / "12scenes" / "apt1" / "kitchen"
+    kf = make_12scenes(scene, "sequence0 [frames=2]\n", invalid=())
+    pgt = tmp_path / "pgt"
+    pgt.mkdir()
+    truth = {n: (random_rotation(), RNG.uniform(-2, 2, 3)) for n in kf}
+    (pgt / "apt1_kitchen_test.txt").write_text("".join(pgt_line(n, R, t, 580.0) for n, (R, t) in truth.items()))
+    out = tmp_path / "out"
+    prepare_dataset("12scenes", tmp_path / "12scenes", out, pgt=pgt)
+    ds = load_dataset(out / "apt1-kitchen")
+    for n, (R, t) in truth.items():
+        np.testing.assert_allclose(ds.poses[n].R, R, atol=1e-7)
+        np.testing.assert_allclose(ds.cameras[n].params, [580 * 128 / 640, 580 * 128 / 640, 64, 48])
+    assert json.loads((out / "apt1-kitchen" / "pram.json").read_text())["truth"] == "pgt"
+
+
+@pytest.mark.skipif(not (SHARED_KITCHEN / "pgt" / "redkitchen_train.txt").is_file(),
+                    reason="needs ../shared/data/7scenes-redkitchen-a (its pgt/ file)")
+def test_7scenes_pgt_round_trip_on_the_shared_kitchen(tmp_path):
+    """The shared kitchen's pGT file through the converter gives the poses and cameras of its gt/ model."""
+    gt = load_dataset(SHARED_KITCHEN)
+    src = tmp_path / "7scenes" / "redkitchen"
+    frames = sorted(gt.mapping)[:6] + sorted(gt.queries)[:4]
+    names = {}
+    for i, n in enumerate(frames):  # seq-01 for mapping frames, seq-02 for queries: a raw 7-Scenes layout
+        seq = "seq-01" if n in gt.mapping else "seq-02"
+        raw = f"{seq}/{n.replace('.color.jpg', '.color.png')}"
+        names[raw] = n
+        (src / seq).mkdir(parents=True, exist_ok=True)
+        (src / raw).symlink_to(SHARED_KITCHEN / "images" / n)
+    (src / "TrainSplit.txt").write_text("sequence1\n")
+    (src / "TestSplit.txt").write_text("sequence2\n")
+    lines = {ln.split()[0]: ln for ln in (SHARED_KITCHEN / "pgt" / "redkitchen_train.txt").read_text().splitlines()}
+    pgt = tmp_path / "pgt"
+    pgt.mkdir()
+    for split, seq in (("train", "seq-01"), ("test", "seq-02")):
+        text = "".join(seq + lines["seq-01/" + n.split("/")[1]][len("seq-01"):] + "\n"
+                       for n in names if n.startswith(seq))
+        (pgt / f"redkitchen_{split}.txt").write_text(text)
+    prepare_dataset("7scenes", src.parent, tmp_path / "out", pgt=pgt)
+    ds = load_dataset(tmp_path / "out" / "redkitchen")
+    assert len(ds.mapping) == 6 and len(ds.queries) == 4
+    for raw, n in names.items():
+        np.testing.assert_allclose(ds.poses[raw].R, gt.poses[n].R, atol=1e-5)
+        np.testing.assert_allclose(ds.poses[raw].t, gt.poses[n].t, atol=1e-5)
+        np.testing.assert_allclose(ds.cameras[raw].params, gt.cameras[n].params, atol=1e-6)

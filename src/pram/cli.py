@@ -149,6 +149,8 @@ def print_metrics(m: dict) -> None:
         rows += [(f"time {k} (median)", f"{v:.0f} ms") for k, v in m["timing_ms"].items()]
     if "map_bytes" in m:
         rows.append(("map bytes", f"{m['map_bytes']:,}"))
+    if isinstance(m.get("gt"), str):
+        rows.append(("ground truth", m["gt"] + (f" ({m['gt_truth']})" if m.get("gt_truth") else "")))
     _print_table(rows, title=f"{m.get('method', 'pram')} results:")
 
 
@@ -208,6 +210,17 @@ def cmd_localize(args) -> int:
     return 0
 
 
+def gt_record(gt: Path) -> dict:
+    """METRICS.json's record of the ground truth it was measured against: the GT folder and, where the
+    dataset's pram.json says, where its poses came from (a pseudo GT file, KinectFusion, ...)."""
+    from .datasets.prepare import dataset_truth
+    rec = {"gt": str(gt.resolve())}
+    truth = dataset_truth(gt.resolve().parent)
+    if truth:
+        rec["gt_truth"] = truth
+    return rec
+
+
 def cmd_evaluate(args) -> int:
     from .evaluation import evaluate_pose_file
     from .io_utils import write_json
@@ -224,6 +237,7 @@ def cmd_evaluate(args) -> int:
     else:
         m = evaluate_pose_file(Path(args.poses), Path(args.gt), Path(args.queries))
     m["method"] = "pram"
+    m.update(gt_record(Path(args.gt)))
     if "alignment" in m:
         a = m["alignment"]
         _print_table([("mapping images aligned", f"{a['inliers']} inliers / {a['images']}"),
@@ -312,11 +326,13 @@ def cmd_track(args) -> int:
 
 
 def cmd_data_prepare(args) -> int:
-    from .datasets.prepare import prepare_dataset
+    from .datasets.prepare import dataset_truth, prepare_dataset
     out = prepare_dataset(args.kind, Path(args.src), Path(args.out), link_images=not args.copy,
-                          scenes=args.scenes, mapping_stride=args.mapping_stride, query_stride=args.query_stride)
+                          scenes=args.scenes, mapping_stride=args.mapping_stride, query_stride=args.query_stride,
+                          pgt=Path(args.pgt) if args.pgt else None)
     for p in out:
-        print(f"prepared {p}")
+        truth = dataset_truth(p)
+        print(f"prepared {p}" + (f" (poses: {truth})" if truth else ""))
     return 0
 
 
@@ -506,6 +522,10 @@ def build_parser() -> argparse.ArgumentParser:
     dp.add_argument("--scenes", nargs="+", default=None, help="convert only these scenes")
     dp.add_argument("--mapping-stride", type=_positive, default=1, help="keep every N-th mapping image")
     dp.add_argument("--query-stride", type=_positive, default=1, help="keep every N-th query")
+    dp.add_argument("--pgt", default=None, metavar="PATH",
+                    help="7scenes / 12scenes: poses and focal lengths from a pseudo ground truth file, or a folder "
+                         "of <scene>_train.txt / <scene>_test.txt (lines 'NAME qw qx qy qz tx ty tz f'); "
+                         "without it, the dataset's own poses")
     dp.set_defaults(func=cmd_data_prepare)
     dv = dsub.add_parser("from-video", help="a video -> a dataset of its sharp, distinct frames")
     dv.add_argument("video")

@@ -334,8 +334,10 @@ class BaselineConfig:
 
 @dataclass
 class EvalConfig:
-    # recall thresholds (metres, degrees), reported as METRICS.json's recall keys
-    thresholds: tuple[tuple[float, float], ...] = ((0.05, 5.0), (0.25, 2.0), (0.5, 5.0), (5.0, 10.0))
+    # recall thresholds (metres, degrees), reported as METRICS.json's recall keys. (2 cm, 2 deg) and
+    # (1 cm, 1 deg) tell methods apart on 7-Scenes' SfM pseudo GT, where (5 cm, 5 deg) is near 1.0 for all.
+    thresholds: tuple[tuple[float, float], ...] = ((0.01, 1.0), (0.02, 2.0), (0.05, 5.0), (0.25, 2.0),
+                                                   (0.5, 5.0), (5.0, 10.0))
     # A query keypoint takes the label of a map point projecting this close. Not the keypoint noise
     # alone: the query's GT pose and the map disagree too (7Scenes: matched keypoints lie a median
     # 4.0 px from their points' projections, against 1.9 px in the reference images). Against labels

@@ -114,7 +114,10 @@ def evaluate_results(results: dict[str, LocalizationResult], datasets: Sequence[
     queries = [ds.prefix + q for ds in datasets for q in ds.queries]
     est = {n: r.pose for n, r in results.items() if r.success}
     thresholds = (cfg or PramConfig()).evaluation.thresholds
-    return pose_metrics(pose_errors(est, gt, queries), thresholds)
+    metrics = pose_metrics(pose_errors(est, gt, queries), thresholds)
+    gts = [str((ds.root / "gt").resolve()) for ds in datasets]
+    metrics["gt"] = gts[0] if len(gts) == 1 else gts
+    return metrics
 
 
 def recognition_precision_on_queries(loc, results: dict[str, LocalizationResult],

@@ -28,13 +28,18 @@ CONVERTERS: dict[str, Callable[..., list[Path]]] = {
 KINDS = tuple(CONVERTERS)
 
 
+PGT_KINDS = ("7scenes", "12scenes")
+
+
 def prepare_dataset(kind: str, src: Path, out: Path, *, scenes: list[str] | None = None,
-                    link_images: bool = True, mapping_stride: int = 1, query_stride: int = 1) -> list[Path]:
+                    link_images: bool = True, mapping_stride: int = 1, query_stride: int = 1,
+                    pgt: Path | None = None) -> list[Path]:
     """Convert the benchmark `kind` found in SRC; returns the dataset folders written.
 
     7scenes, 12scenes, cambridge: OUT/<scene>/ per scene (`scenes` picks some); aachen: OUT itself.
     Images are symlinked (absolute targets) unless link_images=False, which copies them. The strides keep
-    every n-th mapping / query frame of each sequence (smaller CPU runs; not the benchmark protocol)."""
+    every n-th mapping / query frame of each sequence (smaller CPU runs; not the benchmark protocol).
+    `pgt` (7scenes, 12scenes): a pseudo ground truth file or folder that gives the poses and focal lengths."""
     if kind not in CONVERTERS:
         raise PramError(f"unknown benchmark {kind!r}; choose from {', '.join(KINDS)}")
     src, out = Path(src), Path(out)
@@ -42,8 +47,31 @@ def prepare_dataset(kind: str, src: Path, out: Path, *, scenes: list[str] | None
         raise PramError(f"source folder not found: {src}")
     if src.resolve() == out.resolve():
         raise PramError(f"the output folder must differ from the source: {out}")
+    extra = {}
+    if pgt is not None:
+        if kind not in PGT_KINDS:
+            raise PramError(f"--pgt applies to {' and '.join(PGT_KINDS)} only, not {kind}")
+        pgt = Path(pgt)
+        if not pgt.exists():
+            raise PramError(f"pseudo ground truth not found: {pgt}")
+        extra["pgt"] = pgt
     return CONVERTERS[kind](src, out, scenes=scenes, link_images=link_images,
-                            mapping_stride=mapping_stride, query_stride=query_stride)
+                            mapping_stride=mapping_stride, query_stride=query_stride, **extra)
+
+
+def dataset_truth(dataset_root: Path) -> str | None:
+    """Where a prepared dataset's GT poses came from, as its pram.json records it (None: not recorded)."""
+    marker = Path(dataset_root) / MARKER
+    if not marker.is_file():
+        return None
+    try:
+        rec = read_json(marker)
+    except (OSError, ValueError):
+        return None
+    truth = rec.get("truth") if isinstance(rec, dict) else None
+    if truth == "pgt" and rec.get("pgt"):
+        return "pgt: " + ", ".join(map(str, rec["pgt"]))
+    return truth
 
 
 def _read_preset(path: Path) -> str | None:

@@ -12,6 +12,11 @@ The published split (as used since Valentin et al. 2016 and by DSAC*): the frame
 (sequence0, frames start..end, or the first N frames when only [frames=N] is given) are the test set,
 every other frame is for mapping. info.txt and split.txt are looked for in the scene folder and in data/.
 Frames whose pose holds inf/NaN are skipped (mapping and queries alike).
+
+With a pseudo ground truth (`pgt=`, `--pgt PATH`: a file, or a folder with `<apt>_<room>_train.txt` /
+`_test.txt` as in the SfM pGT of Brachmann et al. 2021), every frame's pose and focal length come from
+it (the focal of the 640x480 frame, scaled by the frame's width / 640, principal point at the centre),
+and the .pose.txt files are not read.
 """
 from __future__ import annotations
 
@@ -24,6 +29,7 @@ import numpy as np
 
 from ... import PramError
 from ..layout import Camera, Pose
+from .pgt import PseudoGT, truth_record
 from .common import (image_size, pose_from_cam_to_world, read_matrix4, select_scenes, stride, write_group_marker,
                      write_prepared)
 
@@ -117,17 +123,25 @@ def _frame_index(name: str) -> int:
 
 
 def convert_scene(scene_dir: Path, out: Path, *, link_images: bool = True, mapping_stride: int = 1,
-                  query_stride: int = 1, name: str | None = None) -> Path:
+                  query_stride: int = 1, name: str | None = None, pgt: Path | None = None) -> Path:
     scene_dir = Path(scene_dir)
     data = scene_dir / "data"
     if not data.is_dir():
         raise PramError(f"missing 12-Scenes data/ folder in {scene_dir}")
     camera = read_info(_find_file(scene_dir, "info.txt"))
     test_ids = set(read_split(_find_file(scene_dir, "split.txt")))
+    name = name or scene_dir.name
+    truth = PseudoGT(pgt, name) if pgt is not None else None
     poses: dict[str, Pose] = {}
+    cameras: dict[str, Camera] = {}
     mapping, queries = [], []
     skipped = 0
     for img in sorted(data.glob("frame-*.color.jpg"), key=lambda p: _frame_index(p.name)):
+        if truth is not None:
+            e = truth.entry(img.name, f"data/{img.name}")
+            poses[img.name], cameras[img.name] = e.pose, truth.camera(e, camera.width, camera.height)
+            (queries if _frame_index(img.name) in test_ids else mapping).append(img.name)
+            continue
         pose_file = img.with_name(img.name.replace(".color.jpg", ".pose.txt"))
         if not pose_file.is_file():
             raise PramError(f"missing pose file for {img}: {pose_file}")
@@ -135,7 +149,7 @@ def convert_scene(scene_dir: Path, out: Path, *, link_images: bool = True, mappi
         if T is None:
             skipped += 1
             continue
-        poses[img.name] = pose_from_cam_to_world(T)
+        poses[img.name], cameras[img.name] = pose_from_cam_to_world(T), camera
         (queries if _frame_index(img.name) in test_ids else mapping).append(img.name)
     if not poses:
         raise PramError(f"no frame-*.color.jpg with a valid pose in {data}")
@@ -149,23 +163,25 @@ def convert_scene(scene_dir: Path, out: Path, *, link_images: bool = True, mappi
         logger.info("%s: skipped %d frames with invalid (inf/NaN) poses", scene_dir, skipped)
     mapping, queries = stride(mapping, mapping_stride), stride(queries, query_stride)
     poses = {n: poses[n] for n in mapping + queries}
-    name = name or scene_dir.name
+    truth_text = (f"Poses: world->camera, the {truth.describe()}; cameras: PINHOLE with each frame's pGT focal "
+                  "length" if truth is not None else f"Camera: {camera.line()} (info.txt). Poses: world->camera")
     readme = (f"# 12-Scenes {name}\n\nConverted by `pram data prepare 12scenes` from {scene_dir.resolve()}.\n"
               f"Queries: the first sequence of split.txt ({len(test_ids)} frames listed), mapping: the other "
               f"frames; {skipped} frames with invalid poses skipped.\n"
-              f"Camera: {camera.line()} (info.txt). Poses: world->camera. Units: metres.\n")
-    return write_prepared(out, cameras={n: camera for n in poses}, poses=poses, mapping=mapping, queries=queries,
+              f"{truth_text}. Units: metres.\n")
+    return write_prepared(out, cameras={n: cameras[n] for n in poses}, poses=poses, mapping=mapping, queries=queries,
                           sources={n: data / n for n in poses}, link=link_images, preset=PRESET,
                           source=scene_dir, readme=readme,
                           extra={"benchmark": "12scenes", "scene": name, "skipped_invalid_poses": skipped,
-                                 "mapping_stride": mapping_stride, "query_stride": query_stride})
+                                 "mapping_stride": mapping_stride, "query_stride": query_stride,
+                                 **truth_record(truth, "dataset")})
 
 
 def convert(src: Path, out: Path, *, scenes: Sequence[str] | None = None, link_images: bool = True,
-            mapping_stride: int = 1, query_stride: int = 1) -> list[Path]:
+            mapping_stride: int = 1, query_stride: int = 1, pgt: Path | None = None) -> list[Path]:
     src, out = Path(src), Path(out)
     found = select_scenes(find_scenes(src), scenes, "12-Scenes")
     done = [convert_scene(d, out / name, link_images=link_images, mapping_stride=mapping_stride,
-                          query_stride=query_stride, name=name) for name, d in found.items()]
+                          query_stride=query_stride, name=name, pgt=pgt) for name, d in found.items()]
     write_group_marker(out, PRESET, src, done)
     return done
