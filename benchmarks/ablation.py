@@ -125,7 +125,7 @@ def _median_error(m: dict) -> str:
 
 
 def table(rows: list[tuple[str, str, dict]]) -> str:
-    head = ("| switch | setting | recall 5cm/5° | 25cm/2° | 50cm/5° | median err | precision@1 | matching ms "
+    head = ("| switch | setting | recall 1cm/1° | 2cm/2° | 5cm/5° | 25cm/2° | 50cm/5° | median err | precision@1 | matching ms "
             "| refine ms | total ms | VRF points | map bytes | map/HM | training |")
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for group, label, m in rows:
@@ -136,7 +136,8 @@ def table(rows: list[tuple[str, str, dict]]) -> str:
         p = m.get("recognition_precision_at_1")
         train = f"{m['training_s'] / 60:.1f} min" if m.get("training_s") else "(default's)"
         lines.append(
-            f"| {group} | {label} | {rec['0.05m_5deg']:.2f} | {rec['0.25m_2deg']:.2f} | {rec['0.5m_5deg']:.2f} "
+            f"| {group} | {label} | {rec.get('0.01m_1deg', float('nan')):.2f} "
+            f"| {rec.get('0.02m_2deg', float('nan')):.2f} | {rec['0.05m_5deg']:.2f} | {rec['0.25m_2deg']:.2f} | {rec['0.5m_5deg']:.2f} "
             f"| {_median_error(m)} "
             f"| {'-' if p is None else f'{p:.2f}'} | {t['matching']:.0f} | {t['refinement']:.0f} | {t['total']:.0f} "
             f"| {m['points3d']:,} | {m['map_bytes']:,} | {100 * m['map_bytes'] / m['hierarchical_map_bytes']:.1f} % "

@@ -11,6 +11,12 @@ arguments: every dataset of ../shared/data, the Strecha scenes as one group. Pri
 (recall, median errors, time per stage, map bytes and the PRAM/HM ratio, training time) and writes it,
 with the command, machine and date, to --out; a PNG chart of accuracy vs time vs map size beside it.
 
+--query-blocks B: also localize every frame of the datasets' query blocks (frames numbered by the digits
+in their names, cut into blocks of B; a block that holds a listed query is a query block), from a list
+this script writes to WORK/query_blocks.txt; on 7scenes-redkitchen-a, B = 50 gives the 250 frames of the
+odd blocks, five times the listed queries and none a neighbour in time of a mapping frame. Both methods,
+the same map, reported as a row of their own.
+
 --reuse: a group whose WORK holds a finished map and recognizer (from an earlier run of this script)
 is not mapped and trained again: both methods localize and are evaluated again, side by side in this
 run, with the current code (the training columns are those of the run that trained the recognizer).
@@ -67,6 +73,63 @@ def relocalize_pram(datasets, work: Path) -> dict:
                     previous.get("training_s", 60 * train["train_minutes"]))
     metrics["reused_map_and_recognizer"] = True
     return metrics
+
+
+def frame_number(name: str) -> int | None:
+    import re
+    digits = re.findall(r"\d+", Path(name).name)
+    return int(digits[-1]) if digits else None
+
+
+def query_block_datasets(datasets, block: int, work: Path):
+    """The datasets with every GT frame of their query blocks as queries (see --query-blocks); the list is
+    written to WORK/query_blocks.txt (prefixed names) and WORK/query_blocks_with_intrinsics.txt."""
+    import dataclasses
+    out, lines, lines_k = [], [], []
+    for ds in datasets:
+        blocks = {frame_number(q) // block for q in ds.queries if frame_number(q) is not None}
+        mapping = set(ds.mapping)
+        frames = sorted((n for n in ds.poses if n not in mapping and n in ds.cameras
+                         and frame_number(n) is not None and frame_number(n) // block in blocks),
+                        key=lambda n: (frame_number(n), n))
+        out.append(dataclasses.replace(ds, queries=frames))
+        lines += [ds.prefix + n for n in frames]
+        lines_k += [f"{ds.prefix}{n} {ds.cameras[n].line()}" for n in frames]
+    (work / "query_blocks.txt").write_text("\n".join(lines) + "\n")
+    (work / "query_blocks_with_intrinsics.txt").write_text("\n".join(lines_k) + "\n")
+    return out
+
+
+def run_query_blocks(group: list[Path], work: Path, block: int) -> dict:
+    """PRAM and HM over every frame of the query blocks, on the group's finished map (WORK/compare.json's
+    "query_blocks"); the pose files of this run are WORK/poses_query_blocks*.txt."""
+    import json
+    import shutil
+    from pram.baseline.hierarchical import HierarchicalLocalizer
+    from pram.baseline.run import ensure_reference_map, evaluate_hierarchical
+    from pram.datasets.layout import load_datasets
+    from pram.pipeline import localize_and_evaluate
+    from pram.work import WorkDir
+    saved = json.loads((work / "compare.json").read_text())
+    if "query_blocks" in saved and saved["query_blocks"].get("block") == block:
+        return saved["query_blocks"]
+    datasets = query_block_datasets(load_datasets(group), block, work)
+    wd = WorkDir(work)
+    keep = {p: p.with_suffix(".listed.txt") for p in (wd.poses, wd.poses_hierarchical) if p.is_file()}
+    for p, k in keep.items():
+        shutil.copy2(p, k)
+    pram, _, _ = localize_and_evaluate(work, datasets, wd.config())
+    shutil.move(wd.poses, work / "poses_query_blocks.txt")
+    loc_cfg, _ = ensure_reference_map(datasets, work)
+    hm = evaluate_hierarchical(HierarchicalLocalizer.from_work(work, loc_cfg), datasets, work)
+    shutil.move(wd.poses_hierarchical, work / "poses_query_blocks_hierarchical.txt")
+    for p, k in keep.items():
+        shutil.move(k, p)
+    pram.update({"map_bytes": saved["pram"]["map_bytes"], "training_s": saved["pram"].get("training_s", 0)})
+    out = {"block": block, "num_frames": pram["num_queries"], "pram": pram, "hierarchical": hm}
+    saved["query_blocks"] = out
+    (work / "compare.json").write_text(json.dumps(saved, indent=1, default=str))
+    return out
 
 
 def run_group(group: list[Path], work: Path, max_minutes: float | None, features: str | None = None,
@@ -148,6 +211,8 @@ def main() -> None:
     ap.add_argument("--rerun", action="store_true", help="run groups again that have WORK/<group>/compare.json")
     ap.add_argument("--reuse", action="store_true",
                     help="localize again with a group's finished map and recognizer instead of rebuilding them")
+    ap.add_argument("--query-blocks", type=int, default=None, metavar="B",
+                    help="also every frame of the query blocks of B frames (7scenes-redkitchen-a: 50)")
     ap.add_argument("--out", default=None, help="markdown file to append the results to")
     args = ap.parse_args()
     groups = [[Path(x) for x in g.split("+")] for g in args.groups] if args.groups else default_groups()
@@ -155,8 +220,12 @@ def main() -> None:
     for g in groups:
         name = group_name(g)
         print(f"== {name}", flush=True)
-        rows.append((name, run_group(g, Path(args.work) / name.replace(" ", "_"), args.max_minutes, args.features,
-                                     args.rerun, args.max_steps, args.reuse)))
+        work = Path(args.work) / name.replace(" ", "_")
+        rows.append((name, run_group(g, work, args.max_minutes, args.features, args.rerun, args.max_steps,
+                                     args.reuse)))
+        if args.query_blocks:
+            qb = run_query_blocks(g, work, args.query_blocks)
+            rows.append((f"{name}, every frame of its query blocks ({qb['num_frames']})", qb))
     md = table(rows)
     print(md)
     if args.out:

@@ -85,13 +85,14 @@ def localize_side_by_side(work: Path, dataset: Path, map_paths: dict[str, Path],
 
 
 def table(stats: dict[str, dict], metrics: dict[str, dict]) -> str:
-    lines = ["| descriptors | map bytes | map / HM | stored descriptor bytes | recall 5cm,5° | recall 25cm,2° "
+    lines = ["| descriptors | map bytes | map / HM | stored descriptor bytes | recall 1cm,1° | 2cm,2° | 5cm,5° | 25cm,2° "
              "| localized | median inliers | median error |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for enc, st in stats.items():
         m = metrics[enc]
         lines.append(
             f"| {enc} | {st['map_bytes']:,} | {100 * st['ratio']:.2f} % | {st['descriptor_bytes']:,} "
+            f"| {m['recall'].get('0.01m_1deg', float('nan')):.3f} | {m['recall'].get('0.02m_2deg', float('nan')):.3f} "
             f"| {m['recall']['0.05m_5deg']:.3f} | {m['recall']['0.25m_2deg']:.3f} "
             f"| {m['num_localized']}/{m['num_queries']} | {m['median_inliers']:.0f} "
             f"| {100 * m['median_translation_m']:.1f} cm, {m['median_rotation_deg']:.2f}° |")

@@ -126,16 +126,17 @@ def run_child(work: Path, dataset: Path, max_queries: int | None, threads: int |
 
 def table(results: list[dict]) -> str:
     head = (["dataset", "WORK (descriptors)", "queries"] + [c for _, c in STAGE_COLUMNS]
-            + ["floor (extraction alone)", "total / floor", "recall 5cm,5°", "peak RSS (anon at end)"])
+            + ["floor (extraction alone)", "total / floor", "recall 1cm,1° / 2cm,2° / 5cm,5°", "peak RSS (anon at end)"])
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in results:
         m = r["median_ms"]
-        rec = r["recall"].get("0.05m_5deg")
+        rec = "/".join(f"{r['recall'][k]:.2f}" if k in r["recall"] else "-"
+                       for k in ("0.01m_1deg", "0.02m_2deg", "0.05m_5deg"))
         ratio = r["ratio_total_floor"]
         anon = r["rss_end_mb"].get("RssAnon", float("nan"))
         cells = ([r["dataset_name"], f"{Path(r['work']).name} ({r['descriptor_encoding']})",
                   f"{r['localized']}/{r['queries']}"] + [f"{m[k]:.0f}" for k, _ in STAGE_COLUMNS]
-                 + [f"{m['floor']:.0f}", f"{ratio:.2f}x" if ratio else "-", f"{rec:.2f}" if rec is not None else "-",
+                 + [f"{m['floor']:.0f}", f"{ratio:.2f}x" if ratio else "-", rec,
                     f"{r['peak_rss_mb']:.0f} MB ({anon:.0f})"])
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)

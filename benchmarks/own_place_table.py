@@ -15,8 +15,8 @@ def _load(p: Path) -> dict | None:
 
 def rows(root: Path) -> list[str]:
     out = [("| data | map | images registered | centre error after align (median / max) | "
-            "recall (5 cm, 5°) | recall (25 cm, 2°) | median error | map time per image | matching pairs |"),
-           "|---|---|---|---|---|---|---|---|---|"]
+            "recall (1 cm, 1°) | (2 cm, 2°) | (5 cm, 5°) | (25 cm, 2°) | median error | map time per image | matching pairs |"),
+           "|---|---|---|---|---|---|---|---|---|---|---|"]
     for sfm in sorted(root.glob("*_sfm")):
         name = sfm.name[:-4]
         for kind, work, metrics_file in (("SfM (no poses)", sfm, "metrics_aligned.json"),
@@ -30,8 +30,9 @@ def rows(root: Path) -> list[str]:
             if m and "alignment" in m:
                 a = m["alignment"]
                 align = f"{100 * a['median_centre_error']:.2f} / {100 * a['max_centre_error']:.2f} cm"
-            rec = (f"{m['recall']['0.05m_5deg']:.2f}", f"{m['recall']['0.25m_2deg']:.2f}",
-                   f"{100 * m['median_translation_m']:.2f} cm, {m['median_rotation_deg']:.2f}°") if m else ("-",) * 3
+            rec = (f"{m['recall'].get('0.01m_1deg', float('nan')):.2f} | {m['recall'].get('0.02m_2deg', float('nan')):.2f}"
+                   f" | {m['recall']['0.05m_5deg']:.2f}", f"{m['recall']['0.25m_2deg']:.2f}",
+                   f"{100 * m['median_translation_m']:.2f} cm, {m['median_rotation_deg']:.2f}°") if m else ("- | - | -", "-", "-")
             out.append(f"| {name} | {kind} | {scene['images_registered']} / {scene['images']} | {align} | "
                        f"{rec[0]} | {rec[1]} | {rec[2]} | {per_image:.2f} s | {scene['pairs']} |")
     return out

@@ -198,8 +198,8 @@ def demo_sequences(demo_work: Path, num_frames: int) -> list[Sequence]:
 
 
 def table(summaries: list[tuple[str, dict]]) -> str:
-    lines = ["| sequence | frames | method | recall 5 cm, 5° | recall 25 cm, 2° | median error | median ms / frame "
-             "| mean ms / frame | tracked / relocalized / lost |", "|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| sequence | frames | method | recall 1 cm, 1° | 2 cm, 2° | 5 cm, 5° | recall 25 cm, 2° | median error | median ms / frame "
+             "| mean ms / frame | tracked / relocalized / lost |", "|---|---|---|---|---|---|---|---|---|---|---|"]
     for name, rows in summaries:
         for meth in ("single", "tracker"):
             m = rows[meth]
@@ -210,7 +210,9 @@ def table(summaries: list[tuple[str, dict]]) -> str:
             err = (f"{100 * m['median_translation_m']:.1f} cm, {m['median_rotation_deg']:.2f}°"
                    if np.isfinite(m["median_translation_m"]) else "-")
             lines.append(f"| {name if meth == 'single' else ''} | {m['num_queries'] if meth == 'single' else ''} "
-                         f"| {'single image' if meth == 'single' else 'tracker'} | {m['recall']['0.05m_5deg']:.2f} "
+                         f"| {'single image' if meth == 'single' else 'tracker'} "
+                         f"| {m['recall'].get('0.01m_1deg', float('nan')):.2f} "
+                         f"| {m['recall'].get('0.02m_2deg', float('nan')):.2f} | {m['recall']['0.05m_5deg']:.2f} "
                          f"| {m['recall']['0.25m_2deg']:.2f} | {err} | {m['median_ms']:.0f}{ratio} "
                          f"| {m['mean_ms']:.0f}{mean_ratio} | {share} |")
     rec = [(n, r["recovery"]) for n, r in summaries if "recovery" in r]
