@@ -62,6 +62,92 @@ def _positive(text: str) -> int:
     return v
 
 
+# --set SECTION.KEY=VALUE ---------------------------------------------------------------------
+# Which configuration sections each command uses. map saves every section but the recognizer's into
+# WORK/datasets.json (later commands read it); the recognizer is shaped by `train` / `run` / `demo`.
+_PRAM_SECTIONS = ("features", "matcher", "pairs", "reconstruction", "sfm", "landmarks", "recognizer", "train",
+                  "localizer", "baseline", "evaluation")
+SET_SECTIONS: dict[str, tuple[str, ...]] = {
+    "map": tuple(s for s in _PRAM_SECTIONS if s != "recognizer"),
+    "run": _PRAM_SECTIONS,
+    "demo": _PRAM_SECTIONS,
+    "train": ("train", "recognizer"),
+    "localize": ("features", "matcher", "localizer"),
+    "track": ("features", "matcher", "localizer", "tracker"),
+    "evaluate": ("evaluation",),
+    "baseline": ("features", "matcher", "pairs", "reconstruction", "sfm", "baseline", "evaluation"),
+    "serve": ("features", "matcher", "localizer", "serve"),
+}
+# named options that set a configuration key: (argparse dest, option) -> section.key
+SET_SHORTHANDS: dict[tuple[str, str], str] = {
+    ("features", "--features"): "features.name", ("landmarks", "--landmarks"): "landmarks.num_landmarks",
+    ("descriptors", "--descriptors"): "landmarks.descriptor_encoding",
+    ("max_steps", "--max-steps"): "train.max_steps", ("max_minutes", "--max-minutes"): "train.max_minutes",
+    ("host", "--host"): "serve.host", ("port", "--port"): "serve.port", ("workers", "--workers"): "serve.workers",
+    ("queue", "--queue"): "serve.queue_size", ("max_upload_mb", "--max-upload-mb"): "serve.max_upload_mb",
+    ("max_pixels", "--max-pixels"): "serve.max_pixels", ("max_tracks", "--max-tracks"): "serve.max_tracks",
+}
+# recognizer keys pram fills itself
+_SET_BY_PRAM = {"recognizer.preset": "chosen by --preset",
+                **{f"recognizer.{k}": "filled at training time"
+                   for k in ("descriptor_dim", "num_classes", "train_label0_share")}}
+
+
+def _override_schema() -> dict[str, type]:
+    from .config import ServeConfig, TrackerConfig, config_sections
+    return {**config_sections(), "tracker": TrackerConfig, "serve": ServeConfig}
+
+
+def _overrides(args) -> dict[str, dict]:
+    """The command's --set values ({section: {key: value}}), checked before any work: known keys of the
+    sections the command uses, values of the keys' types, and no disagreement with a named option."""
+    if hasattr(args, "overrides"):
+        return args.overrides
+    items = getattr(args, "set", None) or []
+    over: dict[str, dict] = {}
+    if items:
+        from .config import override_keys, parse_overrides, parse_value
+        schema = _override_schema()
+        over = parse_overrides(items, schema)
+        allowed = SET_SECTIONS.get(args.command, ())
+        keys = override_keys(schema)
+        for item in items:
+            key = item.partition("=")[0].strip()
+            section = key.split(".")[0]
+            if section not in allowed:
+                where = "; the recognizer is shaped by pram train / run / demo" if section == "recognizer" else ""
+                raise PramError(f"--set {item}: pram {args.command} does not use the {section} section "
+                                f"(it takes {', '.join(allowed)}{where})")
+            if key in _SET_BY_PRAM:
+                raise PramError(f"--set {item}: {key} is {_SET_BY_PRAM[key]}")
+        for (dest, option), key in SET_SHORTHANDS.items():
+            flag = getattr(args, dest, None)
+            section, name = key.split(".")
+            if flag is None or name not in over.get(section, {}) or section not in allowed:
+                continue
+            try:
+                same = parse_value(str(flag), keys[key]) == over[section][name]
+            except ValueError:
+                continue  # the option's own check says what is wrong with it
+            if not same:
+                raise PramError(f"{option} {flag} and --set {key}={over[section][name]} disagree: give one of them")
+    args.overrides = over
+    return over
+
+
+def _pram_overrides(over: dict[str, dict]) -> dict[str, dict]:
+    """The PramConfig part of a command's --set values (not tracker / serve)."""
+    return {k: v for k, v in over.items() if k not in ("tracker", "serve")}
+
+
+def _work_config(work, over: dict[str, dict]):
+    """A WORK's own configuration (datasets.json) with the command's --set values on top; None without
+    --set (the callee then reads the WORK's own)."""
+    from .work import WorkDir
+    over = _pram_overrides(over)
+    return WorkDir(work).config().updated(over) if over else None
+
+
 def _config(args, datasets=None):
     """The job's configuration: the dataset preset, then the command line's overrides (parsed only here)."""
     from .config import PramConfig
@@ -82,7 +168,9 @@ def _config(args, datasets=None):
         over.setdefault("landmarks", {})["num_landmarks"] = v
     if getattr(args, "descriptors", None):
         over.setdefault("landmarks", {})["descriptor_encoding"] = args.descriptors
-    return cfg.updated(over) if over else cfg
+    cfg = cfg.updated(over) if over else cfg
+    sets = _pram_overrides(_overrides(args))  # after the named options (_overrides: the two agree)
+    return cfg.updated(sets) if sets else cfg
 
 
 def _print_table(rows: list[tuple[str, str]], title: str | None = None) -> None:
@@ -178,8 +266,10 @@ def cmd_train(args) -> int:
     from .work import WorkDir
     work = WorkDir(args.work)
     work.info()  # a WORK folder, before any work
+    over = _overrides(args)
     s = train_recognizer(Path(args.work), preset=args.preset, max_minutes=args.max_minutes,
-                         max_steps=args.max_steps, force=args.force, config=work.config().train)
+                         max_steps=args.max_steps, force=args.force, config=work.config().updated(over).train,
+                         model_overrides=over.get("recognizer"))
     _print_table([(k, str(v)) for k, v in s.items() if not isinstance(v, (dict, list))], title="training:")
     return 0
 
@@ -200,7 +290,7 @@ def cmd_localize(args) -> int:
         if size is not None and size != (int(cam.width), int(cam.height)):
             raise PramError(f"query {name}: intrinsics in {args.queries} are for {cam.width}x{cam.height}, "
                             f"the image is {size[0]}x{size[1]}")
-    run = localize_work(Path(args.work), items, Path(args.out))
+    run = localize_work(Path(args.work), items, Path(args.out), _work_config(args.work, _overrides(args)))
     unread = [n for n, r in run.results.items() if not r.success and r.reason and "image" in r.reason
               and ("not found" in r.reason or "cannot read" in r.reason)]
     if len(unread) == len(items):
@@ -231,11 +321,14 @@ def cmd_evaluate(args) -> int:
         if args.align and Path(args.align).is_dir():  # the WORK's files (its model, datasets.json, ...) too
             inputs += [p for p in Path(args.align).rglob("*") if p.is_file()]
         check_output_file(args.json, inputs, "--json")
+    from .config import PramConfig
+    ecfg = PramConfig().updated(_overrides(args)).evaluation  # the defaults and --set (no WORK's)
     if args.align:
         from .evaluation_align import evaluate_pose_file_aligned
-        m = evaluate_pose_file_aligned(Path(args.poses), Path(args.gt), Path(args.queries), Path(args.align))
+        m = evaluate_pose_file_aligned(Path(args.poses), Path(args.gt), Path(args.queries), Path(args.align),
+                                       thresholds=ecfg.thresholds, rotation_warn_deg=ecfg.align_rotation_warn_deg)
     else:
-        m = evaluate_pose_file(Path(args.poses), Path(args.gt), Path(args.queries))
+        m = evaluate_pose_file(Path(args.poses), Path(args.gt), Path(args.queries), thresholds=ecfg.thresholds)
     m["method"] = "pram"
     m.update(gt_record(Path(args.gt)))
     if "alignment" in m:
@@ -262,7 +355,8 @@ def cmd_run(args) -> int:
         check_output_file(args.json, work_inputs(args.out), "--json")
     datasets = load_datasets(args.datasets)
     m = run_pram(datasets, Path(args.out), _config(args, datasets), preset=args.preset,
-                 max_minutes=args.max_minutes, max_steps=args.max_steps, report=args.report, force=args.force)
+                 max_minutes=args.max_minutes, max_steps=args.max_steps, report=args.report, force=args.force,
+                 model_overrides=_overrides(args).get("recognizer"))
     if args.json:
         from .io_utils import write_json
         write_json(args.json, m)
@@ -276,7 +370,7 @@ def cmd_baseline(args) -> int:
     check_output_dir(args.out)
     if args.json:
         check_output_file(args.json, work_inputs(args.out), "--json")
-    m = run_baseline(args.datasets, Path(args.out), features=args.features)
+    m = run_baseline(args.datasets, Path(args.out), features=args.features, overrides=_overrides(args) or None)
     if args.json:
         from .io_utils import write_json
         write_json(args.json, m)
@@ -285,10 +379,15 @@ def cmd_baseline(args) -> int:
 
 
 def cmd_demo(args) -> int:
-    from .demo.run import run_demo
+    from .demo.run import demo_config, run_demo
     from .validation import check_map_target
     check_map_target(args.out, args.force)
-    m = run_demo(Path(args.out), seed=args.seed, max_minutes=args.max_minutes, force=args.force)
+    over = _overrides(args)
+    max_minutes = args.max_minutes
+    if max_minutes is None and "max_minutes" not in over.get("train", {}):
+        max_minutes = 8.0  # the demo's cap; --set train.max_minutes=M sets another
+    m = run_demo(Path(args.out), seed=args.seed, max_minutes=max_minutes, force=args.force,
+                 cfg=demo_config().updated(over), model_overrides=over.get("recognizer"))
     print_metrics(m)
     print(f"report: {Path(args.out) / 'report.html'}")
     return 0
@@ -316,7 +415,13 @@ def cmd_track(args) -> int:
             raise PramError("give --images DIR and --list ORDERED_LIST (or --video FILE)")
         frames = read_frame_list(Path(args.list), Path(args.images), camera)[::args.step][:args.max_frames]
         total = len(frames)
-    s = track_to_files(Path(args.work), frames, Path(args.out), args.json, total=total)
+    over = _overrides(args)
+    tracker_cfg = None
+    if "tracker" in over:
+        from .config import TrackerConfig, updated_section
+        tracker_cfg = updated_section(TrackerConfig(), over["tracker"], "tracker")
+    s = track_to_files(Path(args.work), frames, Path(args.out), args.json, total=total, cfg=tracker_cfg,
+                       config=_work_config(args.work, over))
     _print_table([("frames", str(s["num_frames"])),
                   ("tracked / relocalized / lost", f"{100 * s['tracked_share']:.0f} / "
                    f"{100 * s['relocalized_share']:.0f} / {100 * s['lost_share']:.0f} %"),
@@ -339,12 +444,23 @@ def cmd_data_prepare(args) -> int:
 def cmd_serve(args) -> int:
     from .config import ServeConfig
     from .service import serve
-    cfg = ServeConfig(host=args.host, port=args.port, workers=args.workers, queue_size=args.queue,
-                      max_upload_mb=args.max_upload_mb, max_pixels=args.max_pixels, max_tracks=args.max_tracks)
+    given = dict(host=args.host, port=args.port, workers=args.workers, queue_size=args.queue,
+                 max_upload_mb=args.max_upload_mb, max_pixels=args.max_pixels, max_tracks=args.max_tracks)
+    cfg = ServeConfig(**{k: v for k, v in given.items() if v is not None})
+    over = _overrides(args)
+    if "serve" in over:
+        from .config import updated_section
+        cfg = updated_section(cfg, over["serve"], "serve")
+    loader = None
+    if _pram_overrides(over):
+        def loader(work):  # each WORK's own configuration with --set on top, at load and at reload
+            from .localization import Localizer
+            return Localizer.from_work(work, _work_config(work, over))
 
     def ready(url, names):
         print(f"pram serve: {len(names)} map(s) ({', '.join(names)}) at {url}", flush=True)
-    serve(args.works, cfg, args.token_file, log_level="info" if args.verbose else "warning", on_ready=ready)
+    serve(args.works, cfg, args.token_file, log_level="info" if args.verbose else "warning", on_ready=ready,
+          loader=loader)
     return 0
 
 
@@ -382,6 +498,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-v", "--verbose", action="store_true", help="log progress details")
     p.add_argument("--debug", action="store_true", help="show tracebacks")
     sub = p.add_subparsers(dest="command", required=True)
+    from .config import OVERRIDE_SYNTAX
+
+    def set_option(sp, command):
+        sp.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                        help=f"a configuration value, repeatable ({OVERRIDE_SYNTAX}); sections: "
+                             f"{', '.join(SET_SECTIONS[command])}")
 
     def feats(sp):
         from .features import EXTRACTORS
@@ -418,6 +540,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="rebuild a WORK that holds a finished map (the old one is kept as map.h5.prev)")
     sp.add_argument("--descriptors", choices=["float16", "int8", "pq"], default=None,
                     help="how the map stores point descriptors (default: LandmarkConfig.descriptor_encoding)")
+    set_option(sp, "map")
     sp.set_defaults(func=cmd_map)
 
     sp = sub.add_parser("train", help="train the landmark recognizer of a map")
@@ -427,6 +550,7 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--force", action="store_true",
                     help="start afresh from a checkpoint of another preset and replace recognizer.pt even by "
                          "a worse model (the old ones are kept as *.prev)")
+    set_option(sp, "train")
     sp.set_defaults(func=cmd_train)
 
     sp = sub.add_parser("localize", help="localize query images")
@@ -434,6 +558,7 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--queries", required=True, help="list 'name MODEL W H params...'")
     sp.add_argument("--images", required=True)
     sp.add_argument("--out", required=True)
+    set_option(sp, "localize")
     sp.set_defaults(func=cmd_localize)
 
     sp = sub.add_parser("track", help="localize an ordered image sequence or a video frame to frame")
@@ -446,6 +571,7 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--json", default=None, help="STATS.json: shares of tracked/relocalized/lost frames, times")
     sp.add_argument("--step", type=_positive, default=1, help="use every N-th frame")
     sp.add_argument("--max-frames", type=_positive, default=None, help="stop after this many frames")
+    set_option(sp, "track")
     sp.set_defaults(func=cmd_track)
 
     sp = sub.add_parser("evaluate", help="compare a pose file with ground truth")
@@ -455,6 +581,7 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--json", default=None)
     sp.add_argument("--align", default=None, metavar="WORK",
                     help="first align WORK's map (SfM, any scale) to the GT by its mapping-image centres")
+    set_option(sp, "evaluate")
     sp.set_defaults(func=cmd_evaluate)
 
     sp = sub.add_parser("run", help="map + train + localize + evaluate")
@@ -468,6 +595,7 @@ def build_parser() -> argparse.ArgumentParser:
     train_limits(sp)
     sp.add_argument("--report", action="store_true", help="also write WORK/report.html")
     sp.add_argument("--force", action="store_true", help="rebuild a WORK that holds a finished map")
+    set_option(sp, "run")
     sp.set_defaults(func=cmd_run)
 
     sp = sub.add_parser("baseline", help="hierarchical baseline (retrieval + 2D-2D matching)")
@@ -475,31 +603,35 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--out", required=True)
     sp.add_argument("--json", default=None)
     feats(sp)
+    set_option(sp, "baseline")
     sp.set_defaults(func=cmd_baseline)
 
     sp = sub.add_parser("demo", help="self-contained demo on a generated scene")
     sp.add_argument("--out", default="pram-demo")
     sp.add_argument("--seed", type=int, default=0)
-    sp.add_argument("--max-minutes", type=_minutes, default=8.0,
-                    help="training time cap (the demo trains 1500 steps, about 2.5 min on 2 free cores)")
+    sp.add_argument("--max-minutes", type=_minutes, default=None,
+                    help="training time cap, 8 by default (the demo trains 1500 steps, about 2.5 min on 2 free cores)")
     sp.add_argument("--force", action="store_true", help="replace an earlier demo in --out")
+    set_option(sp, "demo")
     sp.set_defaults(func=cmd_demo)
 
     from .config import ServeConfig
     serve_defaults = ServeConfig()
     sp = sub.add_parser("serve", help="serve localization over HTTP (POST /v1/localize)")
     sp.add_argument("works", nargs="+", metavar="WORK")
-    sp.add_argument("--host", default=serve_defaults.host, help="default loopback only")
-    sp.add_argument("--port", type=int, default=serve_defaults.port)
+    sp.add_argument("--host", default=None, help=f"default {serve_defaults.host} (loopback only)")
+    sp.add_argument("--port", type=int, default=None, help=f"default {serve_defaults.port}")
     sp.add_argument("--token-file", default=None, help="require 'Authorization: Bearer <first line of F>'")
-    sp.add_argument("--workers", type=int, default=serve_defaults.workers,
+    sp.add_argument("--workers", type=int, default=None,
                     help="localization threads (default 0: one per core, at most 2)")
-    sp.add_argument("--queue", type=int, default=serve_defaults.queue_size,
-                    help="requests waiting for a worker; past it 503 with Retry-After")
-    sp.add_argument("--max-upload-mb", type=float, default=serve_defaults.max_upload_mb)
-    sp.add_argument("--max-pixels", type=int, default=serve_defaults.max_pixels)
-    sp.add_argument("--max-tracks", type=_positive, default=serve_defaults.max_tracks,
-                    help="streaming tracks (POST /v1/track) kept at once, least recently used out")
+    sp.add_argument("--queue", type=int, default=None,
+                    help=f"requests waiting for a worker; past it 503 with Retry-After (default {serve_defaults.queue_size})")
+    sp.add_argument("--max-upload-mb", type=float, default=None, help=f"default {serve_defaults.max_upload_mb:g}")
+    sp.add_argument("--max-pixels", type=int, default=None, help=f"default {serve_defaults.max_pixels:,}")
+    sp.add_argument("--max-tracks", type=_positive, default=None,
+                    help=f"streaming tracks (POST /v1/track) kept at once, least recently used out "
+                         f"(default {serve_defaults.max_tracks})")
+    set_option(sp, "serve")
     sp.set_defaults(func=cmd_serve)
 
     sp = sub.add_parser("query", help="localize one image with a running pram serve")
@@ -549,6 +681,7 @@ def main(argv: list[str] | None = None) -> int:
                         format="%(levelname)s %(name)s: %(message)s")
     try:
         install_signal_handlers()
+        _overrides(args)  # --set checked before any work
         code = int(args.func(args) or 0)
         sys.stdout.flush()  # here, so that a closed pipe is seen now and not at interpreter exit
         return code

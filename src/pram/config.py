@@ -6,8 +6,13 @@ was chosen instead. Per-dataset presets at the bottom override a few of them.
 from __future__ import annotations
 
 import dataclasses
+import difflib
+import json
+import math
+import types
+import typing
 from dataclasses import dataclass, field
-from typing import Any, Union
+from typing import Any, Sequence, Union
 
 from . import PramError
 
@@ -376,12 +381,30 @@ class PramConfig:
         return _dataclass_from_dict(cls, _migrated(d), "")
 
     def updated(self, overrides: dict[str, dict[str, Any]]) -> "PramConfig":
+        """A copy with `overrides` ({section: {key: value}}, as parse_overrides gives) applied; a nested
+        section (localizer.ransac) is merged key by key."""
         d = self.to_dict()
         for stage, values in overrides.items():
             if stage not in d:
                 raise PramError(f"unknown configuration section {stage!r} (known: {', '.join(d)})")
-            d[stage].update(values)
+            _merge(d[stage], values)
         return PramConfig.from_dict(d)
+
+
+def _merge(d: dict[str, Any], values: dict[str, Any]) -> dict[str, Any]:
+    for k, v in values.items():
+        if isinstance(v, dict) and isinstance(d.get(k), dict):
+            _merge(d[k], v)
+        else:
+            d[k] = v
+    return d
+
+
+def updated_section(obj: Any, values: dict[str, Any], section: str = "") -> Any:
+    """A copy of a configuration dataclass (TrackerConfig, ServeConfig, ...) with `values` applied as
+    PramConfig.updated applies one section: an unknown key is a PramError naming it."""
+    return _dataclass_from_dict(type(obj), _merge(dataclasses.asdict(obj), values),
+                                f"{section}." if section else "")
 
 
 def _dataclass_from_dict(cls: type, d: Any, where: str) -> Any:
@@ -468,3 +491,231 @@ def preset_config(name: str | None = None) -> PramConfig:
             raise PramError(f"unknown dataset preset {name!r}; choose from {', '.join(sorted(DATASET_PRESETS))}")
         cfg = cfg.updated(DATASET_PRESETS[name])
     return cfg
+
+
+# ---------------------------------------------------------------------------------------------
+# Command-line overrides: `--set SECTION.KEY=VALUE` (pram.cli, and the benchmarks)
+
+OVERRIDE_SYNTAX = ("SECTION.KEY=VALUE; VALUE as the key's type: 16, 0.5, true/false, none, text; "
+                   "a tuple 60,30,15; pairs 0.05,5;0.25,2; or JSON")
+
+
+def config_sections() -> dict[str, type]:
+    """PramConfig's sections: name -> dataclass."""
+    hints = typing.get_type_hints(PramConfig)
+    return {f.name: hints[f.name] for f in dataclasses.fields(PramConfig)}
+
+
+def override_keys(sections: dict[str, type] | None = None) -> dict[str, Any]:
+    """Every settable key as 'section.key' (nested: 'localizer.ransac.seed') -> its type."""
+    out: dict[str, Any] = {}
+
+    def walk(prefix: str, cls: type) -> None:
+        hints = typing.get_type_hints(cls)
+        for f in dataclasses.fields(cls):
+            tp = hints[f.name]
+            if dataclasses.is_dataclass(tp):
+                walk(f"{prefix}{f.name}.", tp)
+            else:
+                out[prefix + f.name] = tp
+    for name, cls in (sections or config_sections()).items():
+        walk(f"{name}.", cls)
+    return out
+
+
+def parse_overrides(items: Sequence[str], sections: dict[str, type] | None = None,
+                    option: str = "--set") -> dict[str, dict[str, Any]]:
+    """["localizer.num_candidates=5", "evaluation.thresholds=0.05,5;0.25,2"] -> {"localizer":
+    {"num_candidates": 5}, "evaluation": {"thresholds": ((0.05, 5.0), (0.25, 2.0))}}, every value parsed
+    to its field's type (parse_value). `sections` (name -> dataclass; default PramConfig's) are the
+    settable ones. An item that is not SECTION.KEY=VALUE, an unknown section or key (the message names
+    the closest keys) or a value of the wrong type is a one-line PramError. A key given twice: the last
+    wins. Nested keys (localizer.ransac.seed=1) give nested dicts, which PramConfig.updated merges."""
+    sections = sections or config_sections()
+    keys = override_keys(sections)
+    out: dict[str, dict[str, Any]] = {}
+    for item in items:
+        key, eq, text = item.partition("=")
+        key = key.strip()
+        if not eq or "." not in key or not key.split(".")[0] or not key.split(".")[-1]:
+            hint = _closest(key, keys)
+            raise PramError(f"{option} {item!r}: expected {OVERRIDE_SYNTAX.split(';')[0]}"
+                            + (f" (closest keys: {', '.join(hint)})" if hint else ""))
+        section, *path = key.split(".")
+        if section not in sections:
+            hint = _closest(key, keys)
+            raise PramError(f"{option} {item}: unknown configuration section {section!r} ("
+                            + (f"closest keys: {', '.join(hint)}" if hint else f"sections: {', '.join(sections)}")
+                            + ")")
+        if key not in keys:
+            cls = _nested_class(sections[section], path)
+            if cls is not None:  # a nested section itself: a JSON object of its keys
+                tp: Any = cls
+            else:
+                hint = _closest(key, keys)
+                known = [k for k in keys if k.startswith(section + ".")]
+                raise PramError(f"{option} {item}: unknown configuration key {key!r} ("
+                                + (f"closest: {', '.join(hint)}" if hint else
+                                   f"keys of {section}: {', '.join(k[len(section) + 1:] for k in known)}") + ")")
+        else:
+            tp = keys[key]
+        try:
+            value = parse_value(text, tp)
+        except ValueError as e:
+            detail = f" ({e})" if str(e) else ""
+            raise PramError(f"{option} {item}: {key} takes {type_description(tp)}, not {text!r}{detail}") from None
+        d = out.setdefault(section, {})
+        for p in path[:-1]:
+            d = d.setdefault(p, {})
+        d[path[-1]] = value
+    return out
+
+
+def _nested_class(cls: type, path: list[str]) -> type | None:
+    for p in path:
+        fields = {f.name for f in dataclasses.fields(cls)}
+        if p not in fields:
+            return None
+        cls = typing.get_type_hints(cls)[p]
+        if not dataclasses.is_dataclass(cls):
+            return None
+    return cls
+
+
+def _closest(key: str, keys: dict[str, Any]) -> list[str]:
+    """The known keys nearest to `key`: by the whole name, else by its last part ('num_candidate' ->
+    localizer.num_candidates)."""
+    hit = difflib.get_close_matches(key, list(keys), n=3, cutoff=0.6)
+    if not hit:
+        last = key.rsplit(".", 1)[-1]
+        by_last: dict[str, list[str]] = {}
+        for k in keys:
+            by_last.setdefault(k.rsplit(".", 1)[-1], []).append(k)
+        for name in difflib.get_close_matches(last, list(by_last), n=3, cutoff=0.7):
+            hit += by_last[name]
+    return hit[:3]
+
+
+_TRUE, _FALSE = {"true", "yes", "on", "1"}, {"false", "no", "off", "0"}
+
+
+def parse_value(text: str, tp: Any) -> Any:
+    """The command line's text of a value -> a value of type `tp` (a dataclass field's type). Text that
+    starts with [ { or " is read as JSON; otherwise: int / float as Python reads them, bool true/false
+    (yes/no, on/off, 1/0), None as none or null (only where the type allows None), str as given, a
+    tuple comma-separated (60,30,15) and a tuple of tuples ';'-separated (0.05,5;0.25,2). ValueError
+    when the value does not fit."""
+    s = text.strip()
+    if s[:1] in ("[", "{", '"'):
+        try:
+            decoded = json.loads(s)
+        except ValueError:
+            if not (tp is str or str in typing.get_args(tp)):
+                raise ValueError("not valid JSON") from None
+        else:
+            return _coerce(decoded, tp, from_text=False)
+    return _coerce(s, tp, from_text=True)
+
+
+def _number(kind: type, text: str) -> Any:
+    try:
+        return kind(text)
+    except ValueError:
+        raise ValueError("") from None
+
+
+def _coerce(v: Any, tp: Any, from_text: bool) -> Any:
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if origin is Union or origin is types.UnionType:
+        if type(None) in args and (v is None or (from_text and isinstance(v, str) and v.lower() in ("none", "null"))):
+            return None
+        for a in sorted((a for a in args if a is not type(None)), key=lambda a: a is str):  # str last
+            try:
+                return _coerce(v, a, from_text)
+            except ValueError:
+                pass
+        raise ValueError("")
+    if v is None:
+        raise ValueError("")
+    if tp is bool:
+        if isinstance(v, bool):
+            return v
+        if from_text and isinstance(v, str) and v.lower() in _TRUE | _FALSE:
+            return v.lower() in _TRUE
+        raise ValueError("")
+    if tp is int:
+        if isinstance(v, int) and not isinstance(v, bool):
+            return v
+        if from_text and isinstance(v, str):
+            return _number(int, v)
+        raise ValueError("")
+    if tp is float:
+        if isinstance(v, bool):
+            raise ValueError("")
+        if isinstance(v, (int, float)):
+            f = float(v)
+        elif from_text and isinstance(v, str):
+            f = _number(float, v)
+        else:
+            raise ValueError("")
+        if not math.isfinite(f):
+            raise ValueError("not finite")
+        return f
+    if tp is str:
+        if isinstance(v, str):
+            return v
+        raise ValueError("")
+    if origin is tuple:
+        if from_text and isinstance(v, str):
+            inner = args[0] if args else str
+            sep = ";" if typing.get_origin(inner) is tuple else ","
+            parts = [p.strip() for p in v.split(sep)] if v.strip() else []
+        elif isinstance(v, (list, tuple)):
+            parts = list(v)
+        else:
+            raise ValueError("")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_coerce(p, args[0], from_text) for p in parts)
+        if len(parts) != len(args):
+            raise ValueError(f"{len(args)} values, got {len(parts)}")
+        return tuple(_coerce(p, a, from_text) for p, a in zip(parts, args))
+    if dataclasses.is_dataclass(tp):
+        if not isinstance(v, dict):
+            raise ValueError("")
+        hints = typing.get_type_hints(tp)
+        names = [f.name for f in dataclasses.fields(tp)]
+        unknown = sorted(set(v) - set(names))
+        if unknown:
+            raise ValueError(f"no key {unknown[0]!r}; keys: {', '.join(names)}")
+        return {k: _coerce(x, hints[k], from_text) for k, x in v.items()}
+    raise ValueError("")
+
+
+def type_description(tp: Any) -> str:
+    """What a value of type `tp` looks like on the command line, for error messages."""
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if origin is Union or origin is types.UnionType:
+        names = [type_description(a) for a in args if a is not type(None)]
+        if type(None) in args:
+            names.append("none")
+        return " or ".join(names)
+    if tp is bool:
+        return "true or false"
+    if tp is int:
+        return "a whole number"
+    if tp is float:
+        return "a number"
+    if tp is str:
+        return "text"
+    if origin is tuple:
+        inner = args[0] if args else str
+        if typing.get_origin(inner) is tuple:
+            return (f"a tuple of {len(typing.get_args(inner))}-number tuples, ';' between them "
+                    "(e.g. 0.05,5;0.25,2) or a JSON list of lists")
+        if len(args) == 2 and args[1] is Ellipsis:
+            what = {int: "whole numbers", float: "numbers", str: "texts"}.get(inner, type_description(inner))
+            return f"{what} separated by commas (e.g. 60,30,15) or a JSON list"
+        return f"{len(args)} values separated by commas or a JSON list"
+    if dataclasses.is_dataclass(tp):
+        return f"a JSON object of {tp.__name__} keys (or set one: SECTION.KEY.SUBKEY=VALUE)"
+    return getattr(tp, "__name__", str(tp))

@@ -70,8 +70,9 @@ def load_gt_poses(gt_dir: Path | str) -> dict[str, Pose]:
 
 
 def evaluate_pose_file(poses_path: Path | str, gt_dir: Path | str, queries_path: Path | str,
-                       prefix: str = "") -> dict:
-    """`pram evaluate`: compare a pose file with GT. Names in the pose file may carry a scene prefix."""
+                       prefix: str = "", thresholds: Iterable[tuple[float, float]] | None = None) -> dict:
+    """`pram evaluate`: compare a pose file with GT. Names in the pose file may carry a scene prefix.
+    thresholds: the recall thresholds (metres, degrees); None: EvalConfig's."""
     est = read_poses(poses_path)
     gt = {prefix + k: v for k, v in load_gt_poses(gt_dir).items()}
     queries = [prefix + q for q in read_query_list(queries_path)]
@@ -80,4 +81,4 @@ def evaluate_pose_file(poses_path: Path | str, gt_dir: Path | str, queries_path:
         stripped = {k.split("/", 1)[-1]: v for k, v in est.items() if "/" in k}
         if any(q in stripped for q in queries):
             est = stripped
-    return pose_metrics(pose_errors(est, gt, queries))
+    return pose_metrics(pose_errors(est, gt, queries), thresholds)

@@ -167,12 +167,14 @@ def align_to_gt(work: Path | str, gt_dir: Path | str, threshold: float | None = 
 
 
 def evaluate_pose_file_aligned(poses_path: Path | str, gt_dir: Path | str, queries_path: Path | str,
-                               work: Path | str, thresholds=None, use_orientations: bool = False) -> dict:
+                               work: Path | str, thresholds=None, use_orientations: bool = False,
+                               rotation_warn_deg: float | None = None) -> dict:
     """`pram evaluate --align WORK`: METRICS.json's accuracy part after the alignment, with an
     `alignment` section (scale, inliers, median / max camera-centre error of the mapping images)."""
     from .config import EvalConfig
     sim, stats = align_to_gt(work, gt_dir, use_orientations=use_orientations)
-    if stats["median_rotation_error_deg"] > EvalConfig.align_rotation_warn_deg:
+    warn = EvalConfig.align_rotation_warn_deg if rotation_warn_deg is None else rotation_warn_deg
+    if stats["median_rotation_error_deg"] > warn:
         logger.warning("after the alignment the map's mapping cameras are turned a median %.1f deg (max %.1f) "
                        "from the GT's: the map and the GT disagree on more than their frame, and recall at "
                        "the degree thresholds measures that too (benchmarks/gt_consistency.py tells whether "

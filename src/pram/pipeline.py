@@ -184,9 +184,10 @@ def add_run_metrics(metrics: dict, results: dict, map_stats: dict, train_summary
 
 def run_pram(datasets: Sequence[PosedDataset] | Sequence[str | Path], work: Path | str, cfg: PramConfig | None = None,
              preset: str = "cpu", max_minutes: float | None = None, max_steps: int | None = None,
-             report: bool = False, force: bool = False) -> dict:
+             report: bool = False, force: bool = False, model_overrides: dict[str, Any] | None = None) -> dict:
     """`pram run`: map + train + localize + evaluate; writes WORK/metrics.json (and WORK/report.html).
-    A WORK that holds a finished map is only rebuilt with force (the old map kept as map.h5.prev)."""
+    A WORK that holds a finished map is only rebuilt with force (the old map kept as map.h5.prev).
+    model_overrides: recognizer settings over the preset's (train_recognizer)."""
     from .recognition.train import train_recognizer
     from .validation import check_map_target, keep_previous, validate_datasets
 
@@ -206,7 +207,7 @@ def run_pram(datasets: Sequence[PosedDataset] | Sequence[str | Path], work: Path
     t0 = time.perf_counter()
     train_cfg = cfg.train if max_steps is None else dataclasses.replace(cfg.train, max_steps=max_steps)
     train_summary = train_recognizer(work.root, preset=preset, max_minutes=max_minutes, config=train_cfg,
-                                     force=force)
+                                     force=force, model_overrides=model_overrides)
     t_train = time.perf_counter() - t0
     metrics, results, loc = localize_and_evaluate(work.root, datasets, cfg)
     add_run_metrics(metrics, results, map_summary["map_stats"], train_summary, cfg, t_map, t_train)

@@ -9,7 +9,7 @@ from typing import Sequence
 
 
 from .. import PramError
-from ..config import BaselineConfig, PramConfig
+from ..config import BaselineConfig, EvalConfig, PramConfig
 from ..datasets.layout import PosedDataset, load_datasets
 from ..io_utils import write_json
 from ..work import WorkDir
@@ -34,13 +34,17 @@ def reusable_work(work: Path, datasets: Sequence[PosedDataset], features: str | 
 
 
 def ensure_reference_map(datasets: Sequence[PosedDataset], work: Path, features: str | None = None,
-                         cfg: PramConfig | None = None) -> tuple[PramConfig, float]:
+                         cfg: PramConfig | None = None,
+                         overrides: dict[str, dict] | None = None) -> tuple[PramConfig, float]:
     """Reuse WORK's reference model when it matches, else build it (pram.mapping resumes). Returns the
     configuration to localize with (the map's features and matcher, cfg's baseline settings) and the
-    seconds spent building."""
+    seconds spent building. overrides ({section: {key: value}}, the command line's --set) apply on top
+    of both the configuration a model is built with and the one a reused model was built with."""
     from ..mapping import build_reference_models
     from ..pipeline import config_for
     work = Path(work)
+    overrides = overrides or {}
+    features = features or overrides.get("features", {}).get("name")
     wanted = features or (cfg.features.name if cfg is not None else None)
     t_build = 0.0
     if reusable_work(work, datasets, wanted):
@@ -49,7 +53,7 @@ def ensure_reference_map(datasets: Sequence[PosedDataset], work: Path, features:
         if WorkDir(work).map.is_file():  # rebuilding would orphan a finished PRAM map
             raise PramError(f"{work} holds a finished map of other datasets or features; the baseline "
                             "would replace its reference model: choose another --out")
-        build_cfg = cfg if cfg is not None else config_for(datasets)
+        build_cfg = (cfg if cfg is not None else config_for(datasets)).updated(overrides)
         if features:
             build_cfg = build_cfg.updated({"features": {"name": features}})
         t0 = time.perf_counter()
@@ -57,11 +61,14 @@ def ensure_reference_map(datasets: Sequence[PosedDataset], work: Path, features:
         t_build = time.perf_counter() - t0
     map_cfg = WorkDir(work).config()
     # the map's features and matcher; the baseline settings are the caller's (or today's defaults)
-    map_cfg = dataclasses.replace(map_cfg, baseline=cfg.baseline if cfg is not None else BaselineConfig())
-    return map_cfg, t_build
+    # (and its evaluation settings: recall thresholds as today's, not as the WORK's were)
+    map_cfg = dataclasses.replace(map_cfg, baseline=cfg.baseline if cfg is not None else BaselineConfig(),
+                                  evaluation=cfg.evaluation if cfg is not None else EvalConfig())
+    return map_cfg.updated(overrides), t_build
 
 
-def evaluate_hierarchical(loc: HierarchicalLocalizer, datasets: Sequence[PosedDataset], work: Path) -> dict:
+def evaluate_hierarchical(loc: HierarchicalLocalizer, datasets: Sequence[PosedDataset], work: Path,
+                          cfg: PramConfig | None = None) -> dict:
     """Localize every query of the datasets, write WORK/poses_hierarchical.txt, return METRICS.json."""
     from ..pipeline import evaluate_results, localize_items, query_items
     items = query_items(datasets)
@@ -69,7 +76,7 @@ def evaluate_hierarchical(loc: HierarchicalLocalizer, datasets: Sequence[PosedDa
         raise PramError("the datasets list no queries to localize")
     run = localize_items(loc, items, WorkDir(work).poses_hierarchical)
     results = run.results
-    metrics = evaluate_results(results, datasets)
+    metrics = evaluate_results(results, datasets, cfg)
     mb = loc.map_bytes()
     K, D = loc.index.centers.shape
     metrics.update({
@@ -90,17 +97,17 @@ def evaluate_hierarchical(loc: HierarchicalLocalizer, datasets: Sequence[PosedDa
 
 
 def run_baseline(dataset_args: Sequence[str | Path], work: Path, features: str | None = None,
-                 cfg: PramConfig | None = None) -> dict:
+                 cfg: PramConfig | None = None, overrides: dict[str, dict] | None = None) -> dict:
     """`pram baseline DATASET... --out WORK`: reference model (reused when WORK has it), retrieval index,
     localize every query with the hierarchical method. Writes WORK/poses_hierarchical.txt and
     WORK/metrics_hierarchical.json; returns the METRICS.json dict (method "hierarchical")."""
     datasets = load_datasets(dataset_args)
     work = Path(work)
     t0 = time.perf_counter()
-    loc_cfg, t_build = ensure_reference_map(datasets, work, features, cfg)
+    loc_cfg, t_build = ensure_reference_map(datasets, work, features, cfg, overrides)
     loc = HierarchicalLocalizer.from_work(work, loc_cfg)
     t_map = time.perf_counter() - t0
-    metrics = evaluate_hierarchical(loc, datasets, work)
+    metrics = evaluate_hierarchical(loc, datasets, work, loc_cfg)
     metrics["map_build_s"] = t_build
     metrics["setup_s"] = t_map - t_build  # load the map, build or load the retrieval index
     metrics["training_s"] = float(loc.index.build_s)  # HM "trains" only its vocabulary

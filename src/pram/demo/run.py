@@ -20,8 +20,10 @@ def demo_config() -> PramConfig:
     })
 
 
-def run_demo(out: Path, seed: int = 0, max_minutes: float = 8.0, num_mapping: int = 30,
-             num_queries: int = 15, force: bool = False) -> dict:
+def run_demo(out: Path, seed: int = 0, max_minutes: float | None = 8.0, num_mapping: int = 30,
+             num_queries: int = 15, force: bool = False, cfg: PramConfig | None = None,
+             model_overrides: dict | None = None) -> dict:
+    """cfg: the configuration (default demo_config()); max_minutes None: cfg.train.max_minutes."""
     from ..pipeline import run_pram
     from ..validation import check_map_target
     out = Path(out)
@@ -29,8 +31,8 @@ def run_demo(out: Path, seed: int = 0, max_minutes: float = 8.0, num_mapping: in
     t0 = time.perf_counter()
     scene = generate_scene(out / "scene", seed=seed, num_mapping=num_mapping, num_queries=num_queries)
     logger.info("scene generated in %.1f s", time.perf_counter() - t0)
-    metrics = run_pram([scene], out, preset="cpu", max_minutes=max_minutes, report=True, cfg=demo_config(),
-                       force=force)
+    metrics = run_pram([scene], out, preset="cpu", max_minutes=max_minutes, report=True, cfg=cfg or demo_config(),
+                       force=force, model_overrides=model_overrides)
     metrics["demo_total_s"] = time.perf_counter() - t0
     from ..io_utils import write_json
     write_json(out / "metrics.json", metrics)

@@ -101,9 +101,10 @@ def _decode(cap, first: np.ndarray, camera: Camera, step: int, max_frames: int |
 
 
 def track_to_files(work: Path | str, frames, out: Path | str, stats_path: Path | str | None = None,
-                   total: int | None = None, cfg=None) -> dict:
+                   total: int | None = None, cfg=None, config=None) -> dict:
     """Track the frames with WORK's map, write the poses of the localized frames (POSES.txt) and, with
-    stats_path, the statistics (tracking_stats). Returns the statistics."""
+    stats_path, the statistics (tracking_stats). Returns the statistics. cfg: the TrackerConfig;
+    config: the PramConfig of the localizer (None: the WORK's own)."""
     from ..io_utils import write_json
     from ..posefile import write_poses
     from ..work import WorkDir
@@ -112,7 +113,7 @@ def track_to_files(work: Path | str, frames, out: Path | str, stats_path: Path |
     work = WorkDir(work)
     if not work.map.is_file():
         raise PramError(f"no map in {work.root} (expected {work.map}): run `pram map` and `pram train` first")
-    tracker = Tracker(Localizer.from_work(work.root), cfg)
+    tracker = Tracker(Localizer.from_work(work.root, config), cfg)
     result = tracker.track_sequence(frames, total=total)
     stats = tracking_stats(result)
     write_poses(out, {f.name: Pose(f.R, np.asarray(f.t, np.float64).reshape(3)) for f in result if f.success})

@@ -118,10 +118,13 @@ class MapRegistry:
         self.default = maps[0].name
         self._swap = threading.Lock()
         self._reloading = threading.Lock()  # one reload at a time: two would load twice for nothing
+        self.loader: Callable | None = None  # what reload uses when given none (load's loader)
 
     @classmethod
     def load(cls, works: Sequence[Path | str], loader: Callable | None = None) -> "MapRegistry":
-        return cls([load_served_map(n, w, loader) for n, w in zip(map_names(works), works)])
+        registry = cls([load_served_map(n, w, loader) for n, w in zip(map_names(works), works)])
+        registry.loader = loader
+        return registry
 
     def names(self) -> list[str]:
         return list(self._maps)
@@ -142,7 +145,7 @@ class MapRegistry:
         keep the old one."""
         old = self.get(name)
         with self._reloading:
-            new = load_served_map(old.name, old.work, loader)
+            new = load_served_map(old.name, old.work, loader or self.loader)
             new.generation = old.generation + 1
             with self._swap:
                 self._maps[old.name] = new

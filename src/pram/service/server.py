@@ -60,8 +60,10 @@ def bind(host: str, port: int) -> socket.socket:
 
 
 def serve(works: Sequence[Path | str], cfg: ServeConfig, token_file: Path | str | None = None,
-          sock: socket.socket | None = None, log_level: str = "warning", on_ready=None) -> None:
-    """Load every WORK, then serve until SIGTERM / SIGINT (in-flight requests finish first)."""
+          sock: socket.socket | None = None, log_level: str = "warning", on_ready=None,
+          loader=None) -> None:
+    """Load every WORK, then serve until SIGTERM / SIGINT (in-flight requests finish first). loader(work)
+    -> Localizer (default Localizer.from_work: the WORK's own configuration), for loads and reloads."""
     import uvicorn
 
     from .app import create_app
@@ -72,7 +74,7 @@ def serve(works: Sequence[Path | str], cfg: ServeConfig, token_file: Path | str 
     if cfg.max_upload_mb <= 0 or cfg.max_pixels <= 0:
         raise PramError("--max-upload-mb and --max-pixels must be positive")
     token = read_token(token_file)
-    maps = MapRegistry.load(works)  # before listening: /healthz answers 200 from the first request
+    maps = MapRegistry.load(works, loader)  # before listening: /healthz answers 200 from the first request
     if sock is None:
         sock = bind(cfg.host, cfg.port)
     host, port = sock.getsockname()[:2]
