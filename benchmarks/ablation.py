@@ -70,7 +70,7 @@ def evaluate_work(work: Path, datasets, cfg, precision: bool = True) -> dict:
     stats = json.loads((work / "map_stats.json").read_text())
     metrics["map_bytes"] = int(stats["map_bytes"])
     metrics["hierarchical_map_bytes"] = int(stats["hierarchical_map_bytes"])
-    metrics["points3d"] = int(stats["points3d_kept"])  # in the VRFs (the map also keeps the pruned ones)
+    metrics["points3d_kept"] = int(stats["points3d_kept"])  # in the VRFs (the map also stores the pruned ones)
     return metrics
 
 
@@ -105,7 +105,7 @@ def run_row(group: str, overrides: dict, datasets, base: Path, work: Path, max_m
             m["training_s"] = 60 * json.loads(summary.read_text())["train_minutes"]
             return m
         m = run_pram(datasets, work, cfg, max_minutes=max_minutes)
-        m["points3d"] = m["map"]["points3d"]
+        m["points3d_kept"] = m["map"]["points3d_kept"]
         return m
     if group in ("clustering", "pruning", "descriptors"):
         t_train = landmark_variant(base, work, cfg, max_minutes)
@@ -126,7 +126,7 @@ def _median_error(m: dict) -> str:
 
 def table(rows: list[tuple[str, str, dict]]) -> str:
     head = ("| switch | setting | recall 5cm/5° | 25cm/2° | 50cm/5° | median err | precision@1 | matching ms "
-            "| refine ms | total ms | VRF points | map bytes | map/HM | training |")
+            "| refine ms | total ms | points kept | map bytes | map/HM | training |")
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for group, label, m in rows:
         if "error" in m:
@@ -139,7 +139,7 @@ def table(rows: list[tuple[str, str, dict]]) -> str:
             f"| {group} | {label} | {rec['0.05m_5deg']:.2f} | {rec['0.25m_2deg']:.2f} | {rec['0.5m_5deg']:.2f} "
             f"| {_median_error(m)} "
             f"| {'-' if p is None else f'{p:.2f}'} | {t['matching']:.0f} | {t['refinement']:.0f} | {t['total']:.0f} "
-            f"| {m['points3d']:,} | {m['map_bytes']:,} | {100 * m['map_bytes'] / m['hierarchical_map_bytes']:.1f} % "
+            f"| {m['points3d_kept']:,} | {m['map_bytes']:,} | {100 * m['map_bytes'] / m['hierarchical_map_bytes']:.1f} % "
             f"| {train} |")
     return "\n".join(lines)
 

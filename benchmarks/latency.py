@@ -101,7 +101,7 @@ def measure(work: Path, dataset: Path, max_queries: int | None = None, threads: 
         "ratio_median_per_query": float(np.median([r["total"] / r["floor"] for r in rows])) if rows else None,
         "load_s": load_s, "peak_rss_mb": peak_rss_mb(), "rss_before_load_mb": rss_start,
         "rss_after_load_mb": rss_loaded, "rss_end_mb": rss_parts_mb(), "torch_threads": torch.get_num_threads(),
-        "map_points": loc.map.num_points, "descriptor_encoding": getattr(loc.map, "descriptor_encoding", "float16"),
+        "points3d_stored": loc.map.num_points, "points3d_kept": loc.map.num_points_kept, "descriptor_encoding": getattr(loc.map, "descriptor_encoding", "float16"),
         "per_query": rows,
     }
 

@@ -105,19 +105,6 @@ def analyse_query(loc, points, ds, q: str, scene: str | None, seen_keypoints: in
     return row
 
 
-def parse_overrides(items: list[str]) -> dict[str, dict]:
-    """["localizer.min_inliers=32", ...] -> {"localizer": {"min_inliers": 32}} (values as JSON, else text)."""
-    out: dict[str, dict] = {}
-    for item in items:
-        key, _, value = item.partition("=")
-        section, _, name = key.partition(".")
-        try:
-            out.setdefault(section, {})[name] = json.loads(value)
-        except ValueError:
-            out.setdefault(section, {})[name] = value
-    return out
-
-
 def analyse(work: Path, dataset_args: list[str], seen_keypoints: int = 32, correct_px: float = 10.0,
             overrides: dict[str, dict] | None = None) -> dict:
     from tqdm import tqdm
@@ -160,12 +147,19 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("datasets", nargs="+")
     p.add_argument("--seen-keypoints", type=int, default=32)
     p.add_argument("--correct-px", type=float, default=10.0)
-    p.add_argument("--set", nargs="*", default=[], metavar="SECTION.KEY=VALUE",
-                   help="configuration overrides, e.g. localizer.covisible_verification_ratio=0")
+    p.add_argument("--set", action="extend", nargs="+", default=[], metavar="SECTION.KEY=VALUE",
+                   help="configuration overrides as `pram ... --set` reads them (pram.config.parse_overrides), "
+                        "e.g. localizer.covisible_verification_ratio=0")
     p.add_argument("--out", type=Path, default=None, help="also write the table here (markdown)")
     p.add_argument("--json", type=Path, default=None, help="per-query rows")
     args = p.parse_args(argv)
-    result = analyse(args.work, args.datasets, args.seen_keypoints, args.correct_px, parse_overrides(args.set))
+    from pram import PramError
+    from pram.config import parse_overrides
+    try:
+        overrides = parse_overrides(args.set)
+    except PramError as e:
+        p.error(str(e))
+    result = analyse(args.work, args.datasets, args.seen_keypoints, args.correct_px, overrides)
     text = table(result)
     print(text)
     if args.out:

@@ -227,17 +227,15 @@ def table(summaries: list[tuple[str, dict]]) -> str:
 
 
 def tracker_config(assignments: list[str]):
-    import ast
-    import dataclasses
-
-    from pram.config import TrackerConfig
-    fields = {}
-    for a in assignments:
-        key, _, value = a.partition("=")
-        if key not in {f.name for f in dataclasses.fields(TrackerConfig)}:
-            raise SystemExit(f"--tracker {a}: TrackerConfig has no field {key!r}")
-        fields[key] = ast.literal_eval(value)
-    return TrackerConfig(**fields)
+    """--tracker FIELD=VALUE... -> TrackerConfig, each value parsed as `pram track --set tracker.FIELD=VALUE`
+    parses it (pram.config.parse_overrides)."""
+    from pram import PramError
+    from pram.config import TrackerConfig, parse_overrides, updated_section
+    try:
+        over = parse_overrides([f"tracker.{a}" for a in assignments], {"tracker": TrackerConfig}, option="--tracker")
+        return updated_section(TrackerConfig(), over.get("tracker", {}), "tracker")
+    except PramError as e:
+        raise SystemExit(f"tracking.py: error: {e}") from None
 
 
 def seed_means(summaries: list[tuple[str, dict]], seeds: list[int]) -> list[tuple[str, dict]]:

@@ -164,7 +164,10 @@ def test_wrong_version_and_damage(tmp_path):
 def test_stats():
     m = make_map(np.random.default_rng(4))
     s = map_summary(m)
-    assert s["landmarks"] == 5 and s["vrfs"] == 5 and s["points3d"] == 300
+    assert s["landmarks"] == 5 and s["vrfs"] == 5 and s["points3d_stored"] == 300 == s["points3d_kept"]
+    m.point_in_vrf = np.arange(m.num_points) % 3 > 0  # a third pruned, kept for the refinement
+    s = map_summary(m)
+    assert s["points3d_stored"] == 300 and s["points3d_kept"] == 200 == m.num_points_kept
     h = hierarchical_map_bytes(num_keypoints=3000, num_observations=1000, num_points=200, num_images=10,
                                descriptor_dim=64)
     assert h["keypoints"] == 3000 * 4  # every reference keypoint, registered or not

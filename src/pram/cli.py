@@ -191,7 +191,7 @@ def print_map_summary(summary: dict) -> None:
             ("method", s["method"]),
             ("images registered", f"{s['images_registered']} / {s['images']}"),
             ("image pairs", str(s["pairs"])),
-            ("3D points", str(s["points3d"])),
+            ("3D points reconstructed", str(s["points3d"])),
             ("mean track length", f"{s['mean_track_length']:.2f}"),
             ("mean reprojection error", f"{s['mean_reprojection_error_px']:.2f} px"),
         ], title=f"reference model {scene}:")
@@ -210,9 +210,11 @@ def print_map_summary(summary: dict) -> None:
     st = summary.get("map_stats")
     if st:
         rows = [("landmarks", str(st["landmarks"])), ("VRFs", str(st["vrfs"])),
-                ("3D points (reconstructed / filtered / in VRFs / stored)",
-                 f"{st['points3d_reconstructed']} / {st['points3d_filtered']} / {st['points3d_kept']} / "
-                 f"{st.get('points3d_stored', st['points3d_kept'])}"),
+                ("3D points reconstructed", f"{st['points3d_reconstructed']:,}"),
+                ("3D points filtered", f"{st['points3d_filtered']:,} (through the covariance filter)"),
+                ("3D points kept", f"{st['points3d_kept']:,} (in the VRFs: landmark-wise matching)"),
+                ("3D points stored", f"{st.get('points3d_stored', st['points3d_kept']):,} (map.h5: the kept ones "
+                                     "and the pruned ones the refinement uses)"),
                 ("pruned from the VRFs", f"{100 * st.get('pruned_share', 0):.1f} % of the filtered points"),
                 ("VRF observes (min over landmarks)", f"{100 * st.get('vrf_coverage_kept_min', 0):.0f} % of its points"),
                 ("map bytes", f"{st['map_bytes']:,}"),
@@ -235,6 +237,13 @@ def print_metrics(m: dict) -> None:
         rows.append(("recognition precision@1", f"{100 * m['recognition_precision_at_1']:.1f} %"))
     if "timing_ms" in m:
         rows += [(f"time {k} (median)", f"{v:.0f} ms") for k, v in m["timing_ms"].items()]
+    counts = m.get("map") if isinstance(m.get("map"), dict) else {}
+    if counts.get("landmarks"):
+        rows.append(("landmarks", str(counts["landmarks"])))
+    for name, key in (("3D points kept", "points3d_kept"), ("3D points stored", "points3d_stored"),
+                      ("3D points reconstructed", "points3d_reconstructed")):
+        if key in counts:
+            rows.append((name, f"{counts[key]:,}"))
     if "map_bytes" in m:
         rows.append(("map bytes", f"{m['map_bytes']:,}"))
     if isinstance(m.get("gt"), str):

@@ -90,7 +90,14 @@ class LandmarkMap:
 
     @property
     def num_points(self) -> int:
+        """Points stored in map.h5 (map_stats points3d_stored): the kept ones and, with
+        LandmarkConfig.keep_pruned_for_refinement, the pruned ones the refinement projects too."""
         return len(self.xyz)
+
+    @property
+    def num_points_kept(self) -> int:
+        """Points kept for landmark-wise matching, in their landmark's VRF (map_stats points3d_kept)."""
+        return self.num_points if self.point_in_vrf is None else int(np.count_nonzero(self.point_in_vrf))
 
     def landmark_points(self, label: int) -> np.ndarray:
         """Indices of the points of landmark `label` (1-based)."""
@@ -311,9 +318,10 @@ def load_map(path: Path | str) -> LandmarkMap:
 
 
 def map_summary(m: LandmarkMap) -> dict:
-    """Counts of a map: landmarks, VRFs, points, points per landmark."""
+    """Counts of a map: landmarks, VRFs, points kept (in the VRFs) and stored, stored points per landmark."""
     per = np.bincount(m.point_landmark, minlength=m.num_landmarks + 1)[1:]
-    return {"landmarks": m.num_landmarks, "vrfs": int(len(m.vrf_qvec)), "points3d": m.num_points,
+    return {"landmarks": m.num_landmarks, "vrfs": int(len(m.vrf_qvec)), "points3d_kept": m.num_points_kept,
+            "points3d_stored": m.num_points,
             "descriptor_dim": m.descriptor_dim, "descriptor_encoding": m.descriptor_encoding,
             "scenes": len(m.scene_names),
             "points_per_landmark_min": int(per.min()) if len(per) else 0,

@@ -39,7 +39,8 @@ def metrics_table(m: dict) -> str:
              for k, v in m["recall"].items()]
     if m.get("recognition_precision_at_1") is not None:
         rows.append(("recognition precision@1", f"{100 * m['recognition_precision_at_1']:.1f} %"))
-    rows.append(("map", f"{m['map']['landmarks']} landmarks, {m['map']['points3d']:,} points, {m['map']['vrfs']} VRFs"))
+    rows.append(("map", f"{m['map']['landmarks']} landmarks, {m['map']['vrfs']} VRFs"))
+    rows += map_point_rows(m["map"])
     rows.append(("map bytes", f"{m['map_bytes']:,}"))
     if m.get("hierarchical_map_bytes"):
         rows.append(("hierarchical map bytes (same images)",
@@ -49,6 +50,21 @@ def metrics_table(m: dict) -> str:
         rows.append(("recognizer training", f"{m['training_s'] / 60:.1f} min"))
     body = "".join(f"<tr><th>{html.escape(k)}</th><td>{html.escape(v)}</td></tr>" for k, v in rows)
     return f"<table class='metrics'>{body}</table>"
+
+
+def map_point_rows(counts: dict) -> list[tuple[str, str]]:
+    """The point counts of METRICS.json's `map`, each named for what it counts (map_stats.json's words)."""
+    rows = []
+    if "points3d_kept" in counts:
+        rows.append(("points kept (landmark-wise matching, in the VRFs)", f"{counts['points3d_kept']:,}"))
+    if "points3d_stored" in counts:
+        rows.append(("points stored (map.h5: the kept ones and the pruned ones the refinement uses)",
+                     f"{counts['points3d_stored']:,}"))
+    if "points3d_reconstructed" in counts:
+        rows.append(("points reconstructed (the reference model)", f"{counts['points3d_reconstructed']:,}"))
+    if "points3d" in counts and not rows:  # METRICS.json of an earlier version: the kept points
+        rows.append(("points kept (landmark-wise matching, in the VRFs)", f"{counts['points3d']:,}"))
+    return rows
 
 
 def timing_chart(m: dict) -> str:
@@ -193,8 +209,9 @@ def write_report(work: Path, datasets: Sequence[PosedDataset], results: dict, me
 &middot; {metrics['num_queries']} queries</p>
 <h2>Results</h2>{metrics_table(metrics)}
 <h2>Time per stage</h2>{timing_chart(metrics)}
-<h2>Landmark map</h2><p>3D points coloured by landmark; each landmark's virtual reference frame is drawn as a
-small camera. Drag to rotate.</p>{fig3d}
+<h2>Landmark map</h2><p>The points stored in the map ({loc.map.num_points:,}: the {loc.map.num_points_kept:,} kept
+for landmark-wise matching and the pruned ones the refinement uses), coloured by landmark; each landmark's
+virtual reference frame is drawn as a small camera. Drag to rotate.</p>{fig3d}
 <h2>Queries</h2><div class="queries">{''.join(parts)}</div>
 <h2>Error distribution</h2>{error_chart(list(errors.values()))}
 </body></html>"""

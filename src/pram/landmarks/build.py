@@ -255,8 +255,9 @@ def build_landmark_map(models: dict[str, pycolmap.Reconstruction], features_path
         for scene in scenes:
             results.append(build_scene(scene, models[scene], ff, cfg))
             r = results[-1]
-            logger.info("scene %s: %d points, %d filtered, %d kept, %d landmarks (up: %s)", scene, len(r.sd.xyz),
-                        len(r.fidx), len(r.kidx), r.num_landmarks, r.up_method)
+            logger.info("scene %s: %d points reconstructed, %d filtered, %d kept, %d stored, %d landmarks (up: %s)",
+                        scene, len(r.sd.xyz), len(r.fidx), len(r.kidx), int(np.count_nonzero(r.stored)),
+                        r.num_landmarks, r.up_method)
         # a hierarchical map keeps every keypoint of a reference image, not only those with a 3D point
         all_keypoints = sum(int(_feature_group(ff, n, scene)["keypoints"].shape[0])
                             for scene, r in zip(scenes, results) for n in r.sd.image_names)

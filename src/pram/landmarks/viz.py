@@ -83,7 +83,7 @@ def landmark_figure(m: LandmarkMap, max_points: int = _MAX_POINTS):
         lo, hi = np.percentile(xyz, [2, 98], axis=0)
         depth = 0.05 * float(np.linalg.norm(hi - lo))
         fig.add_trace(go.Scatter3d(
-            x=xyz[:, 0], y=xyz[:, 1], z=xyz[:, 2], mode="markers", name=f"{scene}: points",
+            x=xyz[:, 0], y=xyz[:, 1], z=xyz[:, 2], mode="markers", name=f"{scene}: points stored",
             marker=dict(size=1.6, color=[_hex(colors[l - 1]) for l in lab]),
             text=[f"landmark {l}" for l in lab], hoverinfo="text"))
         scene_of_trace.append(s)
@@ -104,7 +104,8 @@ def landmark_figure(m: LandmarkMap, max_points: int = _MAX_POINTS):
         for k, ts in enumerate(scene_of_trace):
             fig.data[k].visible = ts == 0
     fig.update_layout(
-        title=f"pram landmark map: {m.num_landmarks} landmarks, {m.num_points} points, {len(m.scene_names)} scene(s)",
+        title=f"pram landmark map: {m.num_landmarks} landmarks, {m.num_points_kept:,} points kept (landmark-wise "
+              f"matching), {m.num_points:,} stored (refinement), {len(m.scene_names)} scene(s)",
         scene=dict(aspectmode="data"), margin=dict(l=0, r=0, t=40, b=0), legend=dict(itemsizing="constant"),
         updatemenus=[dict(buttons=buttons, direction="down", x=0.0, y=1.0)] if buttons else [])
     return fig
@@ -127,7 +128,9 @@ def write_topdown_png(path: Path | str, m: LandmarkMap, ups: Sequence[np.ndarray
         if removed is not None and len(removed[s]):
             r = np.asarray(removed[s])[_subsample(len(removed[s]), max_points)] @ B.T
             ax.scatter(r[:, 0], r[:, 1], s=1, c="0.8", linewidths=0, label="pruned")
-        pts = np.nonzero(m.landmark_scene[m.point_landmark - 1] == s)[0]
+        in_scene = m.landmark_scene[m.point_landmark - 1] == s
+        kept = in_scene if m.point_in_vrf is None else in_scene & np.asarray(m.point_in_vrf, bool)
+        pts = np.nonzero(kept)[0]  # the pruned ones the map stores for the refinement are in the grey
         pts = pts[_subsample(len(pts), max_points)]
         xy = m.xyz[pts] @ B.T
         ax.scatter(xy[:, 0], xy[:, 1], s=2, c=colors[m.point_landmark[pts] - 1], linewidths=0)
@@ -144,8 +147,9 @@ def write_topdown_png(path: Path | str, m: LandmarkMap, ups: Sequence[np.ndarray
                 ax.text(*np.median(xy[sel], axis=0), str(l), fontsize=9, weight="bold", ha="center",
                         bbox=dict(boxstyle="round,pad=0.15", fc="white", alpha=0.7, lw=0))
         ax.set_aspect("equal")
-        ax.set_title(f"{scene}: {len(labels)} landmarks, {int(np.sum(m.landmark_scene[m.point_landmark - 1] == s))}"
-                     " points (triangles: VRFs)")
+        pruned = f", {len(removed[s]):,} pruned (grey)" if removed is not None else ""
+        ax.set_title(f"{scene}: {len(labels)} landmarks, {int(kept.sum()):,} points kept{pruned}, "
+                     f"{int(in_scene.sum()):,} stored (triangles: VRFs)")
         ax.set_xlabel("ground axis 1")
         ax.set_ylabel("ground axis 2")
     fig.tight_layout()
