@@ -517,3 +517,62 @@ def test_baseline_never_rebuilds_a_finished_pram_work(capsys, trained_work, scen
     code, _, err = run_cli(capsys, "baseline", scene, "--out", trained_work, "--features", "xfeat")
     one_line_error(code, err, "finished map")
     assert digests(trained_work) == before
+
+
+# ---------------------------------------------------------------------------------------------
+# --set on a WORK: on top of its datasets.json for one command; `pram map` saves it
+
+
+def test_set_takes_effect_on_localize_and_track_and_is_not_saved(capsys, trained_work, scene, tmp_path):
+    before = digests(trained_work)
+    base = ["--queries", scene / "queries_with_intrinsics.txt", "--images", scene / "images"]
+    code, out, err = run_cli(capsys, "localize", trained_work, *base, "--out", tmp_path / "a.txt",
+                             "--set", "localizer.min_inliers=1")
+    assert code == 0 and re.search(r"localized [1-3] / 3", out), out + err  # the recognizer is a 30-step one
+    code, out, err = run_cli(capsys, "localize", trained_work, *base, "--out", tmp_path / "b.txt",
+                             "--set", "localizer.min_inliers=100000")
+    assert code == 0 and "localized 0 / 3" in out, out + err
+    code, out, err = run_cli(capsys, "track", trained_work, "--images", scene / "images", "--list",
+                             scene / "queries_with_intrinsics.txt", "--out", tmp_path / "t.txt",
+                             "--set", "tracker.passes=2", "--set", "localizer.min_inliers=100000")
+    assert code == 0 and "0 poses" in out, out + err
+    code, out, err = run_cli(capsys, "track", trained_work, "--images", scene / "images", "--list",
+                             scene / "queries_with_intrinsics.txt", "--out", tmp_path / "t.txt",
+                             "--set", "tracker.pases=2")
+    one_line_error(code, err, "tracker.passes")
+    assert digests(trained_work) == before  # datasets.json too: --set is for this command only
+
+
+def test_set_on_train_and_map_saved_into_the_work(capsys, scene, work_copy, tmp_path):
+    code, out, err = run_cli(capsys, "train", work_copy, "--force", "--set", "train.max_steps=3",
+                             "--set", "train.eval_every_steps=3", "--set", "recognizer.width=32")
+    assert code == 0, err
+    assert json.loads((work_copy / "training_summary.json").read_text())["steps"] == 3
+    ck = torch.load(work_copy / "recognizer.pt", weights_only=False)
+    assert ck["config"]["width"] == 32 and ck["config"]["num_blocks"] == 3  # the cpu preset, one key changed
+    assert json.loads((work_copy / "datasets.json").read_text())["config"]["train"]["max_steps"] is None
+    work = tmp_path / "W2"
+    code, out, err = run_cli(capsys, "map", scene, "--out", work, "--features", "sift", "--landmarks", "3",
+                             "--set", "pairs.num_neighbors=4", "--set", "localizer.num_candidates=2")
+    assert code == 0, err
+    saved = json.loads((work / "datasets.json").read_text())["config"]
+    assert saved["pairs"]["num_neighbors"] == 4 and saved["localizer"]["num_candidates"] == 2
+    assert saved["landmarks"]["num_landmarks"] == 3
+    from pram.work import WorkDir
+    assert WorkDir(work).config().localizer.num_candidates == 2  # what localize / track / serve start from
+    stats = json.loads((work / "map_stats.json").read_text())
+    # the summary names each count as map_stats.json does
+    for label, key in (("3D points reconstructed", "points3d_reconstructed"), ("3D points filtered", "points3d_filtered"),
+                       ("3D points kept", "points3d_kept"), ("3D points stored", "points3d_stored")):
+        line = next(ln for ln in out.splitlines() if ln.strip().startswith(label + " "))
+        assert f"{stats[key]:,}" in line, (label, line)
+
+
+def test_served_maps_keep_the_set_values_on_reload(trained_work):
+    from pram.config import PramConfig
+    from pram.localization import Localizer
+    from pram.service.maps import MapRegistry
+    cfg = PramConfig().updated({"localizer": {"num_candidates": 1}})
+    registry = MapRegistry.load([trained_work], loader=lambda w: Localizer.from_work(w, cfg))
+    assert registry.get().localizer.cfg.num_candidates == 1
+    assert registry.reload(registry.default).localizer.cfg.num_candidates == 1

@@ -161,6 +161,27 @@ def test_wrong_version_and_damage(tmp_path):
         load_map(path)
 
 
+def test_views_and_report_name_each_point_count(tmp_path):
+    """One name per count: the 3D view, the top-down view and the report say kept (VRF points, landmark-wise
+    matching) and stored (map.h5, the refinement's too), as map_stats.json does."""
+    from pram.landmarks.viz import landmark_figure, write_topdown_png
+    from pram.report import metrics_table
+    m = make_map(np.random.default_rng(5))
+    m.point_in_vrf = np.arange(m.num_points) % 4 > 0  # a quarter pruned, stored for the refinement
+    title = landmark_figure(m).layout.title.text
+    assert "225 points kept (landmark-wise matching), 300 stored (refinement)" in title
+    up = np.array([0.0, 0.0, 1.0])
+    write_topdown_png(tmp_path / "top.png", m, [up, up], removed=[np.zeros((40, 3)), np.zeros((35, 3))])
+    assert (tmp_path / "top.png").stat().st_size > 0
+    metrics = {"num_localized": 1, "num_queries": 1, "median_translation_m": 0.01, "median_rotation_deg": 0.1,
+               "recall": {"0.05m_5deg": 1.0}, "map": {"landmarks": 5, "vrfs": 5, "points3d_kept": 225,
+                                                      "points3d_stored": 300},
+               "map_bytes": 1000, "timing_ms": {"total": 10.0}}
+    table = metrics_table(metrics)
+    assert "points kept (landmark-wise matching, in the VRFs)</th><td>225<" in table
+    assert "points stored (map.h5: the kept ones and the pruned ones the refinement uses)</th><td>300<" in table
+
+
 def test_stats():
     m = make_map(np.random.default_rng(4))
     s = map_summary(m)
