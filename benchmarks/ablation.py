@@ -139,7 +139,7 @@ def table(rows: list[tuple[str, str, dict]]) -> str:
             f"| {group} | {label} | {rec['0.05m_5deg']:.2f} | {rec['0.25m_2deg']:.2f} | {rec['0.5m_5deg']:.2f} "
             f"| {_median_error(m)} "
             f"| {'-' if p is None else f'{p:.2f}'} | {t['matching']:.0f} | {t['refinement']:.0f} | {t['total']:.0f} "
-            f"| {m['points3d_kept']:,} | {m['map_bytes']:,} | {100 * m['map_bytes'] / m['hierarchical_map_bytes']:.1f} % "
+            f"| {m.get('points3d_kept', m.get('points3d', 0)):,} | {m['map_bytes']:,} | {100 * m['map_bytes'] / m['hierarchical_map_bytes']:.1f} % "
             f"| {train} |")
     return "\n".join(lines)
 
