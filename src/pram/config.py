@@ -539,7 +539,7 @@ def parse_overrides(items: Sequence[str], sections: dict[str, type] | None = Non
         key = key.strip()
         if not eq or "." not in key or not key.split(".")[0] or not key.split(".")[-1]:
             hint = _closest(key, keys)
-            raise PramError(f"{option} {item!r}: expected {OVERRIDE_SYNTAX.split(';')[0]}"
+            raise PramError(f"{option} {item or repr(item)}: expected {OVERRIDE_SYNTAX.split(';')[0]}"
                             + (f" (closest keys: {', '.join(hint)})" if hint else ""))
         section, *path = key.split(".")
         if section not in sections:
