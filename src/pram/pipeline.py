@@ -171,7 +171,9 @@ def add_run_metrics(metrics: dict, results: dict, map_stats: dict, train_summary
     metrics.update({
         "map_bytes": int(st["map_bytes"]),
         "hierarchical_map_bytes": int(st["hierarchical_map_bytes"]),
-        "map": {"landmarks": int(st["landmarks"]), "points3d_kept": int(st["points3d_kept"]),
+        # points3d: SPEC's METRICS.json key, the map's points (those kept for landmark-wise matching)
+        "map": {"landmarks": int(st["landmarks"]), "points3d": int(st["points3d_kept"]),
+                "points3d_kept": int(st["points3d_kept"]),
                 "points3d_stored": int(st.get("points3d_stored", st["points3d_kept"])), "vrfs": int(st["vrfs"])},
         "features": cfg.features.name,
         "method": "pram",

@@ -83,7 +83,8 @@ def evaluate_hierarchical(loc: HierarchicalLocalizer, datasets: Sequence[PosedDa
         "recognition_precision_at_1": None,
         "map_bytes": int(mb["total"]),
         # HM's map is the reference model: every reconstructed point
-        "map": {"landmarks": 0, "points3d_reconstructed": mb["num_points3d"], "vrfs": 0,
+        # points3d: SPEC's METRICS.json key, the HM's map points (every reconstructed point)
+        "map": {"landmarks": 0, "points3d": mb["num_points3d"], "points3d_reconstructed": mb["num_points3d"], "vrfs": 0,
                 "reference_images": mb["num_images"]},
         "map_bytes_parts": mb,
         "timing_ms": run.timing_ms,
