@@ -1,8 +1,10 @@
 """The maps a service holds: each WORK folder loaded once, swapped whole on reload.
 
 A request takes a reference to one `ServedMap` and keeps it to the end, so a reload that replaces the
-registry entry never changes a map under a running localization; a map that fails to load is refused
-and the old one keeps serving.
+registry entry never changes a map under a running localization (in-flight requests finish on the old
+map object, new ones get the new one); a map that fails to load is refused and the old one keeps
+serving. A map has no lock: `Localizer.localize` is thread-safe (nothing is written during a query),
+so the workers of a service localize on one map at once.
 """
 from __future__ import annotations
 
@@ -26,29 +28,51 @@ class ServedMap:
     work: Path
     localizer: Any  # pram.localization.Localizer
     info: dict[str, Any]
-    # The recognizer toggles eval/train per predict call, so one localization at a time per Localizer.
-    lock: threading.Lock = field(default_factory=threading.Lock)
     loaded_at: float = field(default_factory=time.time)
     generation: int = 1  # 1 at start, +1 per successful reload
 
     def localize(self, image: np.ndarray, camera):
-        with self.lock:
-            return self.localizer.localize(image, camera)
+        """Any number of threads at once (Localizer.localize is thread-safe)."""
+        return self.localizer.localize(image, camera)
+
+
+def work_metric(work: Path) -> bool | None:
+    """Whether the map is in metres, as the WORK's own record says (WorkInfo.metric in datasets.json:
+    False for an SfM or imported map until scaled, `--colmap --metric` or `--scale` make it True).
+    None: the WORK has no readable record."""
+    from ..work import WorkDir
+    wd = WorkDir(work)
+    if not wd.datasets_json.is_file():
+        return None
+    try:
+        return bool(wd.info().metric)
+    except PramError as e:
+        logger.warning("map %s: metric unknown: %s", work, e)
+        return None
+
+
+def point_counts(work: Path, m) -> dict[str, int | None]:
+    """The map's 3D point counts, each named by what it is: `points_kept` (its landmarks' VRF points,
+    the ones landmark-wise matching uses), `points_stored` (every point map.h5 holds: the kept ones and
+    the pruned ones kept for the refinement) and `points_reconstructed` (in the reference models
+    before filtering, from map_stats.json; None without it)."""
+    from ..io_utils import read_json
+    from ..work import WorkDir
+    kept = int(m.num_points if m.point_in_vrf is None else np.count_nonzero(m.point_in_vrf))
+    reconstructed = None
+    stats = WorkDir(work).map_stats
+    if stats.is_file():
+        try:
+            reconstructed = int(read_json(stats)["points3d_reconstructed"])
+        except (ValueError, KeyError, TypeError, OSError):
+            reconstructed = None
+    return {"points_kept": kept, "points_stored": int(m.num_points), "points_reconstructed": reconstructed}
 
 
 def map_info(name: str, work: Path, loc) -> dict[str, Any]:
-    """What GET /v1/maps says about a map. `metric`: every scene was triangulated from known (GT)
-    poses, so the map is in the GT's units; an SfM map has an arbitrary scale (None: not recorded)."""
-    from ..io_utils import read_json
+    """What GET /v1/maps says about a map. `metric`: the map's unit is the metre, from the WORK's
+    record (see work_metric); an SfM map has an arbitrary scale."""
     m = loc.map
-    metric = None
-    summary = work / "map_summary.json"
-    if summary.is_file():
-        try:
-            methods = [s.get("method", "") for s in read_json(summary).get("scenes", {}).values()]
-            metric = bool(methods) and all("known poses" in x for x in methods)
-        except (ValueError, AttributeError, OSError):
-            metric = None
     first = 0
     cam = None
     if m.num_landmarks:
@@ -64,9 +88,9 @@ def map_info(name: str, work: Path, loc) -> dict[str, Any]:
         "features": m.feature_name,
         "scenes": list(m.scene_names),
         "landmarks": int(m.num_landmarks),
-        "points": int(m.num_points),
+        **point_counts(work, m),
         "bytes": int((work / "map.h5").stat().st_size),
-        "metric": metric,
+        "metric": work_metric(work),
         # the diagonal of the points' 2-98 percentile box, in map units (the page sizes its camera by it)
         "extent": float(np.linalg.norm(np.subtract(*np.percentile(m.xyz, [98, 2], axis=0)))) if m.num_points else 0.0,
         "example_camera": cam,  # a mapping camera of the map, a hint for clients (e.g. the web page)
