@@ -340,10 +340,12 @@ def cmd_serve(args) -> int:
     from .config import ServeConfig
     from .service import serve
     cfg = ServeConfig(host=args.host, port=args.port, workers=args.workers, queue_size=args.queue,
-                      max_upload_mb=args.max_upload_mb, max_pixels=args.max_pixels, max_tracks=args.max_tracks)
+                      max_upload_mb=args.max_upload_mb, max_pixels=args.max_pixels, max_tracks=args.max_tracks,
+                      torch_threads=args.torch_threads)
 
-    def ready(url, names):
-        print(f"pram serve: {len(names)} map(s) ({', '.join(names)}) at {url}", flush=True)
+    def ready(url, names, threads=""):
+        print(f"pram serve: {len(names)} map(s) ({', '.join(names)}) at {url}" + (f" ({threads})" if threads else ""),
+              flush=True)
     serve(args.works, cfg, args.token_file, log_level="info" if args.verbose else "warning", on_ready=ready)
     return 0
 
@@ -496,6 +498,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="localization threads (default 0: one per core, at most 2)")
     sp.add_argument("--queue", type=int, default=serve_defaults.queue_size,
                     help="requests waiting for a worker; past it 503 with Retry-After")
+    sp.add_argument("--torch-threads", type=int, default=serve_defaults.torch_threads,
+                    help="torch threads per worker (default 0: cores // workers, at least 1)")
     sp.add_argument("--max-upload-mb", type=float, default=serve_defaults.max_upload_mb)
     sp.add_argument("--max-pixels", type=int, default=serve_defaults.max_pixels)
     sp.add_argument("--max-tracks", type=_positive, default=serve_defaults.max_tracks,

@@ -435,6 +435,9 @@ class ServeConfig:
     host: str = "127.0.0.1"  # loopback unless asked: the service has no auth without a token file
     port: int = 8000
     workers: int = 0  # localization threads; 0: one per core, at most 2 (a localize already uses 2 cores)
+    # torch's intra-op threads (process-wide, set at start): 0: max(1, cores // workers), so two workers
+    # on two cores run one thread each instead of four threads fighting over two cores
+    torch_threads: int = 0
     queue_size: int = 8  # requests waiting for a worker; past it: 503 with Retry-After
     max_upload_mb: float = 20.0
     max_pixels: int = 40_000_000  # decoded image area (an 8K photo is 33 MP)

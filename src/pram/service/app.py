@@ -38,6 +38,7 @@ from .workers import Overloaded, ShuttingDown, WorkerPool, default_workers
 logger = logging.getLogger("pram")
 
 BODY_TIMEOUT_S = 60.0  # a client that takes longer to upload one image is dropped (408)
+TRACK_TURN_TIMEOUT_S = 120.0  # a frame waits at most this long for the previous frame of its track
 
 
 class RequestError(Exception):
@@ -55,6 +56,7 @@ class ServiceState:
     cfg: ServeConfig
     token: str | None
     metrics: ServiceMetrics = field(default_factory=ServiceMetrics)
+    torch_threads: int | None = None  # per worker, as `serve` set it (None: left as the process had it)
     admitted: int = 0  # localize and track requests in the service (event-loop thread only)
     closing: bool = False
     figures: dict[tuple[str, int], str] = field(default_factory=dict)  # (map, generation) -> plotly JSON
@@ -137,14 +139,20 @@ def localize_job(served: ServedMap, data: bytes, camera: Camera, max_pixels: int
     return served.localize(image, camera), size, decode_ms
 
 
-def track_job(served: ServedMap, track: ServedTrack, data: bytes, camera: Camera, max_pixels: int):
-    """On a worker: decode, check, and run the track's next frame (frames of one track in order)."""
-    image, size, decode_ms = decode_checked(data, camera, max_pixels)
-    with track.lock:
+def track_job(served: ServedMap, track: ServedTrack, ticket: int, data: bytes, camera: Camera, max_pixels: int):
+    """On a worker: decode, check, and run the track's next frame. Frames of one track run one at a
+    time in the order they came in (`ticket`, drawn when the request was handed to the pool); frames
+    of other tracks and localizations run beside them on the map's shared Localizer."""
+    try:
+        image, size, decode_ms = decode_checked(data, camera, max_pixels)
+        if not track.wait_turn(ticket, TRACK_TURN_TIMEOUT_S):
+            raise RequestError(503, "track_busy", f"the previous frame of track {track.track_id!r} did not finish "
+                                                  f"in {TRACK_TURN_TIMEOUT_S:.0f} s", {"Retry-After": "5"})
         index = track.frames
-        with served.lock:  # the Tracker runs the map's shared Localizer
-            frame = track.tracker.track(image, camera, f"{track.track_id}/{index}")
+        frame = track.tracker.track(image, camera, f"{track.track_id}/{index}")
         track.frames += 1
+    finally:
+        track.release(ticket)
     return frame, track, index, size, decode_ms
 
 
@@ -244,6 +252,14 @@ async def parse_form(request: Request, body: bytes) -> dict[str, Any]:
 Handler = Callable[[Request, ServiceState], Awaitable[Response]]
 
 
+@dataclass
+class Job:
+    """What a request runs on the pool: fn(*args); `refused` is called when the pool refuses it."""
+    fn: Callable[..., Any]
+    args: tuple
+    refused: Callable[[], None] | None = None
+
+
 def endpoint(name: str, protected: bool = True) -> Callable[[Handler], Callable[[Request], Awaitable[Response]]]:
     """Auth, error answers and request counting around a handler."""
     def wrap(fn: Handler):
@@ -294,10 +310,10 @@ def lookup_map(state: ServiceState, name: str | None) -> ServedMap:
 
 
 async def run_query(request: Request, state: ServiceState,
-                    make_job: Callable[[dict[str, Any], ServedMap, Camera, bytes], tuple]) -> tuple:
+                    make_job: Callable[[dict[str, Any], ServedMap, Camera, bytes], "Job"]) -> tuple:
     """Admission, upload and form checks shared by /v1/localize and /v1/track; then the job
-    `make_job(form, served, camera, data)` gives (a function and its arguments) runs on the pool.
-    Returns (its result, queue ms, served map, seconds since the request came in)."""
+    `make_job(form, served, camera, data)` gives runs on the pool. Returns (its result, queue ms,
+    served map, seconds since the request came in)."""
     t0 = time.perf_counter()
     overloaded = RequestError(503, "overloaded", "the service is at capacity; retry later",
                               {"Retry-After": str(state.pool.retry_after_s())})
@@ -334,12 +350,14 @@ async def run_query(request: Request, state: ServiceState,
         if pixels is not None and pixels > state.cfg.max_pixels:
             raise RequestError(413, "too_many_pixels", f"the image has {pixels:,} pixels, more than the "
                                                        f"{state.cfg.max_pixels:,} this service accepts")
-        job = make_job(form, served, camera, data)
+        job = make_job(form, served, camera, data)  # no await from here to submit: jobs keep their order
         try:
-            fut = state.pool.submit(*job)
-        except Overloaded:
-            raise overloaded from None
-        except ShuttingDown:
+            fut = state.pool.submit(job.fn, *job.args)
+        except (Overloaded, ShuttingDown) as e:
+            if job.refused is not None:
+                job.refused()
+            if isinstance(e, Overloaded):
+                raise overloaded from None
             raise RequestError(503, "shutting_down", "the service is shutting down", {"Retry-After": "5"}) from None
         del data, job
         result, queue_ms = await fut
@@ -351,11 +369,21 @@ async def run_query(request: Request, state: ServiceState,
 @endpoint("localize")
 async def localize(request: Request, state: ServiceState) -> Response:
     (res, size, decode_ms), queue_ms, served, elapsed = await run_query(
-        request, state, lambda form, served, camera, data: (localize_job, served, data, camera, state.cfg.max_pixels))
+        request, state, lambda form, served, camera, data: Job(localize_job, (served, data, camera,
+                                                                              state.cfg.max_pixels)))
     state.metrics.latency.observe(elapsed)
     state.metrics.localizations.labels(served.name, "success" if res.success else "failure").inc()
     return JSONResponse(result_json(res, served, size, {"decode": decode_ms, "queue": queue_ms,
                                                         "server": elapsed * 1000}))
+
+
+def _track_job(state: ServiceState, form: dict[str, Any], served: ServedMap, camera: Camera, data: bytes) -> Job:
+    """The frame's job; its ticket is drawn here, on the event loop, in the order frames are handed to
+    the pool."""
+    track = _track_of(state, form, served)
+    ticket = track.ticket()
+    return Job(track_job, (served, track, ticket, data, camera, state.cfg.max_pixels),
+               refused=lambda: track.release(ticket))
 
 
 def _track_of(state: ServiceState, form: dict[str, Any], served: ServedMap) -> ServedTrack:
@@ -373,8 +401,7 @@ def _track_of(state: ServiceState, form: dict[str, Any], served: ServedMap) -> S
 @endpoint("track")
 async def track(request: Request, state: ServiceState) -> Response:
     (frame, served_track, index, size, decode_ms), queue_ms, served, elapsed = await run_query(
-        request, state, lambda form, served, camera, data: (track_job, served, _track_of(state, form, served), data,
-                                                            camera, state.cfg.max_pixels))
+        request, state, lambda form, served, camera, data: _track_job(state, form, served, camera, data))
     state.metrics.latency.observe(elapsed)
     state.metrics.localizations.labels(served.name, "success" if frame.success else "failure").inc()
     return JSONResponse(frame_json(frame, index, served_track, served, size, {"decode": decode_ms, "queue": queue_ms,
@@ -418,7 +445,7 @@ async def healthz(request: Request, state: ServiceState) -> Response:
     if state.closing:
         return JSONResponse({"status": "shutting down"}, status_code=503)
     return JSONResponse({"status": "ok", "maps": state.maps.names(), "workers": state.pool.num_workers,
-                         "queue_size": state.pool.queue_size})
+                         "queue_size": state.pool.queue_size, "torch_threads": state.torch_threads})
 
 
 @endpoint("metrics")
@@ -460,10 +487,19 @@ def reload_all(state: ServiceState) -> None:
             logger.warning("SIGHUP reload refused, the loaded map keeps serving: %s", e)
 
 
-def create_app(maps: MapRegistry, cfg: ServeConfig | None = None, token: str | None = None) -> Starlette:
+def create_app(maps: MapRegistry, cfg: ServeConfig | None = None, token: str | None = None,
+               torch_threads: int | None = None) -> Starlette:
+    """The app over loaded maps. torch_threads: set on each worker thread (process-wide in torch: `serve`
+    sets it once at start; None leaves the process's setting alone, as an app made in a test does)."""
     cfg = cfg or ServeConfig()
-    pool = WorkerPool(cfg.workers or default_workers(), cfg.queue_size)
-    state = ServiceState(maps, pool, cfg, token, tracks=TrackRegistry(cfg.max_tracks, cfg.track_idle_timeout_s))
+    init = None
+    if torch_threads is not None:
+        def init() -> None:
+            import torch
+            torch.set_num_threads(torch_threads)
+    pool = WorkerPool(cfg.workers or default_workers(), cfg.queue_size, initializer=init)
+    state = ServiceState(maps, pool, cfg, token, torch_threads=torch_threads,
+                         tracks=TrackRegistry(cfg.max_tracks, cfg.track_idle_timeout_s))
 
     @asynccontextmanager
     async def lifespan(app):

@@ -1,6 +1,7 @@
 """Run the service: read the token, load the maps, bind, hand the socket to uvicorn."""
 from __future__ import annotations
 
+import dataclasses
 import ipaddress
 import logging
 import socket
@@ -62,16 +63,27 @@ def bind(host: str, port: int) -> socket.socket:
 def serve(works: Sequence[Path | str], cfg: ServeConfig, token_file: Path | str | None = None,
           sock: socket.socket | None = None, log_level: str = "warning", on_ready=None) -> None:
     """Load every WORK, then serve until SIGTERM / SIGINT (in-flight requests finish first)."""
+    import torch
     import uvicorn
 
     from .app import create_app
     from .maps import MapRegistry
+    from .workers import available_cores, default_workers, torch_threads_per_worker
 
     if cfg.workers < 0 or cfg.queue_size < 0:
         raise PramError("--workers and --queue must be >= 0")
     if cfg.max_upload_mb <= 0 or cfg.max_pixels <= 0:
         raise PramError("--max-upload-mb and --max-pixels must be positive")
+    if cfg.torch_threads < 0:
+        raise PramError("--torch-threads must be >= 0 (0: cores // workers)")
     token = read_token(token_file)
+    workers = cfg.workers or default_workers()
+    threads = torch_threads_per_worker(cfg.torch_threads, workers)
+    # process-wide, before any worker thread runs torch (each thread takes the count at its first
+    # parallel op); the pool's initializer sets it again on each worker thread
+    torch.set_num_threads(threads)
+    logger.info("pram serve: %d worker(s), %d torch thread(s) each (%d cores)", workers, threads,
+                available_cores())
     maps = MapRegistry.load(works)  # before listening: /healthz answers 200 from the first request
     if sock is None:
         sock = bind(cfg.host, cfg.port)
@@ -79,7 +91,7 @@ def serve(works: Sequence[Path | str], cfg: ServeConfig, token_file: Path | str 
     warning = exposure_warning(str(host), int(port), token is not None)
     if warning:
         logger.warning(warning)
-    app = create_app(maps, cfg, token)
+    app = create_app(maps, dataclasses.replace(cfg, workers=workers), token, torch_threads=threads)
     config = uvicorn.Config(app, log_level=log_level, access_log=log_level in ("info", "debug"),
                             lifespan="on", timeout_graceful_shutdown=int(cfg.graceful_timeout_s),
                             # connections beyond this get uvicorn's own 503; localize requests are
@@ -87,5 +99,6 @@ def serve(works: Sequence[Path | str], cfg: ServeConfig, token_file: Path | str 
                             limit_concurrency=64 + 4 * (cfg.queue_size + max(cfg.workers, 2)))
     server = uvicorn.Server(config)
     if on_ready is not None:
-        on_ready(f"http://{host}:{port}", maps.names())
+        on_ready(f"http://{host}:{port}", maps.names(),
+                 f"{workers} worker(s), {threads} torch thread(s) each")
     server.run(sockets=[sock])

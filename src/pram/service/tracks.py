@@ -21,12 +21,40 @@ TRACK_ID = re.compile(r"[A-Za-z0-9._:-]{1,64}")
 
 @dataclass
 class ServedTrack:
+    """A track's Tracker and the turns of its frames: each frame draws a ticket when it is handed to the
+    worker pool, and runs only once every earlier ticket is done (run, failed or refused), so frames of
+    one track run one at a time and in the order they came in, whichever worker takes them."""
     track_id: str
     generation: int  # of the map the tracker was made for
     tracker: Tracker
-    lock: threading.Lock = field(default_factory=threading.Lock)  # one frame of a track at a time
-    frames: int = 0
+    frames: int = 0  # frames run (the next one's frame_index)
     last_used: float = field(default_factory=time.monotonic)
+    _turns: threading.Condition = field(default_factory=threading.Condition, repr=False)
+    _next_ticket: int = 0
+    _serving: int = 0  # the ticket whose turn it is
+    _done: set = field(default_factory=set, repr=False)  # tickets done before their turn came
+
+    def ticket(self) -> int:
+        with self._turns:
+            t = self._next_ticket
+            self._next_ticket += 1
+            return t
+
+    def wait_turn(self, ticket: int, timeout: float) -> bool:
+        """Block until every ticket before `ticket` is done; False after `timeout` seconds."""
+        with self._turns:
+            return self._turns.wait_for(lambda: self._serving == ticket, timeout)
+
+    def release(self, ticket: int) -> None:
+        """`ticket` is done (once per ticket, whether it ran or not): the next one's turn may come."""
+        with self._turns:
+            if ticket < self._serving:
+                return
+            self._done.add(ticket)
+            while self._serving in self._done:
+                self._done.discard(self._serving)
+                self._serving += 1
+            self._turns.notify_all()
 
 
 class TrackRegistry:

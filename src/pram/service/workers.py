@@ -25,12 +25,30 @@ class ShuttingDown(Exception):
     """The pool takes no new work."""
 
 
+def available_cores() -> int:
+    """Cores this process may run on (its CPU affinity where the OS tells it)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return max(1, os.cpu_count() or 1)
+
+
 def default_workers() -> int:
-    return max(1, min(2, os.cpu_count() or 1))
+    return max(1, min(2, available_cores()))
+
+
+def torch_threads_per_worker(setting: int, workers: int) -> int:
+    """ServeConfig.torch_threads: a positive value as is; 0: the cores shared out between the workers,
+    max(1, cores // workers), so that workers localizing at once do not fight over the cores."""
+    if setting < 0:
+        raise ValueError("torch_threads must be >= 0")
+    return int(setting) if setting > 0 else max(1, available_cores() // max(1, int(workers)))
 
 
 class WorkerPool:
-    def __init__(self, num_workers: int, queue_size: int, name: str = "pram-worker"):
+    def __init__(self, num_workers: int, queue_size: int, name: str = "pram-worker",
+                 initializer: Callable[[], Any] | None = None):
+        """initializer: run once on each worker thread before its first job (e.g. its torch threads)."""
         if num_workers < 1:
             raise ValueError("at least one worker")
         if queue_size < 0:
@@ -44,6 +62,7 @@ class WorkerPool:
         self._running = 0
         self._closed = False
         self._mean_s = 0.0  # moving average of a job's run time, for Retry-After
+        self._initializer = initializer
         self._threads = [threading.Thread(target=self._work, name=f"{name}-{i}", daemon=True)
                          for i in range(num_workers)]
         for t in self._threads:
@@ -86,6 +105,11 @@ class WorkerPool:
         return fut
 
     def _work(self) -> None:
+        if self._initializer is not None:
+            try:
+                self._initializer()
+            except Exception:  # noqa: BLE001 - a worker without its setup still serves
+                logger.exception("worker initializer failed")
         while True:
             item = self._queue.get()
             if item is None:
