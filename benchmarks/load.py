@@ -1,6 +1,6 @@
 """Load test of `pram serve` on loopback: sustained load, 4x overload, recovery; bounded in time and count.
 
-    python benchmarks/load.py WORK DATASET [--clients 1 2] [--duration 60] [--max-requests 300]
+    python benchmarks/load.py WORK DATASET [--clients 1 2] [--duration 60] [--max-requests 300] [--json OUT]
 
 Starts `pram serve WORK` on a free 127.0.0.1 port, then in one run:
 1. the reference poses: every query of DATASET localized in this process (Localizer.from_work +
@@ -12,7 +12,11 @@ Starts `pram serve WORK` on a free 127.0.0.1 port, then in one run:
    --overload-duration seconds (at most --max-requests): the service must shed with 503 + Retry-After;
 4. recovery: one closed-loop client again, no restart.
 Prints a markdown table: throughput, p50 / p95 / p99 latency, errors by kind, pose mismatches and the
-server's RSS at the start and the end of each phase.
+server's RSS at the start and the end of each phase, and the throughput of 2 clients over 1 client
+(the service's target on 2 workers of one torch thread each: >= 1.6 x).
+--json OUT writes {"phases": [{"name", "clients", "throughput_rps", "p50_ms", "p95_ms", "p99_ms",
+"errors", "mismatches", ...}], "throughput_ratio_2_to_1", "server": {workers, torch_threads, ...}}
+with the table's phase names (sustained, one per --clients value; overload; recovery).
 """
 from __future__ import annotations
 
@@ -37,6 +41,7 @@ from pram.client import PramClient, ServiceError
 class Phase:
     name: str
     clients: str
+    num_clients: int | None = None  # closed-loop clients (None: open loop)
     latencies_ms: list[float] = field(default_factory=list)  # answered (200) requests
     errors: Counter = field(default_factory=Counter)
     requests: int = 0
@@ -64,10 +69,26 @@ class Phase:
             self.mismatches += not same
             self.localized += bool(answer["success"])
 
+    @property
+    def throughput_rps(self) -> float:
+        return len(self.latencies_ms) / self.wall_s if self.wall_s > 0 else 0.0
+
+    def percentile_ms(self, q: float) -> float | None:
+        return float(np.percentile(self.latencies_ms, q)) if self.latencies_ms else None
+
+    def to_json(self) -> dict:
+        return {"name": self.name, "clients": self.num_clients, "load": self.clients,
+                "requests": self.requests, "answered": len(self.latencies_ms), "localized": self.localized,
+                "throughput_rps": self.throughput_rps, "p50_ms": self.percentile_ms(50),
+                "p95_ms": self.percentile_ms(95), "p99_ms": self.percentile_ms(99),
+                "errors": int(sum(self.errors.values())), "errors_by_kind": dict(sorted(self.errors.items())),
+                "mismatches": self.mismatches, "retry_after_ok": self.retry_after_ok, "wall_s": self.wall_s,
+                "rss_start_mb": self.rss_start_mb, "rss_end_mb": self.rss_end_mb}
+
     def row(self) -> list[str]:
         lat = np.array(self.latencies_ms) if self.latencies_ms else np.array([np.nan])
         errs = ", ".join(f"{k}: {v}" for k, v in sorted(self.errors.items())) or "none"
-        return [self.name, self.clients, str(self.requests), f"{len(self.latencies_ms) / self.wall_s:.2f}",
+        return [self.name, self.clients, str(self.requests), f"{self.throughput_rps:.2f}",
                 f"{np.percentile(lat, 50):.0f}", f"{np.percentile(lat, 95):.0f}", f"{np.percentile(lat, 99):.0f}",
                 errs, str(self.mismatches), f"{self.rss_start_mb:.0f} -> {self.rss_end_mb:.0f}"]
 
@@ -94,12 +115,13 @@ def queries(dataset: Path) -> list[tuple[str, Path, str]]:
     return out
 
 
-def start_server(work: Path, workers: int, queue: int, log: Path) -> tuple[subprocess.Popen, str]:
+def start_server(work: Path, workers: int, queue: int, log: Path, torch_threads: int = 0
+                 ) -> tuple[subprocess.Popen, str]:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     cmd = [sys.executable, "-m", "pram", "serve", str(work), "--host", "127.0.0.1", "--port", str(port),
-           "--workers", str(workers), "--queue", str(queue)]
+           "--workers", str(workers), "--queue", str(queue), "--torch-threads", str(torch_threads)]
     proc = subprocess.Popen(cmd, stdout=open(log, "w"), stderr=subprocess.STDOUT)
     url = f"http://127.0.0.1:{port}"
     deadline = time.monotonic() + 180
@@ -201,6 +223,14 @@ def open_loop(client, items, rate: float, duration: float, max_requests: int, ex
     phase.wall_s = time.perf_counter() - t0
 
 
+def throughput_ratio(phases: list[Phase], more: int = 2, fewer: int = 1) -> float | None:
+    """Throughput of the sustained phase with `more` clients over the one with `fewer` (None: not run)."""
+    by = {p.num_clients: p.throughput_rps for p in phases if p.name == "sustained"}
+    if more not in by or fewer not in by or by[fewer] <= 0:
+        return None
+    return by[more] / by[fewer]
+
+
 def markdown(rows: list[list[str]]) -> str:
     lines = ["| " + " | ".join(HEADER) + " |", "|" + "---|" * len(HEADER)]
     lines += ["| " + " | ".join(r) + " |" for r in rows]
@@ -221,8 +251,15 @@ def main() -> None:
     ap.add_argument("--recovery-requests", type=int, default=20)
     ap.add_argument("--paired", type=int, default=30, help="images localized both ways, alternated")
     ap.add_argument("--queries", type=int, default=0, help="use only the first N queries (0: all)")
+    ap.add_argument("--torch-threads", type=int, default=0,
+                    help="pram serve --torch-threads (0: its default, cores // workers)")
     ap.add_argument("--log", type=Path, default=Path("load-server.log"))
+    ap.add_argument("--json", type=Path, default=None, metavar="OUT", help="also write the phases as JSON")
     args = ap.parse_args()
+    if args.duration <= 0 or args.max_requests < 1 or args.overload <= 0 or args.overload_duration <= 0:
+        ap.error("--duration, --overload and --overload-duration must be > 0 and --max-requests >= 1")
+    if any(n < 1 for n in args.clients) or args.recovery_requests < 1 or args.paired < 1:
+        ap.error("--clients, --recovery-requests and --paired must be >= 1")
 
     from pram.localization import Localizer
     items = queries(args.dataset)
@@ -232,10 +269,11 @@ def main() -> None:
     loc = Localizer.from_work(args.work)
     single_localize(loc, items[0])  # warm-up
     expected = {item[0]: single_localize(loc, item)[0] for item in items}
-    proc, url = start_server(args.work, args.workers, args.queue, args.log)
+    proc, url = start_server(args.work, args.workers, args.queue, args.log, args.torch_threads)
     client = PramClient(url, timeout=120)
     phases: list[Phase] = []
     try:
+        health = client.health()
         # warm-up, not counted: every query once, by as many clients as the widest phase (each worker
         # thread grows its own allocator arena on first use)
         warm = Phase("warm-up", str(max(args.clients)))
@@ -246,20 +284,20 @@ def main() -> None:
         rss0 = rss_mb(proc.pid)
         best_rate = 0.0
         for n in args.clients:
-            p = Phase("sustained", str(n), rss_start_mb=rss_mb(proc.pid))
+            p = Phase("sustained", str(n), n, rss_start_mb=rss_mb(proc.pid))
             closed_loop(client, items, n, args.duration, args.max_requests, expected, p)
             p.rss_end_mb = rss_mb(proc.pid)
             phases.append(p)
-            best_rate = max(best_rate, len(p.latencies_ms) / p.wall_s)
+            best_rate = max(best_rate, p.throughput_rps)
             print(markdown([p.row()]).splitlines()[-1], file=sys.stderr)
-        rate = args.overload * best_rate
-        p = Phase(f"overload {args.overload:g}x", f"open loop {rate:.1f}/s", rss_start_mb=rss_mb(proc.pid))
+        rate = args.overload * max(best_rate, 0.1)
+        p = Phase("overload", f"open loop {args.overload:g}x = {rate:.1f}/s", rss_start_mb=rss_mb(proc.pid))
         open_loop(client, items, rate, args.overload_duration, args.max_requests, expected, p)
         p.rss_end_mb = rss_mb(proc.pid)
         phases.append(p)
         print(markdown([p.row()]).splitlines()[-1], file=sys.stderr)
         time.sleep(2.0)
-        p = Phase("recovery", "1", rss_start_mb=rss_mb(proc.pid))
+        p = Phase("recovery", "1", 1, rss_start_mb=rss_mb(proc.pid))
         closed_loop(client, items, 1, args.duration, args.recovery_requests, expected, p)
         p.rss_end_mb = rss_mb(proc.pid)
         phases.append(p)
@@ -291,6 +329,22 @@ def main() -> None:
           f"({100 * (rss1 - rss0) / rss0:+.1f} %); pose mismatches {sum(p.mismatches for p in phases)}")
     errs = [ln for ln in metrics.splitlines() if ln.startswith("pram_errors_total")]
     print("server /metrics errors: " + ("; ".join(errs) or "none"))
+    ratio = throughput_ratio(phases)
+    if ratio is not None:
+        print(f"throughput 2 clients / 1 client: {ratio:.2f} x on {health.get('workers')} worker(s) of "
+              f"{health.get('torch_threads')} torch thread(s) (target >= 1.6 x)")
+    if args.json is not None:
+        from pram.io_utils import write_json
+        write_json(args.json, {
+            "phases": [p.to_json() for p in phases],
+            "throughput_ratio_2_to_1": ratio,
+            "server": {"workers": health.get("workers"), "queue_size": health.get("queue_size"),
+                       "torch_threads": health.get("torch_threads"), "rss_after_warmup_mb": rss0,
+                       "rss_end_mb": rss1},
+            "overload_factor": args.overload, "overload_rate_rps": rate,
+            "single_p50_ms": s50, "service_p50_ms": v50, "paired_mismatches": paired_mismatches,
+            "queries": len(items)})
+        print(f"wrote {args.json}")
 
 if __name__ == "__main__":
     main()

@@ -117,7 +117,7 @@ def server(trained, tmp_path_factory):
 
 def copy_work(work: Path, dst: Path) -> Path:
     dst.mkdir(parents=True)
-    for f in ("map.h5", "recognizer.pt", "datasets.json", "map_summary.json"):
+    for f in ("map.h5", "recognizer.pt", "datasets.json", "map_summary.json", "map_stats.json"):
         shutil.copy2(work / f, dst / f)
     return dst
 
@@ -281,16 +281,154 @@ def test_track_registry_is_bounded_and_forgets_idle_and_reloaded_tracks(trained)
 
 
 def test_maps_health_and_metrics(trained, server):
+    from pram.io_utils import read_json
+    from pram.service.workers import default_workers, torch_threads_per_worker
     maps = server.client.maps()
     assert len(maps) == 1
     m = maps[0]
     assert m["name"] == "work" and m["scenes"] == ["scene"] and m["landmarks"] >= 2
     assert m["bytes"] == (trained[1] / "map.h5").stat().st_size and m["metric"] is True
     assert m["example_camera"].startswith("PINHOLE 320 240")
-    assert server.client.health()["status"] == "ok"
+    # every count says which it is, and agrees with the map's own statistics
+    stats = read_json(trained[1] / "map_stats.json")
+    assert "points" not in m
+    assert m["points_kept"] == stats["points3d_kept"] and m["points_stored"] == stats["points3d_stored"]
+    assert m["points_reconstructed"] == stats["points3d_reconstructed"]
+    assert m["points_kept"] <= m["points_stored"] <= m["points_reconstructed"]
+    health = server.client.health()
+    assert health["status"] == "ok" and health["workers"] == default_workers()
+    # the cores shared out between the workers (one torch thread each on a 2-core machine with 2 workers)
+    assert health["torch_threads"] == torch_threads_per_worker(0, health["workers"])
+    assert f"{health['workers']} worker(s), {health['torch_threads']} torch thread(s) each" in server.output()
     text = server.client.metrics()
     for series in ("pram_requests_total", "pram_localize_latency_seconds_bucket", "pram_queue_depth"):
         assert series in text
+
+
+def test_metric_is_the_work_record_not_the_method_strings(trained, tmp_path):
+    """`metric` in GET /v1/maps is WorkInfo.metric (datasets.json): a `--scale`d SfM map is metric
+    though its method says SfM, a map recorded as not metric is not, whatever its method says."""
+    from pram.io_utils import read_json, write_json
+    from pram.service.maps import work_metric
+
+    def variant(name: str, metric: bool | None, method: str) -> Path:
+        w = copy_work(trained[1], tmp_path / name)
+        summary = read_json(w / "map_summary.json")
+        for sc in summary["scenes"].values():
+            sc["method"] = method
+        write_json(w / "map_summary.json", summary)
+        if metric is None:
+            (w / "datasets.json").unlink()
+        else:
+            info = read_json(w / "datasets.json")
+            info["metric"] = metric
+            write_json(w / "datasets.json", info)
+        return w
+    scaled = variant("scaled", True, "incremental SfM")  # `pram map IMAGES --scale 'A B METRES'`
+    unscaled = variant("unscaled", False, "triangulation (known poses)")
+    unknown = variant("unknown", None, "triangulation (known poses)")
+    assert work_metric(unknown) is None
+    s = Server([scaled, unscaled, unknown], "--workers", "1", tmp=tmp_path)
+    try:
+        got = {m["name"]: m["metric"] for m in s.client.maps()}
+    finally:
+        s.stop()
+    assert got == {"scaled": True, "unscaled": False, "unknown": None}
+
+
+def test_two_localizations_of_one_map_are_inside_it_at_once(trained):
+    """No per-map lock: a real uvicorn with 2 workers on one map, whose recognizer waits at a
+    Barrier(2) inside Localizer.localize, answers two simultaneous requests only if both are inside
+    the map's localizer at the same time (with a lock the barrier times out and both answer 500)."""
+    import uvicorn
+    from pram.config import ServeConfig
+    from pram.service.app import create_app
+    from pram.service.maps import MapRegistry, load_served_map
+    from pram.service.server import bind
+    scene, work = trained
+    served = load_served_map("work", work)
+    recognizer = served.localizer.recognizer
+    real_predict = recognizer.predict
+    barrier = threading.Barrier(2, timeout=30)
+    inside: list[str] = []
+
+    def predict(*args, **kwargs):
+        inside.append(threading.current_thread().name)
+        barrier.wait()  # BrokenBarrierError after 30 s unless the other localization is here too
+        return real_predict(*args, **kwargs)
+    recognizer.predict = predict
+    sock = bind("127.0.0.1", 0)
+    url = f"http://127.0.0.1:{sock.getsockname()[1]}"
+    maps = MapRegistry([served])
+    server = uvicorn.Server(uvicorn.Config(create_app(maps, ServeConfig(workers=2, queue_size=2)),
+                                           log_level="warning", lifespan="on"))
+    thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, daemon=True)
+    thread.start()
+    try:
+        client = PramClient(url, timeout=60)
+        deadline = time.monotonic() + 30
+        while True:
+            try:
+                client.health()
+                break
+            except PramError:
+                assert time.monotonic() < deadline, "the in-process server did not come up"
+                time.sleep(0.1)
+        data = (scene / "images" / "map_000.png").read_bytes()
+        results: list = [None, None]
+
+        def one(i: int) -> None:
+            results[i] = post(url + "/v1/localize", {"camera": CAM}, {"image": ("q.png", data)}, token=None)
+        clients = [threading.Thread(target=one, args=(i,)) for i in range(2)]
+        for t in clients:
+            t.start()
+        for t in clients:
+            t.join(90)
+        assert all(r is not None for r in results), "a request did not come back in 90 s"
+        assert [r[0] for r in results] == [200, 200], [r[2] for r in results]
+        assert len(inside) == 2 and len(set(inside)) == 2  # two workers, inside one Localizer at once
+        assert results[0][2]["qvec"] == results[1][2]["qvec"] and results[0][2]["tvec"] == results[1][2]["tvec"]
+        # and a reload swaps the map while it serves: the old object finishes, the next request gets the new
+        recognizer.predict = real_predict
+        new = maps.reload("work")
+        assert new is not served and new.generation == 2
+        assert client.localize(data, CAM, name="q.png")["map_generation"] == 2
+    finally:
+        server.should_exit = True
+        thread.join(30)
+        sock.close()
+    assert not thread.is_alive()
+
+
+def test_frames_of_one_track_run_one_at_a_time_in_the_order_they_came_in():
+    """ServedTrack's tickets: frames started in reverse order still run in ticket order; a frame that
+    is done without running (refused by the pool, an undecodable image) lets the next one go."""
+    from pram.service.tracks import ServedTrack
+    track = ServedTrack("t", 1, tracker=None)
+    tickets = [track.ticket() for _ in range(5)]
+    ran, running, overlap = [], [0], []
+
+    def frame(ticket: int) -> None:
+        try:
+            if ticket == 2:
+                return  # done without its turn
+            assert track.wait_turn(ticket, 30)
+            running[0] += 1
+            overlap.append(running[0])
+            time.sleep(0.01)
+            ran.append(ticket)
+            running[0] -= 1
+        finally:
+            track.release(ticket)
+    threads = [threading.Thread(target=frame, args=(t,)) for t in reversed(tickets)]
+    for t in threads:
+        t.start()
+        time.sleep(0.01)
+    for t in threads:
+        t.join(30)
+    assert ran == [0, 1, 3, 4] and max(overlap) == 1
+    later = track.ticket() + 1  # a ticket whose predecessor never finishes waits, bounded
+    assert not track.wait_turn(later, 0.05)
 
 
 # ------------------------------------------------------------------------------------------------

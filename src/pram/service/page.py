@@ -23,6 +23,7 @@ label { margin-right: 14px; } input[type=text] { width: 420px; font-family: mono
   <label>camera <input id="camera" type="text" placeholder="MODEL W H PARAMS..."></label>
   <label>token <input id="token" type="password" style="width:120px"></label>
 </p>
+<p id="mapinfo"></p>
 <div id="drop">drop an image here, or <input id="file" type="file" accept="image/*"></div>
 <p id="status">loading the maps...</p>
 <pre id="pose"></pre>
@@ -39,7 +40,17 @@ function headers() {
 function status(text, cls) { const s = $("status"); s.textContent = text; s.className = cls || ""; }
 let maps = {};
 
+function describeMap(m) {
+  if (!m) return "";
+  const n = (v) => v.toLocaleString("en-US");
+  return m.landmarks + " landmarks, " + n(m.points_kept) + " points kept for landmark matching, " +
+    n(m.points_stored) + " stored for refinement" +
+    (m.points_reconstructed != null ? " (of " + n(m.points_reconstructed) + " reconstructed)" : "") +
+    (m.metric === true ? "; in metres" : m.metric === false ? "; arbitrary scale" : "");
+}
+
 async function showMap(name) {
+  $("mapinfo").textContent = describeMap(maps[name]);
   const r = await fetch("/v1/maps/" + encodeURIComponent(name) + "/figure", {headers: headers()});
   if (!r.ok) { status("cannot load the 3D view: " + (await r.text()), "fail"); return; }
   const fig = await r.json();
