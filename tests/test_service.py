@@ -385,7 +385,8 @@ def test_two_localizations_of_one_map_are_inside_it_at_once(trained):
         for t in clients:
             t.join(90)
         assert all(r is not None for r in results), "a request did not come back in 90 s"
-        assert [r[0] for r in results] == [200, 200], [r[2] for r in results]
+        assert [r[0] for r in results] == [200, 200], \
+            f"the two localizations were not inside the map at once: {[r[2] for r in results]}"
         assert len(inside) == 2 and len(set(inside)) == 2  # two workers, inside one Localizer at once
         assert results[0][2]["qvec"] == results[1][2]["qvec"] and results[0][2]["tvec"] == results[1][2]["tvec"]
         # and a reload swaps the map while it serves: the old object finishes, the next request gets the new
@@ -730,3 +731,193 @@ def test_page_localizes_a_dropped_image_and_draws_it_in_the_3d_view(trained, ser
     img = cv2.imread(str(shot)).astype(int)
     magenta = (img[..., 2] > 200) & (img[..., 0] > 200) & (img[..., 1] < 60)
     assert magenta.sum() > 20, "the query camera is not drawn in the 3D view"
+
+
+class DevToolsPipe:
+    """Headless chromium driven over the DevTools protocol on a pipe (`--remote-debugging-pipe`: the
+    browser reads JSON commands on its fd 3 and writes answers and events on its fd 4, each message
+    ending in a NUL byte). Every wait is bounded."""
+
+    def __init__(self, exe: str, flags: list[str], log: Path, timeout: float = 30.0):
+        self.timeout = timeout
+        cmd_r, self._cmd_w = os.pipe()
+        self._out_r, out_w = os.pipe()
+
+        def child_fds():  # the browser's fd 3 and 4 are the pipes' ends
+            os.dup2(cmd_r, 3)
+            os.dup2(out_w, 4)
+        self._log = open(log, "w")
+        self.proc = subprocess.Popen([exe, *flags, "--remote-debugging-pipe", "about:blank"], stdin=subprocess.DEVNULL,
+                                     stdout=self._log, stderr=subprocess.STDOUT, preexec_fn=child_fds, pass_fds=(3, 4))
+        os.close(cmd_r)
+        os.close(out_w)
+        self._answers: dict[int, dict] = {}
+        self.events: list[dict] = []
+        self._cond = threading.Condition()
+        self._next_id = 0
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        buf = b""
+        while True:
+            try:
+                chunk = os.read(self._out_r, 1 << 16)
+            except OSError:
+                chunk = b""
+            if not chunk:
+                break
+            buf += chunk
+            *messages, buf = buf.split(b"\0")
+            with self._cond:
+                for raw in messages:
+                    msg = json.loads(raw)
+                    if "id" in msg:
+                        self._answers[msg["id"]] = msg
+                    else:
+                        self.events.append(msg)
+                self._cond.notify_all()
+        with self._cond:
+            self._closed = True
+            self._cond.notify_all()
+
+    _closed = False
+
+    def send(self, method: str, params: dict | None = None, session: str | None = None,
+             timeout: float | None = None) -> dict:
+        with self._cond:
+            self._next_id += 1
+            mid = self._next_id
+        msg = {"id": mid, "method": method, "params": params or {}}
+        if session:
+            msg["sessionId"] = session
+        os.write(self._cmd_w, json.dumps(msg).encode() + b"\0")
+        with self._cond:
+            ok = self._cond.wait_for(lambda: mid in self._answers or self._closed, timeout or self.timeout)
+            answer = self._answers.pop(mid, None)
+        assert ok and answer is not None, f"no answer to {method} in {timeout or self.timeout:.0f} s"
+        assert "error" not in answer, f"{method}: {answer['error']}"
+        return answer.get("result", {})
+
+    def open(self, url: str) -> str:
+        """A page session on `url` (its load not awaited)."""
+        pages = [t for t in self.send("Target.getTargets")["targetInfos"] if t["type"] == "page"]
+        target = pages[0]["targetId"] if pages else self.send("Target.createTarget", {"url": "about:blank"})["targetId"]
+        session = self.send("Target.attachToTarget", {"targetId": target, "flatten": True})["sessionId"]
+        for domain in ("Runtime", "Page"):
+            self.send(f"{domain}.enable", session=session)
+        self.send("Page.navigate", {"url": url}, session)
+        return session
+
+    def evaluate(self, session: str, expression: str):
+        r = self.send("Runtime.evaluate", {"expression": expression, "returnByValue": True}, session)
+        assert "exceptionDetails" not in r, r["exceptionDetails"]
+        return r["result"].get("value")
+
+    def wait_for(self, session: str, expression: str, timeout: float, what: str):
+        deadline = time.monotonic() + timeout
+        while True:
+            value = self.evaluate(session, expression)
+            if value:
+                return value
+            assert time.monotonic() < deadline, f"{what}: not within {timeout:.0f} s"
+            time.sleep(0.1)
+
+    def close(self) -> None:
+        if self.proc.poll() is None:
+            try:
+                self.send("Browser.close", timeout=10)
+            except AssertionError:
+                pass
+            try:
+                self.proc.wait(10)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(10)
+        os.close(self._cmd_w)
+        self._reader.join(10)
+        os.close(self._out_r)
+        self._log.close()
+
+
+@pytest.mark.browser
+def test_page_shows_the_pose_of_an_image_chosen_in_its_file_input(trained, server, tmp_path):
+    """A real `pram serve`, a real headless chromium over the DevTools protocol: the page at `/` lists
+    the map, an image is chosen in its file input, and the page shows the pose and the landmark the
+    service answers for that image."""
+    from urllib.parse import urlencode
+    from test_demo import CHROMIUM_FLAGS, _chromium
+    import cv2
+    exe = _chromium()
+    scene, _ = trained
+    for name in (scene / "mapping.txt").read_text().split()[:8]:
+        image = scene / "images" / name
+        expected = server.client.localize(image, CAM)
+        if expected["success"]:
+            break
+    assert expected["success"], "the test WORK localizes none of its first mapping images"
+    m = server.client.maps()[0]
+    flags = [f for f in CHROMIUM_FLAGS if not f.startswith("--virtual-time-budget")]
+    flags += [f"--user-data-dir={tmp_path / 'profile'}", "--window-size=1200,1400"]
+    browser = DevToolsPipe(exe, flags, tmp_path / "chromium.log")
+    try:
+        page = browser.open(server.url + "/?" + urlencode({"token": TOKEN, "camera": CAM}))
+        # the maps are listed and the 3D view drawn before the page asks for an image
+        browser.wait_for(page, "location.origin === %s && document.getElementById('status')?.textContent"
+                               "?.startsWith('drop an image')" % json.dumps(server.url), 60,
+                         "the page did not list the maps")
+        info = browser.evaluate(page, "document.getElementById('mapinfo').textContent")
+        assert f"{m['points_kept']:,} points kept for landmark matching" in info, info
+        assert f"{m['points_stored']:,} stored for refinement" in info, info
+        doc = browser.send("DOM.getDocument", {"depth": 0}, page)
+        node = browser.send("DOM.querySelector", {"nodeId": doc["root"]["nodeId"], "selector": "#file"}, page)
+        browser.send("DOM.setFileInputFiles", {"files": [str(image)], "nodeId": node["nodeId"]}, page)
+        state = browser.wait_for(page, "['localized', 'failed', 'error'].includes(document.body.dataset.state) && "
+                                       "document.body.dataset.state", 60, "the page showed no answer")
+        shown = browser.evaluate(page, "({pose: document.getElementById('pose').textContent, "
+                                       "status: document.getElementById('status').textContent, "
+                                       "answer: JSON.parse(document.getElementById('answer').textContent)})")
+        assert state == "localized", shown["status"]
+        line = " ".join([name] + [f"{v:.6f}" for v in expected["qvec"] + expected["tvec"]])
+        assert shown["pose"] == line
+        assert f"localized on landmark {expected['landmark']} with {expected['num_inliers']} inliers" in shown["status"]
+        assert shown["answer"]["qvec"] == expected["qvec"] and shown["answer"]["landmark"] == expected["landmark"]
+        # the query camera is drawn in the 3D view: magenta (#ff00ff, a colour no landmark has)
+        shot = base64.b64decode(browser.send("Page.captureScreenshot", {"format": "png"}, page)["data"])
+        (tmp_path / "page.png").write_bytes(shot)  # to look at when this fails
+        img = cv2.imdecode(np.frombuffer(shot, np.uint8), cv2.IMREAD_COLOR).astype(int)
+        magenta = (img[..., 2] > 200) & (img[..., 0] > 200) & (img[..., 1] < 60)
+        assert magenta.sum() > 20, "the query camera is not drawn in the 3D view"
+        thrown = [e for e in browser.events if e.get("method") == "Runtime.exceptionThrown"]
+        assert not thrown, thrown[0]["params"]["exceptionDetails"]
+    finally:
+        browser.close()
+
+
+def test_load_benchmark_writes_its_phases_as_json(trained, tmp_path):
+    """benchmarks/load.py on the tiny WORK, a few requests a phase: --json holds every phase of its
+    table with the fields the issue asks for."""
+    scene, work = trained
+    out = tmp_path / "load.json"
+    script = Path(__file__).resolve().parents[1] / "benchmarks" / "load.py"
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(Path(pram.__file__).parents[1]) + os.pathsep + env.get("PYTHONPATH", "")
+    r = subprocess.run([sys.executable, str(script), str(work), str(scene), "--clients", "1", "2", "--workers", "2",
+                        "--duration", "5", "--max-requests", "3", "--overload", "2", "--overload-duration", "1",
+                        "--recovery-requests", "2", "--paired", "1", "--queries", "2", "--log", str(tmp_path / "srv.log"),
+                        "--json", str(out)], capture_output=True, text=True, env=env, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    d = json.loads(out.read_text())
+    phases = d["phases"]
+    assert [(p["name"], p["clients"]) for p in phases] == [("sustained", 1), ("sustained", 2), ("overload", None),
+                                                           ("recovery", 1)]
+    for p in phases:
+        for k in ("throughput_rps", "p50_ms", "p95_ms", "p99_ms", "errors", "mismatches"):
+            assert k in p, k
+        assert p["mismatches"] == 0 and p["requests"] <= 3
+    for p in phases[:2] + phases[3:]:
+        assert p["errors"] == 0 and p["answered"] == p["requests"] > 0
+        assert 0 < p["p50_ms"] <= p["p95_ms"] <= p["p99_ms"] and p["throughput_rps"] > 0
+    assert d["throughput_ratio_2_to_1"] == pytest.approx(phases[1]["throughput_rps"] / phases[0]["throughput_rps"])
+    assert d["server"]["workers"] == 2 and d["server"]["torch_threads"] >= 1
+    assert "throughput 2 clients / 1 client:" in r.stdout and "| overload |" in r.stdout

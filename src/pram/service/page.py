@@ -1,7 +1,8 @@
 """The page at `/`: drop an image, see its pose in the map's 3D view (the report's plotly figure).
 
 With `?image=URL&camera=...&map=...&token=...` the page localizes that image on load (a data: URL
-works), which is how the browser test drives it.
+works). Under the map picker it says what the map holds (GET /v1/maps: landmarks, points kept for
+landmark matching, stored for refinement, reconstructed, whether it is in metres).
 """
 
 PAGE = """<!DOCTYPE html>
