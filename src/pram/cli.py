@@ -454,7 +454,8 @@ def cmd_serve(args) -> int:
     from .config import ServeConfig
     from .service import serve
     given = dict(host=args.host, port=args.port, workers=args.workers, queue_size=args.queue,
-                 max_upload_mb=args.max_upload_mb, max_pixels=args.max_pixels, max_tracks=args.max_tracks)
+                 max_upload_mb=args.max_upload_mb, max_pixels=args.max_pixels, max_tracks=args.max_tracks,
+                 torch_threads=args.torch_threads)
     cfg = ServeConfig(**{k: v for k, v in given.items() if v is not None})
     over = _overrides(args)
     if "serve" in over:
@@ -466,8 +467,9 @@ def cmd_serve(args) -> int:
             from .localization import Localizer
             return Localizer.from_work(work, _work_config(work, over))
 
-    def ready(url, names):
-        print(f"pram serve: {len(names)} map(s) ({', '.join(names)}) at {url}", flush=True)
+    def ready(url, names, threads=""):
+        print(f"pram serve: {len(names)} map(s) ({', '.join(names)}) at {url}" + (f" ({threads})" if threads else ""),
+              flush=True)
     serve(args.works, cfg, args.token_file, log_level="info" if args.verbose else "warning", on_ready=ready,
           loader=loader)
     return 0
@@ -635,6 +637,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="localization threads (default 0: one per core, at most 2)")
     sp.add_argument("--queue", type=int, default=None,
                     help=f"requests waiting for a worker; past it 503 with Retry-After (default {serve_defaults.queue_size})")
+    sp.add_argument("--torch-threads", type=int, default=None,
+                    help="torch threads per worker (default 0: cores // workers, at least 1)")
     sp.add_argument("--max-upload-mb", type=float, default=None, help=f"default {serve_defaults.max_upload_mb:g}")
     sp.add_argument("--max-pixels", type=int, default=None, help=f"default {serve_defaults.max_pixels:,}")
     sp.add_argument("--max-tracks", type=_positive, default=None,
