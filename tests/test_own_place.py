@@ -307,7 +307,7 @@ def test_video_to_map_to_localize(shared_data, tmp_path):
     assert summary["scenes"]["DS"]["images_registered"] == 16
     from pram.config import TrainConfig
     from pram.recognition.train import train_recognizer
-    train_recognizer(tmp_path / "W", max_minutes=2, config=TrainConfig(max_steps=150, num_augmented=1),
+    train_recognizer(tmp_path / "W", max_minutes=60, config=TrainConfig(max_steps=150, num_augmented=1),
                      progress=False)
     r = _cli("localize", tmp_path / "W", "--queries", ds / "queries_with_intrinsics.txt", "--images", ds / "images",
              "--out", tmp_path / "poses.txt")

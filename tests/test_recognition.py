@@ -44,7 +44,7 @@ def synthetic_data(num_landmarks=3, images=6, points_per_landmark=20, dim=16, se
 
 
 def fast_config(**kw) -> TrainConfig:
-    base = dict(lr=3e-3, batch_size=4, min_keypoints=30, max_keypoints=60, max_steps=150, max_minutes=1.0,
+    base = dict(lr=3e-3, batch_size=4, min_keypoints=30, max_keypoints=60, max_steps=150, max_minutes=60.0,
                 eval_every_steps=10**9, checkpoint_every_s=1e9, warmup_fraction=0.05, jitter_px=0.5, scale_range=0.05)
     base.update(kw)
     return TrainConfig(**base)

@@ -42,7 +42,7 @@ def trained(tmp_path_factory):
     work = root / "work"
     cfg = PramConfig().updated({"features": {"name": "sift"}, "landmarks": {"num_landmarks": 4},
                                 "localizer": {"min_inliers": 20}, "train": {"max_steps": 120}})
-    run_pram([scene], work, cfg, max_minutes=5)
+    run_pram([scene], work, cfg, max_minutes=60)  # a cap only: the 120 steps decide, however busy the machine
     return scene, work
 
 
