@@ -100,7 +100,7 @@ def query_block_datasets(datasets, block: int, work: Path):
     return out
 
 
-def run_query_blocks(group: list[Path], work: Path, block: int) -> dict:
+def run_query_blocks(group: list[Path], work: Path, block: int, hm: bool = True) -> dict:
     """PRAM and HM over every frame of the query blocks, on the group's finished map (WORK/compare.json's
     "query_blocks"); the pose files of this run are WORK/poses_query_blocks*.txt."""
     import json
@@ -111,7 +111,8 @@ def run_query_blocks(group: list[Path], work: Path, block: int) -> dict:
     from pram.pipeline import localize_and_evaluate
     from pram.work import WorkDir
     saved = json.loads((work / "compare.json").read_text())
-    if "query_blocks" in saved and saved["query_blocks"].get("block") == block:
+    if "query_blocks" in saved and saved["query_blocks"].get("block") == block \
+            and (saved["query_blocks"].get("hierarchical") is not None or not hm):
         return saved["query_blocks"]
     datasets = query_block_datasets(load_datasets(group), block, work)
     wd = WorkDir(work)
@@ -120,9 +121,12 @@ def run_query_blocks(group: list[Path], work: Path, block: int) -> dict:
         shutil.copy2(p, k)
     pram, _, _ = localize_and_evaluate(work, datasets, wd.config())
     shutil.move(wd.poses, work / "poses_query_blocks.txt")
-    loc_cfg, _ = ensure_reference_map(datasets, work)
-    hm = evaluate_hierarchical(HierarchicalLocalizer.from_work(work, loc_cfg), datasets, work)
-    shutil.move(wd.poses_hierarchical, work / "poses_query_blocks_hierarchical.txt")
+    if hm:
+        loc_cfg, _ = ensure_reference_map(datasets, work)
+        hm = evaluate_hierarchical(HierarchicalLocalizer.from_work(work, loc_cfg), datasets, work)
+        shutil.move(wd.poses_hierarchical, work / "poses_query_blocks_hierarchical.txt")
+    else:
+        hm = None
     for p, k in keep.items():
         shutil.move(k, p)
     pram.update({"map_bytes": saved["pram"]["map_bytes"], "training_s": saved["pram"].get("training_s", 0)})
@@ -165,10 +169,12 @@ def table(rows: list[tuple[str, dict]]) -> str:
     for name, r in rows:
         p, h = r["pram"], r["hierarchical"]
         for label, m in (("PRAM", p), ("HM", h)):
+            if m is None:
+                continue
             t = m["timing_ms"]
             rec = m["recall"]
-            ratio_map = f"{100 * p['map_bytes'] / h['map_bytes']:.1f} %" if label == "PRAM" else ""
-            ratio_t = f"{p['timing_ms']['total'] / h['timing_ms']['total']:.2f}" if label == "PRAM" else ""
+            ratio_map = f"{100 * p['map_bytes'] / h['map_bytes']:.1f} %" if label == "PRAM" and h else ""
+            ratio_t = f"{p['timing_ms']['total'] / h['timing_ms']['total']:.2f}" if label == "PRAM" and h else ""
             train = f"{m.get('training_s', 0) / 60:.1f} min" if label == "PRAM" else "-"
             lines.append(
                 f"| {name} | {label} | {rec.get('0.01m_1deg', float('nan')):.2f} | {rec.get('0.02m_2deg', float('nan')):.2f} "
@@ -187,6 +193,8 @@ def chart(rows: list[tuple[str, dict]], path: Path) -> None:
     for i, (name, r) in enumerate(rows):
         for label, marker in (("pram", "o"), ("hierarchical", "s")):
             m = r[label]
+            if m is None:
+                continue
             ax.scatter(m["timing_ms"]["total"], m["recall"]["0.25m_2deg"], s=30 + m["map_bytes"] / 2e5,
                        marker=marker, color=f"C{i}", alpha=0.7, label=f"{name} {label}")
     ax.set_xscale("log")
@@ -213,6 +221,8 @@ def main() -> None:
                     help="localize again with a group's finished map and recognizer instead of rebuilding them")
     ap.add_argument("--query-blocks", type=int, default=None, metavar="B",
                     help="also every frame of the query blocks of B frames (7scenes-redkitchen-a: 50)")
+    ap.add_argument("--query-blocks-pram-only", action="store_true",
+                    help="--query-blocks for PRAM alone (the HM takes ~35 min for 7Scenes' 250 frames)")
     ap.add_argument("--out", default=None, help="markdown file to append the results to")
     args = ap.parse_args()
     groups = [[Path(x) for x in g.split("+")] for g in args.groups] if args.groups else default_groups()
@@ -224,7 +234,7 @@ def main() -> None:
         rows.append((name, run_group(g, work, args.max_minutes, args.features, args.rerun, args.max_steps,
                                      args.reuse)))
         if args.query_blocks:
-            qb = run_query_blocks(g, work, args.query_blocks)
+            qb = run_query_blocks(g, work, args.query_blocks, hm=not args.query_blocks_pram_only)
             rows.append((f"{name}, every frame of its query blocks ({qb['num_frames']})", qb))
     md = table(rows)
     print(md)
