@@ -32,7 +32,7 @@ from ..config import BaselineConfig, PramConfig
 from ..features.base import Extractor, Features, Matcher
 from ..features.io import read_features_group
 from ..geometry import Camera
-from ..localization.base import BaseLocalizer, LocalizationResult, check_camera, pose_confidence, zero_timings
+from ..localization.base import BaseLocalizer, LocalizationResult, pose_confidence, zero_timings
 from ..localization.pose import PoseEstimate, _as_pycolmap_camera, ransac_options
 from .retrieval import RetrievalIndex, load_or_build_index
 
@@ -231,22 +231,15 @@ class HierarchicalLocalizer(BaseLocalizer):
         """Retrieval, matching, lifting and pose from already extracted query features. `matches` (from
         an earlier call's `match` on the same query, best retrieved first) skips the retrieval and the
         matching: the first k of them are used (k-ablation without matching again)."""
+        return super().localize_features(query, camera, k=k, matches=matches)
+
+    def localize_into(self, query: Features, camera: Camera, res: HierarchicalResult, k: int | None = None,
+                      matches: list | None = None) -> str:
+        """The hierarchical method on a query with keypoints: fills `res`, returns "" on success, else
+        why the query failed."""
         cfg = self.cfg
         k = int(k or cfg.num_retrieved)
-        tm = zero_timings(STAGES)
-        t_start = time.perf_counter()
-        check_camera(camera, *query.image_size, what="feature set's image")
-        res = HierarchicalResult(False, timings_ms=tm, num_keypoints=len(query), features=query)
-
-        def done(reason: str = "") -> HierarchicalResult:
-            res.reason = reason
-            tm["total"] = (time.perf_counter() - t_start) * 1000
-            if reason:
-                logger.debug("not localized: %s", reason)
-            return res
-
-        if len(query) == 0:
-            return done("no keypoints")
+        tm = res.timings_ms
         if matches is None:
             t0 = time.perf_counter()
             retrieved = self.retrieve(query, k)
@@ -254,7 +247,7 @@ class HierarchicalLocalizer(BaseLocalizer):
             res.retrieved = [n for n, _ in retrieved]
             res.retrieval_scores = [s for _, s in retrieved]
             if not retrieved:
-                return done("retrieval found no reference image (empty global descriptor)")
+                return "retrieval found no reference image (empty global descriptor)"
             t0 = time.perf_counter()
             matches = self.match(query, res.retrieved)
             tm["matching"] = (time.perf_counter() - t0) * 1000
@@ -263,7 +256,7 @@ class HierarchicalLocalizer(BaseLocalizer):
             res.retrieved = [m[0].name for m in matches]
         lifted = lift_matches(matches)
         if not lifted:
-            return done(f"no 2D-3D matches with the {len(matches)} retrieved images")
+            return f"no 2D-3D matches with the {len(matches)} retrieved images"
         # scenes in the order of their best retrieved image
         scene_order = list(dict.fromkeys(m[0].scene for m in matches if m[0].scene in lifted))
         best: tuple[PoseEstimate, LiftedMatches] | None = None
@@ -279,15 +272,15 @@ class HierarchicalLocalizer(BaseLocalizer):
         if best is None:
             n = max(len(v.query_idx) for v in lifted.values())
             if n < max(cfg.min_matches, 4):
-                return done(f"only {n} 2D-3D matches (< {max(cfg.min_matches, 4)})")
-            return done(f"RANSAC found no pose from {n} 2D-3D matches")
+                return f"only {n} 2D-3D matches (< {max(cfg.min_matches, 4)})"
+            return f"RANSAC found no pose from {n} 2D-3D matches"
         est, lm = best
         res.num_matches, res.num_inliers, res.initial_inliers = len(lm.query_idx), est.num_inliers, est.num_inliers
         res.scene = lm.scene
         if est.num_inliers < cfg.min_inliers:
-            return done(f"only {est.num_inliers} inliers (< {cfg.min_inliers})")
+            return f"only {est.num_inliers} inliers (< {cfg.min_inliers})"
         res.success, res.R, res.t, res.refined = True, est.R, est.t, bool(cfg.refine)
         res.matches = np.stack([lm.query_idx, lm.point3D_ids], 1).astype(np.int64)
         res.inliers = est.inliers
         res.confidence = pose_confidence(est.num_inliers, len(lm.query_idx), cfg.min_inliers or 64)  # 64: lambda_i indoor
-        return done()
+        return ""

@@ -1,8 +1,11 @@
 """What every localizer shares: its result, its interface (one image, many images, timings).
 
 PRAM (pram.localization.Localizer) and the hierarchical method (pram.baseline.HierarchicalLocalizer)
-both implement `BaseLocalizer`; the CLI, `pram run`, the report, the service and the benchmarks read
-a `LocalizationResult` and never recompute what it holds.
+both implement `BaseLocalizer`: its `localize_features` holds the steps they share (the camera checked
+against the features, the result, an empty query, the time) and calls their own `localize_into`. The
+CLI, `pram run`, the report, the service and the benchmarks read a `LocalizationResult` and never
+recompute what it holds; a frame of a tracked sequence (pram.localization.Tracker) is one too, with its
+tracking fields set.
 """
 from __future__ import annotations
 
@@ -75,6 +78,13 @@ class LocalizationResult:
     # the final pose's 2D-3D matches and inlier mask
     matches: np.ndarray | None = field(default=None, repr=False)  # (K, 2)
     inliers: np.ndarray | None = field(default=None, repr=False)  # (K,) bool
+    # A frame of a tracked sequence (pram.localization.Tracker); None / "" for a single image:
+    name: str = ""  # the frame's name
+    mode: str | None = None  # tracked | relocalized | lost (success is mode != "lost")
+    frame_index: int | None = None  # its place in the track, from 0
+    note: str = ""  # why a localized frame was relocalized, or why its tracked pose was kept over Algorithm 1's
+    # Algorithm 1's own result on the frame, when it ran (relocalized, or a tracked pose it checked)
+    relocalization: LocalizationResult | None = field(default=None, repr=False)
 
     @property
     def qvec(self) -> np.ndarray | None:
@@ -89,9 +99,12 @@ class LocalizationResult:
         return None if self.R is None else camera_center(self.R, self.t)
 
     def to_dict(self) -> dict[str, Any]:
-        """JSON-ready summary (the arrays of what the localizer saw are left out)."""
+        """JSON-ready summary (the arrays of what the localizer saw are left out, and the tracking
+        fields unless this is a tracked frame)."""
         skip = {"features", "labels", "label_confidence", "attempts", "verification_matches",
-                "verification_inliers", "initial_pose", "matches", "inliers"}
+                "verification_inliers", "initial_pose", "matches", "inliers", "relocalization"}
+        if self.mode is None:
+            skip |= {"name", "mode", "frame_index", "note"}
         d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name not in skip}
         d["timings_ms"] = dict(self.timings_ms)
         d["candidates"] = [int(c) for c in self.candidates]
@@ -126,6 +139,20 @@ def query_image(image: np.ndarray, camera: Camera) -> np.ndarray:
     return image
 
 
+def extract_features(extractor: Extractor, image: np.ndarray, camera: Camera) -> tuple[Features, float]:
+    """The query's features (the image checked against its camera first) and the extraction time (ms)."""
+    image = query_image(image, camera)
+    t0 = time.perf_counter()
+    feats = extractor.extract(image)
+    return feats, (time.perf_counter() - t0) * 1000
+
+
+def add_feature_time(res: LocalizationResult, ms: float) -> LocalizationResult:
+    res.timings_ms["features"] = ms
+    res.timings_ms["total"] += ms
+    return res
+
+
 def median_timings(results: Iterable[LocalizationResult], stages: Sequence[str] = STAGES) -> dict[str, float]:
     """Median time per query of each stage."""
     results = list(results)
@@ -134,7 +161,8 @@ def median_timings(results: Iterable[LocalizationResult], stages: Sequence[str] 
 
 class BaseLocalizer(ABC):
     """Localize one image (`localize`), its extracted features (`localize_features`) or a list of image
-    files (`localize_many`). Subclasses set `extractor`, `stages` and `result_type`."""
+    files (`localize_many`). Subclasses set `extractor`, `stages` and `result_type` and implement
+    `localize_into`."""
 
     extractor: Extractor | None
     stages: Sequence[str] = STAGES
@@ -142,8 +170,22 @@ class BaseLocalizer(ABC):
     name = "localize"
 
     @abstractmethod
-    def localize_features(self, query: Features, camera: Camera) -> LocalizationResult:
-        """The pose from already extracted query features (OpenCV pixel keypoints)."""
+    def localize_into(self, query: Features, camera: Camera, res: LocalizationResult, **options: Any) -> str:
+        """The method's own steps on a query with keypoints (camera already checked): fill `res` (its
+        timings, and the pose on success) and return "" on success, else why the query failed."""
+
+    def localize_features(self, query: Features, camera: Camera, **options: Any) -> LocalizationResult:
+        """The pose from already extracted query features (OpenCV pixel keypoints): intrinsics of
+        another image size raise PramError, a query without keypoints fails with "no keypoints", else
+        `localize_into` (options go to it); timings_ms["total"] covers it all."""
+        t_start = time.perf_counter()
+        check_camera(camera, *query.image_size, what="feature set's image")
+        res = self.result_type(False, timings_ms=zero_timings(self.stages), num_keypoints=len(query), features=query)
+        res.reason = self.localize_into(query, camera, res, **options) if len(query) else "no keypoints"
+        res.timings_ms["total"] = (time.perf_counter() - t_start) * 1000
+        if res.reason:
+            logger.debug("not localized: %s", res.reason)
+        return res
 
     def failed(self, reason: str, **fields: Any) -> LocalizationResult:
         return self.result_type(False, reason=reason, timings_ms=zero_timings(self.stages), **fields)
@@ -152,14 +194,8 @@ class BaseLocalizer(ABC):
         """Pose of an RGB uint8 image (H, W, 3) taken with `camera` (COLMAP intrinsics of this size)."""
         if self.extractor is None:
             raise PramError(f"this {type(self).__name__} has no feature extractor: use localize_features")
-        image = query_image(image, camera)
-        t0 = time.perf_counter()
-        feats = self.extractor.extract(image)
-        t_feat = (time.perf_counter() - t0) * 1000
-        res = self.localize_features(feats, camera)
-        res.timings_ms["features"] = t_feat
-        res.timings_ms["total"] += t_feat
-        return res
+        feats, t_feat = extract_features(self.extractor, image, camera)
+        return add_feature_time(self.localize_features(feats, camera), t_feat)
 
     def localize_many(self, items: Iterable[tuple[str, Path | str, Camera]], desc: str | None = None
                       ) -> dict[str, LocalizationResult]:

@@ -20,6 +20,7 @@ import logging
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Iterable, Sequence
 
 import numpy as np
 
@@ -31,7 +32,8 @@ from .base import (STAGES, BaseLocalizer, CandidateAttempt, LocalizationResult, 
                    pose_confidence, query_image, zero_timings)
 from .matching import LandmarkMatcher, landmark_views
 from .pose import BACKENDS, PoseEstimate, estimate_pose
-from .refine import covisible_landmarks, query_unit_rows, refine_with_covisible, refine_with_matcher, unit_rows
+from .refine import (Refinement, covisible_landmarks, match_by_projection, query_unit_rows, refine_with_covisible,
+                     refine_with_matcher, unit_rows)
 
 logger = logging.getLogger("pram")
 
@@ -73,7 +75,11 @@ class Verified:
 
 class Localizer(BaseLocalizer):
     """Loads once, localizes many: map + recognizer + extractor + matcher. Thread-safe: one Localizer
-    can serve several threads (nothing is written during a query)."""
+    can serve several threads (nothing is written during a query). Besides Algorithm 1 (`localize`,
+    `localize_features`) it offers the map and the matching steps Algorithm 1 is made of, on which
+    the tracker and the benchmarks build (`covisible_with`, `landmark_points`, `point_landmarks`,
+    `landmark_keypoints`, `match_landmark`, `pose_from_matches`, `unit_descriptors`,
+    `match_by_projection`, `refine_by_projection`)."""
 
     def __init__(self, map, recognizer, extractor, matcher, cfg: LocalizerConfig | None = None):
         self.map = map
@@ -93,6 +99,7 @@ class Localizer(BaseLocalizer):
         self.xyz = np.asarray(map.xyz, np.float64)
         self.point_descriptors = np.asarray(map.descriptors, np.float32).reshape(map.num_points, -1)
         self.point_descriptors_unit = unit_rows(self.point_descriptors)  # for the refinement, once per map
+        self.point_landmark = np.asarray(map.point_landmark, np.int64)
         self._matchers: dict[int, LandmarkMatcher] = {}
         if extractor is not None:  # refuse an impossible descriptor setup before the first query
             self.landmark_matcher(int(extractor.descriptor_dim))
@@ -126,45 +133,93 @@ class Localizer(BaseLocalizer):
                                                         self.cfg.nn_ratio_test)
         return self._matchers[query_dim]
 
+    # The map and the matching steps, for the tracker and the benchmarks as for Algorithm 1 ----------
+    def covisible_with(self, label: int) -> np.ndarray:
+        """The landmarks co-visible with `label`, itself included, sorted (an unknown label: itself)."""
+        return self.covisible.get(label, np.array([label], np.int64))
+
+    def landmark_points(self, labels: Iterable[int]) -> np.ndarray:
+        """The map point indices of these landmarks, landmark after landmark (unknown labels skipped)."""
+        ids = [self.point_ids[lab] for lab in labels if lab in self.point_ids]
+        return np.concatenate(ids) if ids else np.zeros(0, np.int64)
+
+    def point_landmarks(self, point_ids: np.ndarray) -> np.ndarray:
+        """The landmark of each of these map points."""
+        return self.point_landmark[np.asarray(point_ids, np.int64)]
+
+    def landmark_keypoints(self, labels: np.ndarray, label: int) -> np.ndarray:
+        """The query keypoints Algorithm 1 matches with landmark `label`'s VRF, from the per-keypoint
+        labels of the outlier removal (LocalizationResult.labels, 0 = rejected): those of the landmark,
+        or with LocalizerConfig.match_covisible_keypoints those of it and its co-visible landmarks."""
+        members = self.covisible_with(label) if self.cfg.match_covisible_keypoints else np.array([label])
+        return np.nonzero(np.isin(labels, members))[0]
+
+    def match_landmark(self, query: Features, label: int, keypoints: np.ndarray) -> np.ndarray:
+        """Landmark-wise matching: the query keypoints `keypoints` (indices) against landmark `label`'s
+        VRF by the map's matcher. (M, 2) rows of query keypoint index, map point index."""
+        matcher = self.landmark_matcher(query.descriptors.shape[1])
+        view = self.views[label]
+        m = matcher.match(query.subset(keypoints), view)
+        return np.stack([keypoints[m.indices[:, 0]], view.point_ids[m.indices[:, 1]]], 1).astype(np.int64)
+
+    def pose_from_matches(self, points2d: np.ndarray, point_ids: np.ndarray, camera: Camera) -> PoseEstimate | None:
+        """RANSAC + refinement pose from query keypoint positions (OpenCV pixels) matched to these map
+        points, with the localizer's RANSAC settings and pose backend; None without a pose."""
+        cfg = self.cfg
+        return estimate_pose(points2d, self.xyz[point_ids], camera, cfg.ransac, cfg.min_matches, cfg.pose_backend)
+
+    def unit_descriptors(self, descriptors: np.ndarray) -> np.ndarray:
+        """Query descriptors as the matching by projection takes them: cut to the map's descriptor
+        dimension and scaled to unit rows (once per query, for every round)."""
+        return query_unit_rows(descriptors, self.point_descriptors_unit)
+
+    def match_by_projection(self, keypoints: np.ndarray, descriptors: np.ndarray, point_ids: np.ndarray,
+                            pose: PoseEstimate, camera: Camera, radius: float, min_sim: float
+                            ) -> tuple[np.ndarray, np.ndarray]:
+        """Mutual-best matches between the query keypoints (descriptors from unit_descriptors) and these
+        map points projected with `pose`, within `radius` pixels and of cosine similarity >= min_sim.
+        Returns (keypoint indices, indices into point_ids)."""
+        return match_by_projection(keypoints, descriptors, self.xyz[point_ids], self.point_descriptors_unit[point_ids],
+                                   pose.R, pose.t, camera, radius, min_sim, normalized=True)
+
+    def refine_by_projection(self, keypoints: np.ndarray, descriptors: np.ndarray, point_ids: np.ndarray,
+                             start: PoseEstimate, camera: Camera, radius: float | Sequence[float] | None = None,
+                             passes: int = 1, min_sim: float | None = None) -> Refinement:
+        """Step 6's matching by projection and pose re-estimation (refine.refine_with_covisible) of the
+        query keypoints (descriptors from unit_descriptors) against these map points, from `start`:
+        one round per radius (None: LocalizerConfig.refine_radius_px), `passes` passes, descriptor
+        test min_sim (None: LocalizerConfig.refine_descriptor_min_sim). The Refinement's keypoint_ids
+        index `keypoints`, its point_ids index `point_ids`."""
+        cfg = self.cfg if min_sim is None else dataclasses.replace(self.cfg, refine_descriptor_min_sim=min_sim)
+        return refine_with_covisible(keypoints, descriptors, self.xyz[point_ids], self.point_descriptors_unit[point_ids],
+                                     start, camera, cfg, radius, normalized=True, passes=passes)
+
     # Algorithm 1 ------------------------------------------------------------------------------
-    def localize_features(self, query: Features, camera: Camera) -> LocalizationResult:
-        """Algorithm 1 from already extracted query features (OpenCV pixel keypoints): recognize,
-        rank the candidate landmarks, verify them in turn, refine with the co-visible landmarks."""
-        tm = zero_timings()
-        t_start = time.perf_counter()
-        check_camera(camera, *query.image_size, what="feature set's image")
-        res = LocalizationResult(False, timings_ms=tm, num_keypoints=len(query), features=query)
-
-        def done(reason: str = "") -> LocalizationResult:
-            res.reason = reason
-            tm["total"] = (time.perf_counter() - t_start) * 1000
-            if reason:
-                logger.debug("not localized: %s", reason)
-            return res
-
-        if len(query) == 0:
-            return done("no keypoints")
+    def localize_into(self, query: Features, camera: Camera, res: LocalizationResult) -> str:
+        """Algorithm 1 on a query with keypoints (BaseLocalizer.localize_features runs it): recognize,
+        rank the candidate landmarks, verify them in turn, refine with the co-visible landmarks.
+        Returns "" on success, else why the query failed."""
         t0 = time.perf_counter()
         prob = np.asarray(self.recognizer.predict(query.keypoints, query.descriptors, query.image_size,
                                                   max_tokens=self.cfg.recognition_max_keypoints))
-        tm["recognition"] = (time.perf_counter() - t0) * 1000
+        res.timings_ms["recognition"] = (time.perf_counter() - t0) * 1000
         if prob.shape != (len(query), self.map.num_landmarks + 1):
             raise PramError(f"the recognizer returned probabilities of shape {prob.shape}, expected "
                             f"({len(query)}, {self.map.num_landmarks + 1}) for this map")
         cand, query_sets, min_kpts = self.rank(prob, res)
         if len(cand.kept) == 0:
-            return done("all keypoints rejected as outliers")
+            return "all keypoints rejected as outliers"
         if not res.candidates:
-            return done(f"no landmark predicted for at least {min_kpts} keypoints")
+            return f"no landmark predicted for at least {min_kpts} keypoints"
         verified, best = self.verify(query, camera, cand, query_sets, res)
         if verified is not None:
             self.refine(query, camera, cand, verified, res)
-            return done()
+            return ""
         if best is not None and self.second_chance(query, camera, cand, best, res):
-            return done()
+            return ""
         extra = (f" (best: landmark {best.label} with {best.pose.num_inliers} inliers < {self.cfg.min_inliers})"
                  if best is not None else "")
-        return done(f"no landmark passed verification{extra}")
+        return f"no landmark passed verification{extra}"
 
     def second_chance(self, query: Features, camera: Camera, cand: Candidates, best: Verified,
                       res: LocalizationResult) -> bool:
@@ -200,10 +255,7 @@ class Localizer(BaseLocalizer):
         res.label_confidence = np.zeros(len(prob), np.float32)
         res.labels[cand.kept] = cand.labels
         res.label_confidence[cand.kept] = cand.confidence
-        query_sets: dict[int, np.ndarray] = {}
-        for lab, _, _ in cand.ranked:
-            members = self.covisible[lab] if cfg.match_covisible_keypoints else np.array([lab])
-            query_sets[lab] = cand.kept[np.isin(cand.labels, members)]
+        query_sets = {lab: self.landmark_keypoints(res.labels, lab) for lab, _, _ in cand.ranked}
         if cfg.match_covisible_keypoints:
             cand.ranked = [c for c in cand.ranked if len(query_sets[c[0]]) >= min_kpts][: cfg.num_candidates]
         res.candidates = [c[0] for c in cand.ranked]
@@ -215,7 +267,6 @@ class Localizer(BaseLocalizer):
         """Step 5, progressive verification: the first candidate whose landmark-wise matches give a pose
         with >= lambda_i inliers. Returns (it or None, the failed candidate with most inliers or None)."""
         cfg, tm = self.cfg, res.timings_ms
-        matcher = self.landmark_matcher(query.descriptors.shape[1])
         best: Verified | None = None
         for lab, conf, _ in cand.ranked:
             q_idx = query_sets[lab]
@@ -223,14 +274,13 @@ class Localizer(BaseLocalizer):
             res.attempts.append(attempt)
             res.candidates_tried += 1
             t0 = time.perf_counter()
-            pairs = self.landmark_matches(matcher, query, q_idx, lab)
+            pairs = self.match_landmark(query, lab, q_idx)
             tm["matching"] += (time.perf_counter() - t0) * 1000
             attempt.num_matches = len(pairs)
             if len(pairs) < max(cfg.min_matches, 4):
                 continue
             t0 = time.perf_counter()
-            est = estimate_pose(query.keypoints[pairs[:, 0]], self.xyz[pairs[:, 1]], camera, cfg.ransac,
-                                cfg.min_matches, cfg.pose_backend)
+            est = self.pose_from_matches(query.keypoints[pairs[:, 0]], pairs[:, 1], camera)
             tm["pose"] += (time.perf_counter() - t0) * 1000
             attempt.num_inliers = est.num_inliers if est is not None else 0
             logger.debug("landmark %d: %d keypoints, %d matches, %d inliers", lab, len(q_idx), len(pairs),
@@ -244,30 +294,21 @@ class Localizer(BaseLocalizer):
                 best = Verified(lab, est, pairs)
         return None, best
 
-    def landmark_matches(self, matcher: LandmarkMatcher, query: Features, q_idx: np.ndarray, lab: int) -> np.ndarray:
-        """Landmark-wise matching: the query keypoints q_idx against landmark lab's VRF. (M, 2) rows of
-        query keypoint index, map point index."""
-        view = self.views[lab]
-        m = matcher.match(query.subset(q_idx), view)
-        return np.stack([q_idx[m.indices[:, 0]], view.point_ids[m.indices[:, 1]]], 1).astype(np.int64)
-
     def pooled_pose(self, query: Features, camera: Camera, cand: Candidates, verified: Verified) -> PoseEstimate:
         """The verified landmark's matches pooled with landmark-wise matches of the co-visible landmarks
         most predicted in the query (cfg.refine_pooled_landmarks of them); their pose when it has more
         inliers than the verified one, else the verified pose."""
         cfg = self.cfg
-        others = [lab for lab in self.covisible[verified.label] if lab != verified.label]
+        others = [lab for lab in self.covisible_with(verified.label) if lab != verified.label]
         counts = np.bincount(cand.labels, minlength=self.map.num_landmarks + 1)
         others = sorted((lab for lab in others if counts[lab] >= cfg.min_matches), key=lambda lab: -counts[lab])
-        matcher = self.landmark_matcher(query.descriptors.shape[1])
         pooled = [verified.matches]
         for lab in others[: cfg.refine_pooled_landmarks]:
-            pooled.append(self.landmark_matches(matcher, query, cand.kept[cand.labels == lab], lab))
+            pooled.append(self.match_landmark(query, lab, cand.kept[cand.labels == lab]))
         if len(pooled) == 1:
             return verified.pose
         pairs = np.unique(np.concatenate(pooled), axis=0)
-        est = estimate_pose(query.keypoints[pairs[:, 0]], self.xyz[pairs[:, 1]], camera, cfg.ransac,
-                            cfg.min_matches, cfg.pose_backend)
+        est = self.pose_from_matches(query.keypoints[pairs[:, 0]], pairs[:, 1], camera)
         return est if est is not None and est.num_inliers > verified.pose.num_inliers else verified.pose
 
     def refine(self, query: Features, camera: Camera, cand: Candidates, verified: Verified,
@@ -283,16 +324,14 @@ class Localizer(BaseLocalizer):
             t0 = time.perf_counter()
             start = self.pooled_pose(query, camera, cand, verified) if cfg.refine_pooled_landmarks > 0 else est
             ref_kp = np.arange(len(query)) if cfg.refine_all_keypoints else cand.kept
-            pts = np.concatenate([self.point_ids[x] for x in self.covisible[verified.label]])
+            pts = self.landmark_points(self.covisible_with(verified.label))
             if cfg.refine_with_matcher and self.landmark_matcher(query.descriptors.shape[1]).mode == "matcher":
                 ref = refine_with_matcher(query, ref_kp, self.xyz[pts], self.point_descriptors[pts], start, camera,
                                           self.matcher, cfg)
                 kp_ids = ref.keypoint_ids
             else:
-                query_desc = query_unit_rows(query.descriptors[ref_kp], self.point_descriptors_unit)
-                ref = refine_with_covisible(query.keypoints[ref_kp], query_desc, self.xyz[pts],
-                                            self.point_descriptors_unit[pts], start, camera, cfg, normalized=True,
-                                            passes=cfg.refine_passes)
+                ref = self.refine_by_projection(query.keypoints[ref_kp], self.unit_descriptors(query.descriptors[ref_kp]),
+                                                pts, start, camera, passes=cfg.refine_passes)
                 kp_ids = ref_kp[ref.keypoint_ids]
             res.timings_ms["refinement"] = (time.perf_counter() - t0) * 1000
             if ref.pose is not None and ref.pose.num_inliers >= est.num_inliers:
