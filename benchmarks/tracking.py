@@ -79,8 +79,8 @@ def summarize(seq: Sequence, out: dict) -> dict:
             modes = [res[n].mode for n in names]
             for k in ("tracked", "relocalized", "lost"):
                 m[f"{k}_share"] = modes.count(k) / len(modes)
-            m["frames"] = {n: {"mode": res[n].mode, "inliers": int(res[n].num_inliers), "reason": res[n].reason}
-                           for n in names}
+            m["frames"] = {n: {"mode": res[n].mode, "inliers": int(res[n].num_inliers), "reason": res[n].reason,
+                               "note": res[n].note} for n in names}
         else:
             m["frames"] = {n: {"inliers": int(res[n].num_inliers)} for n in names}
         m["errors"] = errs

@@ -143,14 +143,23 @@ def test_synthetic_sequence_is_tracked_exactly(wall):
         dt, dr = pose_error(o.R, o.t, R, t)
         assert dt < 0.01 and dr < 0.1, (o.name, dt, dr)
         assert o.num_inliers >= 64 and set(o.timings_ms) == {"features", "tracking", "relocalization", "total"}
-    assert out[0].reason == "no previous pose" and out[0].landmark is not None
+    assert out[0].note == "no previous pose" and out[0].landmark is not None and out[0].reason == ""
     assert all(o.timings_ms["relocalization"] == 0 for o in out[1:])
+    # one result type, tracked or not: the frame's place, its 2D-3D matches and their inliers
+    assert [o.frame_index for o in out] == list(range(16)) and [o.name for o in out[:2]] == ["f0", "f1"]
+    assert out[0].relocalization is not None and out[0].relocalization.landmark == out[0].landmark
+    for o in out[:3]:
+        assert o.success and o.matches.shape == (o.num_matches, 2) and o.inliers.sum() == o.num_inliers
+        uv, _ = project_points(m.xyz[o.matches[o.inliers, 1]], o.R, o.t, CAM)
+        assert np.median(np.linalg.norm(uv - o.features.keypoints[o.matches[o.inliers, 0]], axis=1)) < 2.0
+        assert 0 < o.confidence <= 1 and o.to_dict()["mode"] == o.mode
     # the camera moves over 2.5 m: landmarks it did not see at the start are picked up on the way
-    first_seen = set(tracker.localizer.covisible[out[0].landmark].tolist())
+    first_seen = set(tracker.localizer.covisible_with(out[0].landmark).tolist())
     assert tracker._landmarks and not set(tracker._landmarks) <= first_seen
     s = tracking_stats(out)
     assert s["tracked_share"] == 15 / 16 and s["relocalized_share"] == 1 / 16 and s["lost_share"] == 0
     assert s["median_ms_per_frame"] > 0 and len(s["frames"]) == 16 and s["frames"][1]["mode"] == "tracked"
+    assert s["frames"][0]["note"] == "no previous pose" and s["frames"][15]["frame_index"] == 15
 
 
 def test_cut_is_recovered_by_relocalization(wall):
@@ -160,7 +169,7 @@ def test_cut_is_recovered_by_relocalization(wall):
     out = [tracker.track_features(f, CAM, f"f{i}") for i, (f, _, _) in enumerate(frames)]
     modes = [o.mode for o in out]
     assert modes == ["relocalized"] + ["tracked"] * 5 + ["relocalized"] + ["tracked"] * 3, modes
-    assert out[6].reason.startswith("tracking")  # it tried to track first, and verification refused
+    assert out[6].note.startswith("tracking")  # it tried to track first, and verification refused
     for o, (_, R, t) in zip(out, frames):
         dt, dr = pose_error(o.R, o.t, R, t)
         assert dt < 0.01 and dr < 0.1, (o.name, o.mode, dt, dr)
@@ -178,10 +187,10 @@ def test_fast_camera_is_tracked_once_its_motion_is_known(wall):
     assert modes[:3] == ["relocalized"] * 2 + ["tracked"], [(o.mode, o.reason) for o in out]
     # from then on Algorithm 1 runs where an inlier check asks for it; tracking fails only on the frame
     # after such a check (predicted from the last pose), and the frame after that is tracked again
-    reasons = [(o.mode, o.reason) for o in out]
+    reasons = [(o.mode, o.note) for o in out]
     for i in range(2, len(out)):
-        if out[i].reason.startswith("tracking"):
-            assert out[i - 1].reason.startswith("tracked "), reasons
+        if out[i].note.startswith("tracking"):
+            assert out[i - 1].note.startswith("tracked "), reasons
             assert i + 1 == len(out) or out[i + 1].mode == "tracked", reasons
     assert modes.count("tracked") >= 8, reasons
     for o, (_, R, t) in zip(out, frames):
@@ -197,7 +206,7 @@ def test_motion_check_refuses_a_jump(wall):
     tracker = Tracker(loc, TrackerConfig(max_translation_m=1e-4, max_rotation_deg=1e-3))
     out = [tracker.track_features(f, CAM) for f, _, _ in frames]
     assert [o.mode for o in out] == ["relocalized"] * 3
-    assert "jumps" in out[1].reason and "jumps" in out[2].reason
+    assert "jumps" in out[1].note and "jumps" in out[2].note
 
 
 def test_look_alike_frame_at_the_prediction_is_not_tracked(wall):
@@ -237,7 +246,7 @@ def test_inlier_drop_is_checked_by_relocalization(wall):
         tracker = Tracker(loc)
         out = [tracker.track_features(f, CAM) for f in [frames[0][0], frames[1][0], frames[2][0], few]]
         assert [o.mode for o in out[:3]] == ["relocalized", "tracked", "tracked"], [o.reason for o in out]
-        assert reason in out[3].reason and out[3].num_inliers < 0.6 * out[2].num_inliers
+        assert reason in out[3].note and out[3].num_inliers < 0.6 * out[2].num_inliers and out[3].reason == ""
         reloc = out[3].relocalization
         assert reloc is not None and reloc.success == known  # Algorithm 1 checked the tracked pose
         if known:  # the pose with more inliers of the two is kept
@@ -300,7 +309,7 @@ def test_track_sequence_reads_images_and_checks_intrinsics(wall, tmp_path):
     out = Tracker(loc2).track_sequence([("a.png", img, CAM), ("b.png", bad, CAM),
                                         ("c.png", np.zeros((H, W, 3), np.uint8), CAM)])
     assert [o.mode for o in out] == ["relocalized", "lost", "relocalized"]
-    assert "corrupt" in out[1].reason
+    assert "corrupt" in out[1].reason and [o.frame_index for o in out] == [0, 1, 2]
     small = Camera("PINHOLE", 320, 240, np.array([250.0, 250.0, 160, 120]))
     with pytest.raises(PramError, match="frame a.png: camera intrinsics are for 320x240"):
         Tracker(loc2).track_sequence([("a.png", img, small)])
@@ -450,7 +459,7 @@ def test_slow_inlier_loss_is_checked_against_the_last_relocalization(wall):
     out = [tracker.track_features(f, CAM) for f in (frames[0][0], thin1, thin2)]
     assert out[0].mode == "relocalized" and out[1].mode == "tracked" and out[1].relocalization is None
     assert out[2].num_inliers >= 0.6 * out[1].num_inliers
-    assert out[2].relocalization is not None and "of the last relocalization" in out[2].reason
+    assert out[2].relocalization is not None and "of the last relocalization" in out[2].note
     assert pose_error(out[2].R, out[2].t, frames[2][1], frames[2][2])[0] < 0.01
     off = Tracker(loc, TrackerConfig(check_inlier_ratio=0.0))
     out = [off.track_features(f, CAM) for f in (frames[0][0], thin1, thin2)]
@@ -470,7 +479,7 @@ def test_pose_far_from_the_prediction_is_checked(wall):
     tracker = Tracker(loc, cfg)
     out = [tracker.track_features(f, CAM) for f, _, _ in frames]
     assert [o.relocalization is None for o in out] == [False, True, True, True, False], [o.reason for o in out]
-    assert "from the prediction" in out[4].reason and out[4].success
+    assert "from the prediction" in out[4].note and out[4].success
     assert pose_error(out[4].R, out[4].t, frames[4][1], frames[4][2])[0] < 0.01
     off = Tracker(loc, TrackerConfig(check_translation_m=10.0, check_rotation_deg=180.0))  # no such check
     out = [off.track_features(f, CAM) for f, _, _ in frames]

@@ -5,4 +5,4 @@ from .localizer import Candidates, Localizer, rank_landmarks  # noqa: F401
 from .matching import LandmarkMatcher, LandmarkView, landmark_view, landmark_views  # noqa: F401
 from .pose import PoseEstimate, estimate_pose  # noqa: F401
 from .refine import covisible_landmarks, match_by_projection, refine_with_covisible  # noqa: F401
-from .tracker import TrackedFrame, Tracker, predict_pose, tracking_stats  # noqa: F401
+from .tracker import Tracker, predict_pose, tracking_stats  # noqa: F401

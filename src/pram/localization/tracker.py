@@ -15,11 +15,8 @@ A frame that neither gives is "lost" and the next one starts again from relocali
 """
 from __future__ import annotations
 
-import dataclasses
-
 import logging
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable
 
@@ -29,48 +26,20 @@ from tqdm import tqdm
 
 from .. import PramError
 from ..config import TrackerConfig
-from ..geometry import Camera
-from ..io_utils import read_image
 from ..features.base import Features
-from ..geometry import pose_error, rotmat_to_qvec
-from .localizer import LocalizationResult, Localizer, check_camera, query_image
-from .pose import PoseEstimate, estimate_pose
-from .refine import match_by_projection, query_unit_rows, refine_with_covisible
+from ..geometry import Camera, pose_error
+from ..io_utils import read_image
+from .base import LocalizationResult, add_feature_time, check_camera, extract_features, pose_confidence, zero_timings
+from .localizer import Localizer
+from .pose import PoseEstimate
 
 logger = logging.getLogger("pram")
 
 MODES = ("tracked", "relocalized", "lost")
 FRAME_STAGES = ("features", "tracking", "relocalization", "total")
-
-
-@dataclass
-class TrackedFrame:
-    name: str
-    mode: str  # tracked | relocalized | lost
-    R: np.ndarray | None = None  # world->camera
-    t: np.ndarray | None = None
-    num_inliers: int = 0
-    num_matches: int = 0
-    num_keypoints: int = 0
-    landmark: int | None = None  # the landmark that verified a relocalization
-    reason: str = ""  # why tracking was not used (relocalized) or why the frame is lost
-    timings_ms: dict[str, float] = field(default_factory=lambda: {k: 0.0 for k in FRAME_STAGES})
-    relocalization: LocalizationResult | None = None  # the Algorithm 1 result, when it ran
-
-    @property
-    def success(self) -> bool:
-        return self.mode != "lost"
-
-    @property
-    def qvec(self) -> np.ndarray | None:
-        return None if self.R is None else rotmat_to_qvec(self.R)
-
-    def to_dict(self) -> dict[str, Any]:
-        return {"name": self.name, "mode": self.mode, "num_inliers": self.num_inliers,
-                "num_matches": self.num_matches, "num_keypoints": self.num_keypoints, "landmark": self.landmark,
-                "reason": self.reason, "timings_ms": dict(self.timings_ms),
-                "qvec": None if self.R is None else self.qvec.tolist(),
-                "tvec": None if self.t is None else np.asarray(self.t).tolist()}
+# what a frame's pose is made of: set together, kept together when Algorithm 1's check loses
+POSE_FIELDS = ("success", "mode", "R", "t", "num_inliers", "num_matches", "matches", "inliers", "confidence",
+               "landmark", "scene")
 
 
 def predict_pose(history: list[tuple[np.ndarray, np.ndarray]], constant_velocity: bool = True
@@ -87,7 +56,11 @@ def predict_pose(history: list[tuple[np.ndarray, np.ndarray]], constant_velocity
 
 
 class Tracker:
-    """Tracks one sequence at a time through a loaded Localizer (its map, extractor and Algorithm 1)."""
+    """Tracks one sequence at a time through a loaded Localizer (its map, extractor, its matching steps
+    and Algorithm 1). Every frame gives a LocalizationResult with its tracking fields set: `mode`
+    (tracked, relocalized or lost), `frame_index`, `note` (why a localized frame was relocalized, or
+    why its tracked pose was kept) and, when Algorithm 1 ran, its result as `relocalization`; its
+    timings are FRAME_STAGES."""
 
     def __init__(self, localizer: Localizer, cfg: TrackerConfig | None = None):
         self.localizer = localizer
@@ -96,12 +69,12 @@ class Tracker:
         self.min_inliers = int(self.cfg.min_inliers if self.cfg.min_inliers is not None else lcfg.min_inliers)
         self.min_sim = float(self.cfg.descriptor_min_sim if self.cfg.descriptor_min_sim is not None
                              else lcfg.refine_descriptor_min_sim)
-        self.point_landmark = np.asarray(localizer.map.point_landmark, np.int64)
         self._points_cache: dict[tuple[int, ...], np.ndarray] = {}
+        self.num_frames = 0  # frames given to this tracker (the next frame's frame_index)
         self.reset()
 
     def reset(self) -> None:
-        """Forget the track: the next frame is relocalized."""
+        """Forget the track: the next frame is relocalized (frame_index goes on counting)."""
         self._history: list[tuple[np.ndarray, np.ndarray]] = []  # poses of the last consecutive frames
         self._landmarks: tuple[int, ...] = ()  # landmarks whose points are projected into the next frame
         self._seed_points = np.zeros(0, np.int64)  # last frame's inlier points (a subset), if it was tracked
@@ -117,26 +90,20 @@ class Tracker:
         return bool(self._history) and bool(self._landmarks)
 
     # ------------------------------------------------------------------------------------------
-    def track(self, image: np.ndarray, camera: Camera, name: str = "") -> TrackedFrame:
+    def track(self, image: np.ndarray, camera: Camera, name: str = "") -> LocalizationResult:
         """Localize the next frame of the sequence (RGB uint8 (H, W, 3) taken with `camera`)."""
         extractor = self.localizer.extractor
         if extractor is None:
             raise PramError("this Localizer has no feature extractor: use track_features")
-        image = query_image(image, camera)
-        t0 = time.perf_counter()
         with torch.inference_mode():
-            feats = extractor.extract(image)
-        t_feat = (time.perf_counter() - t0) * 1000
-        frame = self.track_features(feats, camera, name)
-        frame.timings_ms["features"] = t_feat
-        frame.timings_ms["total"] += t_feat
-        return frame
+            feats, t_feat = extract_features(extractor, image, camera)
+        return add_feature_time(self.track_features(feats, camera, name), t_feat)
 
-    def track_features(self, features: Features, camera: Camera, name: str = "") -> TrackedFrame:
+    def track_features(self, features: Features, camera: Camera, name: str = "") -> LocalizationResult:
         """Localize the next frame from its already extracted features (OpenCV pixel keypoints)."""
         t_start = time.perf_counter()
         check_camera(camera, *features.image_size, what="feature set's image")
-        frame = TrackedFrame(name, "lost", num_keypoints=len(features))
+        frame = self._new_frame(name, num_keypoints=len(features), features=features)
         tm = frame.timings_ms
         if len(features) == 0:
             self.reset()
@@ -152,34 +119,35 @@ class Tracker:
                 if frame.mode != "tracked" or why:
                     # a tracked pose that failed a check (inliers, distance from the prediction) is compared
                     # with Algorithm 1 on the same features, and kept if that fails or finds fewer inliers
-                    kept = (frame.R, frame.t, frame.num_inliers, frame.num_matches) if frame.mode == "tracked" else None
+                    kept = {k: getattr(frame, k) for k in POSE_FIELDS} if frame.mode == "tracked" else None
                     state = (self._pending, list(self._history), self._last_pose, list(self._steps))
-                    frame.mode, frame.R, frame.t, frame.num_inliers, frame.num_matches = "lost", None, None, 0, 0
+                    set_pose(frame, "lost")
                     t0 = time.perf_counter()
                     self._relocalize(features, camera, frame, why)
                     tm["relocalization"] = (time.perf_counter() - t0) * 1000
-                    if kept is not None and (frame.mode == "lost" or frame.num_inliers < kept[2]):
+                    if kept is not None and (frame.mode == "lost" or frame.num_inliers < kept["num_inliers"]):
                         worse = "failed" if frame.mode == "lost" else f"gave {frame.num_inliers} inliers"
-                        frame.mode, frame.reason = "tracked", f"{why}; relocalization {worse}, kept"
-                        frame.R, frame.t, frame.num_inliers, frame.num_matches = kept
-                        frame.landmark = None
+                        for k, v in kept.items():
+                            setattr(frame, k, v)
+                        frame.reason, frame.note = "", f"{why}; relocalization {worse}, kept"
                         pending, self._history, self._last_pose, self._steps = state  # the relocalization is undone
                         self._accept(*pending)
                     if frame.mode != "lost":
                         self._anchor_inliers = frame.num_inliers
         tm["total"] = (time.perf_counter() - t_start) * 1000
         logger.debug("%s: %s, %d inliers%s", name, frame.mode, frame.num_inliers,
-                     f" ({frame.reason})" if frame.reason else "")
+                     f" ({frame.reason or frame.note})" if frame.reason or frame.note else "")
         return frame
 
     def track_sequence(self, items: Iterable[tuple[str, Path | str | np.ndarray, Camera]],
-                       total: int | None = None, desc: str = "track") -> list[TrackedFrame]:
-        """Track (name, image path or RGB array, camera) frames in order, from a fresh track. An
-        unreadable image is a lost frame; intrinsics that do not fit a frame raise PramError."""
+                       total: int | None = None, desc: str = "track") -> list[LocalizationResult]:
+        """Track (name, image path or RGB array, camera) frames in order, from a fresh track (frame_index
+        from 0). An unreadable image is a lost frame; intrinsics that do not fit a frame raise PramError."""
         self.reset()
+        self.num_frames = 0
         if total is None and hasattr(items, "__len__"):
             total = len(items)  # type: ignore[arg-type]
-        frames: list[TrackedFrame] = []
+        frames: list[LocalizationResult] = []
         for name, source, camera in tqdm(items, desc=desc, unit="frame", total=total):
             t0 = time.perf_counter()
             try:
@@ -187,7 +155,7 @@ class Tracker:
             except PramError as e:
                 logger.warning("%s: %s", name, e)
                 self.reset()
-                frame = TrackedFrame(name, "lost", reason=str(e))
+                frame = self._new_frame(name, reason=str(e))
                 frame.timings_ms["total"] = (time.perf_counter() - t0) * 1000
                 frames.append(frame)
                 continue
@@ -198,38 +166,39 @@ class Tracker:
         return frames
 
     # ------------------------------------------------------------------------------------------
+    def _new_frame(self, name: str, **fields: Any) -> LocalizationResult:
+        """The next frame's result, lost until a pose is set."""
+        frame = LocalizationResult(False, name=name, mode="lost", frame_index=self.num_frames,
+                                   timings_ms=zero_timings(FRAME_STAGES), **fields)
+        self.num_frames += 1
+        return frame
+
     def _points(self, landmarks: tuple[int, ...]) -> np.ndarray:
         if landmarks not in self._points_cache:
             if len(self._points_cache) > 256:
                 self._points_cache.clear()
-            ids = [self.localizer.point_ids[lab] for lab in landmarks if lab in self.localizer.point_ids]
-            self._points_cache[landmarks] = np.concatenate(ids) if ids else np.zeros(0, np.int64)
+            self._points_cache[landmarks] = self.localizer.landmark_points(landmarks)
         return self._points_cache[landmarks]
 
-    def _track(self, features: Features, camera: Camera, frame: TrackedFrame) -> str:
+    def _track(self, features: Features, camera: Camera, frame: LocalizationResult) -> str:
         """Pose by projection from the prediction; fills `frame` and returns "" on success, else why not."""
-        loc, cfg, lcfg = self.localizer, self.cfg, self.localizer.cfg
+        loc, cfg = self.localizer, self.cfg
         R_pred, t_pred = predict_pose(self._history, cfg.constant_velocity)
         pose = PoseEstimate(R_pred, t_pred, np.zeros(0, bool))
         radii = [float(r) for r in np.atleast_1d(cfg.radius_px)]
-        kps, desc = features.keypoints, features.descriptors
-        # the projection matching's descriptor test is the tracker's own (stricter than the refinement's)
-        track_cfg = dataclasses.replace(lcfg, refine_descriptor_min_sim=self.min_sim)
+        kps = features.keypoints
+        desc = loc.unit_descriptors(features.descriptors)  # once per frame, for every round below
         seeds = self._seed_points
-        point_desc = loc.point_descriptors_unit  # normalised once per map, as the refinement's
-        desc = query_unit_rows(desc, point_desc)  # once per frame, for every round below
         if len(seeds) and len(radii) > 1:
             # the wide first round only needs enough points for an intermediate pose: last frame's inliers
-            kp, pt = match_by_projection(kps, desc, loc.xyz[seeds], point_desc[seeds], R_pred, t_pred,
-                                         camera, radii[0], self.min_sim, normalized=True)
-            est = estimate_pose(kps[kp], loc.xyz[seeds[pt]], camera, lcfg.ransac, lcfg.min_matches,
-                                lcfg.pose_backend)
+            kp, pt = loc.match_by_projection(kps, desc, seeds, pose, camera, radii[0], self.min_sim)
+            est = loc.pose_from_matches(kps[kp], seeds[pt], camera)
             if est is None:
                 return f"tracking found no pose ({len(kp)} matches by projection of last frame's inliers)"
             pose, radii = est, radii[1:]
         pts = self._points(self._landmarks)
-        ref = refine_with_covisible(kps, desc, loc.xyz[pts], point_desc[pts], pose, camera, track_cfg,
-                                    radii, normalized=True, passes=cfg.passes)
+        # the projection matching's descriptor test is the tracker's own (stricter than the refinement's)
+        ref = loc.refine_by_projection(kps, desc, pts, pose, camera, radii, passes=cfg.passes, min_sim=self.min_sim)
         if ref.pose is None:
             return f"tracking found no pose ({ref.num_matches} matches by projection)"
         n_in = ref.pose.num_inliers
@@ -241,12 +210,12 @@ class Tracker:
         if cfg.polish_radius_px:
             # the pose is verified: one more round with the refinement's looser descriptor test, as
             # Algorithm 1's refinement does after its verification
-            pol = refine_with_covisible(kps, desc, loc.xyz[pts], point_desc[pts], ref.pose, camera,
-                                        lcfg, cfg.polish_radius_px, normalized=True)
+            pol = loc.refine_by_projection(kps, desc, pts, ref.pose, camera, cfg.polish_radius_px)
             if pol.pose is not None and pol.pose.num_inliers >= n_in:
                 ref, n_in = pol, pol.pose.num_inliers
-        frame.mode, frame.R, frame.t = "tracked", ref.pose.R, ref.pose.t
-        frame.num_inliers, frame.num_matches = n_in, ref.num_matches
+        set_pose(frame, "tracked", ref.pose.R, ref.pose.t, n_in, ref.num_matches,
+                 np.stack([ref.keypoint_ids, pts[ref.point_ids]], 1).astype(np.int64), ref.pose.inliers,
+                 pose_confidence(n_in, ref.num_matches, self.min_inliers))
         inlier_points = pts[ref.point_ids[ref.pose.inliers]]
         self._pending = (ref.pose.R, ref.pose.t, self._landmarks_seen(inlier_points), n_in, inlier_points)
         if n_in < cfg.min_inlier_ratio * self._last_inliers:
@@ -263,32 +232,31 @@ class Tracker:
 
     def _landmarks_seen(self, point_ids: np.ndarray) -> tuple[int, ...]:
         """Landmarks of the inlier points and those co-visible with the one holding most of them."""
-        labels = self.point_landmark[point_ids]
-        counts = np.bincount(labels, minlength=self.localizer.map.num_landmarks + 1)
+        loc = self.localizer
+        counts = np.bincount(loc.point_landmarks(point_ids), minlength=loc.map.num_landmarks + 1)
         counts[0] = 0
         seen = np.nonzero(counts)[0]
         dominant = int(np.argmax(counts))
-        return tuple(int(x) for x in np.union1d(seen, self.localizer.covisible.get(dominant, [dominant])))
+        return tuple(int(x) for x in np.union1d(seen, loc.covisible_with(dominant)))
 
-    def _relocalize(self, features: Features, camera: Camera, frame: TrackedFrame, why: str) -> None:
+    def _relocalize(self, features: Features, camera: Camera, frame: LocalizationResult, why: str) -> None:
         res = self.localizer.localize_features(features, camera)
         frame.relocalization = res
         if not res.success:
             self.reset()
             frame.reason = f"{why}; relocalization failed: {res.reason}" if why else res.reason
             return
-        frame.mode, frame.R, frame.t = "relocalized", res.R, res.t
-        frame.num_inliers, frame.num_matches, frame.landmark = res.num_inliers, res.num_matches, res.landmark
-        frame.reason = why
+        set_pose(frame, "relocalized", res.R, res.t, res.num_inliers, res.num_matches, res.matches, res.inliers,
+                 res.confidence, res.landmark, res.scene)
+        frame.note = why
         # the motion into a relocalized frame is extrapolated only between two relocalized frames (from
         # a tracked frame it may hold the correction of a drifted pose) that are not a cut apart: a
         # camera too fast for the radii from the last pose is relocalized frame after frame, and
         # predicted from the last pose alone it would never be tracked again
         if not (self._history and self._last_relocalized and self._plausible_step(res.R, res.t)):
             self._history = []
-        self._accept(res.R, res.t, tuple(int(x) for x in self.localizer.covisible[res.landmark]), res.num_inliers,
-                     relocalized=True)
-
+        self._accept(res.R, res.t, tuple(int(x) for x in self.localizer.covisible_with(res.landmark)),
+                     res.num_inliers, relocalized=True)
     def _plausible_step(self, R: np.ndarray, t: np.ndarray) -> bool:
         """Whether the motion from the last frame's pose to (R, t) is within what the tracker accepts
         as motion (TrackerConfig.max_translation_m / max_rotation_deg)."""
@@ -312,7 +280,26 @@ class Tracker:
         self._seed_points = seeds
 
 
-def tracking_stats(frames: list[TrackedFrame]) -> dict[str, Any]:
+def set_pose(frame: LocalizationResult, mode: str, R: np.ndarray | None = None, t: np.ndarray | None = None,
+             num_inliers: int = 0, num_matches: int = 0, matches: np.ndarray | None = None,
+             inliers: np.ndarray | None = None, confidence: float = 0.0, landmark: int | None = None,
+             scene: str | None = None) -> None:
+    """A frame's pose and mode (no pose: lost)."""
+    frame.success, frame.mode, frame.R, frame.t = mode != "lost", mode, R, t
+    frame.num_inliers, frame.num_matches, frame.matches, frame.inliers = num_inliers, num_matches, matches, inliers
+    frame.confidence, frame.landmark, frame.scene = confidence, landmark, scene
+
+
+def frame_record(frame: LocalizationResult) -> dict[str, Any]:
+    """One frame in STATS.json."""
+    return {"name": frame.name, "frame_index": frame.frame_index, "mode": frame.mode,
+            "num_inliers": frame.num_inliers, "num_matches": frame.num_matches, "num_keypoints": frame.num_keypoints,
+            "landmark": frame.landmark, "reason": frame.reason, "note": frame.note, "timings_ms": dict(frame.timings_ms),
+            "qvec": None if frame.R is None else frame.qvec.tolist(),
+            "tvec": None if frame.t is None else np.asarray(frame.t).tolist()}
+
+
+def tracking_stats(frames: list[LocalizationResult]) -> dict[str, Any]:
     """The STATS.json of `pram track`: shares of the modes, median time per frame, the frames."""
     n = len(frames)
     if n == 0:
@@ -326,5 +313,5 @@ def tracking_stats(frames: list[TrackedFrame]) -> dict[str, Any]:
     for m in MODES:
         out[f"{m}_share"] = modes.count(m) / n
     out["median_timings_ms"] = {k: float(np.median([f.timings_ms[k] for f in frames])) for k in FRAME_STAGES}
-    out["frames"] = [f.to_dict() for f in frames]
+    out["frames"] = [frame_record(f) for f in frames]
     return out

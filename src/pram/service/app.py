@@ -28,8 +28,9 @@ from starlette.routing import Route
 
 from .. import PramError
 from ..config import ServeConfig
-from ..geometry import Camera, camera_center, parse_camera
+from ..geometry import Camera, parse_camera
 from ..io_utils import decode_image
+from ..localization.base import LocalizationResult
 from .maps import MapRegistry, ServedMap
 from .metrics import CONTENT_TYPE_LATEST, ServiceMetrics
 from .tracks import TRACK_ID, ServedTrack, TrackRegistry
@@ -66,30 +67,31 @@ class ServiceState:
 # pieces of a localize request
 
 
-def pose_answer(served: ServedMap, ok: bool, qvec, t, center, landmark: int | None, num_inliers: int,
-                num_matches: int, image_size: tuple[int, int], stage_ms: dict[str, float],
+def pose_answer(served: ServedMap, res: LocalizationResult, image_size: tuple[int, int],
                 timings: dict[str, float]) -> dict[str, Any]:
-    """The fields /v1/localize and /v1/track answer alike (pose None when not localized)."""
+    """The fields /v1/localize and /v1/track answer alike from a localized image, tracked or not (pose
+    None when not localized); timings: the service's own, besides the result's stages."""
+    ok = bool(res.success)
     return {
         "success": ok,
         "map": served.name,
         "map_generation": served.generation,
-        "landmark": None if landmark is None else int(landmark),
-        "qvec": None if not ok else [float(v) for v in qvec],  # world->camera, w x y z
-        "tvec": None if not ok else [float(v) for v in np.asarray(t, np.float64).reshape(3)],
-        "center": None if not ok else [float(v) for v in center],  # camera centre in the map
-        "num_inliers": int(num_inliers),
-        "num_matches": int(num_matches),
+        "landmark": None if res.landmark is None else int(res.landmark),
+        "qvec": None if not ok else [float(v) for v in res.qvec],  # world->camera, w x y z
+        "tvec": None if not ok else [float(v) for v in np.asarray(res.t, np.float64).reshape(3)],
+        "center": None if not ok else [float(v) for v in res.center],  # camera centre in the map
+        "num_inliers": int(res.num_inliers),
+        "num_matches": int(res.num_matches),
         "image_size": list(image_size),
-        "timings_ms": {**{k: float(v) for k, v in stage_ms.items()}, **timings},
+        "timings_ms": {**{k: float(v) for k, v in res.timings_ms.items()}, **timings},
     }
 
 
-def result_json(res, served: ServedMap, image_size: tuple[int, int], timings: dict[str, float]) -> dict[str, Any]:
+def result_json(res: LocalizationResult, served: ServedMap, image_size: tuple[int, int],
+                timings: dict[str, float]) -> dict[str, Any]:
     ok = bool(res.success)
     return {
-        **pose_answer(served, ok, res.qvec if ok else None, res.t, res.center if ok else None, res.landmark,
-                      res.num_inliers, res.num_matches, image_size, res.timings_ms, timings),
+        **pose_answer(served, res, image_size, timings),
         "scene": res.scene,
         "confidence": float(res.confidence),  # LocalizationResult.confidence
         "candidates": [int(c) for c in res.candidates],
@@ -141,25 +143,22 @@ def track_job(served: ServedMap, track: ServedTrack, data: bytes, camera: Camera
     """On a worker: decode, check, and run the track's next frame (frames of one track in order)."""
     image, size, decode_ms = decode_checked(data, camera, max_pixels)
     with track.lock:
-        index = track.frames
         with served.lock:  # the Tracker runs the map's shared Localizer
-            frame = track.tracker.track(image, camera, f"{track.track_id}/{index}")
-        track.frames += 1
-    return frame, track, index, size, decode_ms
+            frame = track.tracker.track(image, camera, f"{track.track_id}/{track.tracker.num_frames}")
+    return frame, track, size, decode_ms
 
 
-def frame_json(frame, index: int, track: ServedTrack, served: ServedMap, image_size: tuple[int, int],
+def frame_json(frame: LocalizationResult, track: ServedTrack, served: ServedMap, image_size: tuple[int, int],
                timings: dict[str, float]) -> dict[str, Any]:
     ok = frame.success
     return {
-        **pose_answer(served, ok, frame.qvec, frame.t, camera_center(frame.R, frame.t) if ok else None,
-                      frame.landmark, frame.num_inliers, frame.num_matches, image_size, frame.timings_ms, timings),
+        **pose_answer(served, frame, image_size, timings),
         "track": track.track_id,
-        "frame_index": index,
+        "frame_index": frame.frame_index,
         "mode": frame.mode,  # tracked | relocalized | lost
         "num_keypoints": int(frame.num_keypoints),
         "reason": None if ok else (frame.reason or "lost"),
-        "note": frame.reason if ok and frame.reason else None,  # why a localized frame was relocalized
+        "note": frame.note or None,  # why a localized frame was relocalized, or its tracked pose kept
     }
 
 
@@ -372,13 +371,13 @@ def _track_of(state: ServiceState, form: dict[str, Any], served: ServedMap) -> S
 
 @endpoint("track")
 async def track(request: Request, state: ServiceState) -> Response:
-    (frame, served_track, index, size, decode_ms), queue_ms, served, elapsed = await run_query(
+    (frame, served_track, size, decode_ms), queue_ms, served, elapsed = await run_query(
         request, state, lambda form, served, camera, data: (track_job, served, _track_of(state, form, served), data,
                                                             camera, state.cfg.max_pixels))
     state.metrics.latency.observe(elapsed)
     state.metrics.localizations.labels(served.name, "success" if frame.success else "failure").inc()
-    return JSONResponse(frame_json(frame, index, served_track, served, size, {"decode": decode_ms, "queue": queue_ms,
-                                                                               "server": elapsed * 1000}))
+    return JSONResponse(frame_json(frame, served_track, served, size, {"decode": decode_ms, "queue": queue_ms,
+                                                                        "server": elapsed * 1000}))
 
 
 @endpoint("maps")

@@ -25,7 +25,6 @@ class ServedTrack:
     generation: int  # of the map the tracker was made for
     tracker: Tracker
     lock: threading.Lock = field(default_factory=threading.Lock)  # one frame of a track at a time
-    frames: int = 0
     last_used: float = field(default_factory=time.monotonic)
 
 
