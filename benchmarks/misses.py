@@ -10,10 +10,11 @@ used only here, after the fact:
   precision@1 labels them (`recognition.precision`: the nearest labelled map point within 5 px among
   the points seen by the 10 reference images nearest to the query); a landmark is seen with at least
   `--seen-keypoints` (32) such keypoints;
-- for each of the lambda_c ranked candidates, its landmark-wise matches are made again with the
-  localizer's own matcher and counted as correct when the matched map point projects within
-  `--correct-px` (10) pixels of the query keypoint under the GT pose; RANSAC inliers as the localizer
-  counts them (the tried candidates' inliers come from the result itself);
+- for each of the lambda_c ranked candidates, its landmark-wise matches are made again by the
+  localizer's own matching (`Localizer.match_landmark` on the keypoints Algorithm 1 gives that
+  landmark) and counted as correct when the matched map point projects within `--correct-px` (10)
+  pixels of the query keypoint under the GT pose; RANSAC inliers as the localizer counts them (the
+  tried candidates' inliers come from the result itself);
 - the error of the verified pose before refinement (`LocalizationResult.initial_pose`) and after it.
 
 Causes, first that applies:
@@ -41,21 +42,22 @@ def within(err: tuple[float, float] | None, t_m: float = 0.05, r_deg: float = 5.
     return err is not None and err[0] <= t_m and err[1] <= r_deg
 
 
-def correct_matches(loc, query, label: int, R: np.ndarray, t: np.ndarray, camera, px: float) -> tuple[int, int]:
-    """(matches, correct matches) of the landmark-wise matching of `label` against the GT pose."""
+def correct_matches(loc, res, label: int, R: np.ndarray, t: np.ndarray, camera, px: float) -> tuple[int, int]:
+    """(matches, correct matches) of the localizer's landmark-wise matching of `label` for the query of
+    result `res` (the keypoints Algorithm 1 matches with that landmark, Localizer.landmark_keypoints),
+    counted against the GT pose."""
     from pram.geometry import project_points
-    q_idx = np.nonzero(query.labels == label)[0] if query.labels is not None else np.zeros(0, np.int64)
-    feats = query.features
+    if res.labels is None:
+        return 0, 0
+    q_idx = loc.landmark_keypoints(res.labels, label)
     if len(q_idx) == 0:
         return 0, 0
-    view = loc.views[label]
-    m = loc.landmark_matcher(feats.descriptors.shape[1]).match(feats.subset(q_idx), view)
-    if len(m) == 0:
+    pairs = loc.match_landmark(res.features, label, q_idx)
+    if len(pairs) == 0:
         return 0, 0
-    kp = feats.keypoints[q_idx[m.indices[:, 0]]]
-    uv, z = project_points(loc.xyz[view.point_ids[m.indices[:, 1]]], R, t, camera)
-    ok = (z > 0) & (np.linalg.norm(uv - kp, axis=1) <= px)
-    return len(m), int(ok.sum())
+    uv, z = project_points(loc.xyz[pairs[:, 1]], R, t, camera)
+    ok = (z > 0) & (np.linalg.norm(uv - res.features.keypoints[pairs[:, 0]], axis=1) <= px)
+    return len(pairs), int(ok.sum())
 
 
 def analyse_query(loc, points, ds, q: str, scene: str | None, seen_keypoints: int, correct_px: float) -> dict:

@@ -142,6 +142,27 @@ def test_labelling_checks_the_precision_labels_on_a_tiny_run(tiny_scene, tiny_wo
     assert sum(len(v) for v in result["causes"].values()) == sum(r["cause"] is not None for r in result["rows"])
     assert "| cause | misses | queries |" in misses.table(result)
 
+def test_misses_counts_the_localizers_own_landmark_matches():
+    """misses.correct_matches makes a candidate's landmark-wise matches by the Localizer's own matching:
+    for every candidate Algorithm 1 tried they are as many as it made (widened to the co-visible
+    keypoints too), and on exact synthetic geometry the verified landmark's are nearly all correct."""
+    from test_localization import CAM, make_localizer, one_hot_probs, query_pose, synthetic_map, synthetic_query
+    misses = _script("misses")
+    m = synthetic_map()
+    R, t = query_pose()
+    feats, labels = synthetic_query(m, R, t)
+    for cfg in ({}, {"match_covisible_keypoints": True}, {"min_inliers": 1000, "min_candidate_keypoints": 8}):
+        loc = make_localizer(m, feats, one_hot_probs(labels, m.num_landmarks), **cfg)
+        res = loc.localize_features(feats, CAM)
+        assert res.attempts
+        for a in res.attempts:
+            n, ok = misses.correct_matches(loc, res, a.label, R, t, CAM, 10.0)
+            assert n == a.num_matches and 0 <= ok <= n, (cfg, a)
+        if res.success:
+            n, ok = misses.correct_matches(loc, res, res.landmark, R, t, CAM, 10.0)
+            assert ok >= 0.9 * n and n >= res.initial_inliers
+
+
 def test_latency_times_every_stage_against_the_floor(tiny_scene, tiny_work, tmp_path):
     latency = _script("latency")
     out, js = tmp_path / "lat.md", tmp_path / "lat.json"
