@@ -80,7 +80,7 @@ def landmark_variant(base: Path, work: Path, cfg, max_minutes: float) -> float:
     from pram.landmarks.build import build_landmark_map
     from pram.mapfile import load_map
     from pram.work import WorkDir
-    from pram.recognition.train import train_recognizer
+    from pram.recognition.train import TrainOptions, train_config, train_recognizer
     work.mkdir(parents=True, exist_ok=True)
     for name in ("sfm", "features.h5", "matches.h5", "datasets.json"):
         _link_or_copy(base / name, work / name)
@@ -91,7 +91,7 @@ def landmark_variant(base: Path, work: Path, cfg, max_minutes: float) -> float:
             _link_or_copy(base / name, work / name)
         return 0.0
     t0 = time.perf_counter()
-    train_recognizer(work, preset="cpu", max_minutes=max_minutes, config=cfg.train)
+    train_recognizer(work, train_config(cfg.train, max_minutes), TrainOptions(preset="cpu"))
     return time.perf_counter() - t0
 
 

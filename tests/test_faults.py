@@ -2,6 +2,7 @@
 1), a usage error (exit 2) or is handled right, and a finished WORK's files stay byte-identical."""
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import os
@@ -277,19 +278,19 @@ def test_train_follows_the_work_s_own_train_config(capsys, work_copy):
 
 def test_better_model_replaces_and_old_is_kept(tmp_path):
     from test_recognition import TINY, fast_config, synthetic_data, tiny_map
-    from pram.recognition.train import train_recognizer
+    from pram.recognition.train import TrainOptions, train_recognizer
     torch.set_num_threads(1)
     data = synthetic_data()
-    kw = dict(model_overrides=TINY, data=data, landmark_map=tiny_map(), progress=False, resume=False)
-    s1 = train_recognizer(tmp_path, config=fast_config(max_steps=1), **kw)
+    opts = TrainOptions(model_overrides=TINY, data=data, landmark_map=tiny_map(), progress=False, resume=False)
+    s1 = train_recognizer(tmp_path, fast_config(max_steps=1), opts)
     old = (tmp_path / "recognizer.pt").read_bytes()
-    s2 = train_recognizer(tmp_path, config=fast_config(max_steps=150), **kw)
+    s2 = train_recognizer(tmp_path, fast_config(max_steps=150), opts)
     assert s2["validation_precision"] > s1["validation_precision"] and not s2["kept_existing_recognizer"]
     assert (tmp_path / "recognizer.pt.prev").read_bytes() == old
     good = (tmp_path / "recognizer.pt").read_bytes()
-    s3 = train_recognizer(tmp_path, config=fast_config(max_steps=1), **kw)
+    s3 = train_recognizer(tmp_path, fast_config(max_steps=1), opts)
     assert s3["kept_existing_recognizer"] and (tmp_path / "recognizer.pt").read_bytes() == good
-    train_recognizer(tmp_path, config=fast_config(max_steps=1), force=True, **kw)  # --force: replaced
+    train_recognizer(tmp_path, fast_config(max_steps=1), dataclasses.replace(opts, force=True))  # --force: replaced
     assert (tmp_path / "recognizer.pt").read_bytes() != good
     assert (tmp_path / "recognizer.pt.prev").read_bytes() == good
 
@@ -487,8 +488,8 @@ def test_same_seed_and_steps_give_identical_weights(tmp_path, monkeypatch):
         monkeypatch.setattr(train.BatchSampler, "batch", batch)
         # a clock-driven schedule would be 60 % through a 5 s budget after the slow steps, not 25 %
         cfg = fast_config(max_steps=40, eval_every_steps=10, max_minutes=5 / 60)
-        s = train.train_recognizer(tmp_path / f"r{i}", config=cfg, model_overrides=TINY, data=synthetic_data(),
-                                   landmark_map=tiny_map(), progress=False)
+        s = train.train_recognizer(tmp_path / f"r{i}", cfg, train.TrainOptions(
+            model_overrides=TINY, data=synthetic_data(), landmark_map=tiny_map(), progress=False))
         assert s["steps"] == 40 and s["stopped_by"] == "max_steps" and s["reproducible"]
         weights.append(torch.load(tmp_path / f"r{i}" / "recognizer_last.pt", weights_only=False)["state_dict"])
         best.append(torch.load(tmp_path / f"r{i}" / "recognizer.pt", weights_only=False))
@@ -501,12 +502,12 @@ def test_same_seed_and_steps_give_identical_weights(tmp_path, monkeypatch):
 
 def test_default_training_stops_on_a_plateau(tmp_path):
     from test_recognition import TINY, fast_config, synthetic_data, tiny_map
-    from pram.recognition.train import train_recognizer
+    from pram.recognition.train import TrainOptions, train_recognizer
     torch.set_num_threads(1)
     cfg = fast_config(max_steps=None, horizon_steps=5000, eval_every_steps=10, plateau_patience=2,
                       plateau_max_cuts=1, max_minutes=2.0)
-    s = train_recognizer(tmp_path, config=cfg, model_overrides=TINY, data=synthetic_data(),
-                         landmark_map=tiny_map(), progress=False)
+    s = train_recognizer(tmp_path, cfg, TrainOptions(model_overrides=TINY, data=synthetic_data(),
+                                                     landmark_map=tiny_map(), progress=False))
     assert s["stopped_by"] == "plateau" and s["reproducible"] and s["steps"] % 10 == 0 and s["steps"] < 5000
     ck = torch.load(tmp_path / "recognizer_last.pt", weights_only=False)
     assert ck["state"]["lr_cuts"] == 1 and ck["state"]["step"] == s["steps"]

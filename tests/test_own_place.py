@@ -306,9 +306,9 @@ def test_video_to_map_to_localize(shared_data, tmp_path):
     summary = json.loads((tmp_path / "W" / "map_summary.json").read_text())
     assert summary["scenes"]["DS"]["images_registered"] == 16
     from pram.config import TrainConfig
-    from pram.recognition.train import train_recognizer
-    train_recognizer(tmp_path / "W", max_minutes=2, config=TrainConfig(max_steps=150, num_augmented=1),
-                     progress=False)
+    from pram.recognition.train import TrainOptions, train_config, train_recognizer
+    train_recognizer(tmp_path / "W", train_config(TrainConfig(max_steps=150, num_augmented=1), max_minutes=2),
+                     TrainOptions(progress=False))
     r = _cli("localize", tmp_path / "W", "--queries", ds / "queries_with_intrinsics.txt", "--images", ds / "images",
              "--out", tmp_path / "poses.txt")
     assert r.returncode == 0, r.stderr

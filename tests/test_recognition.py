@@ -11,8 +11,9 @@ import torch
 from pram import PramError
 from pram.config import TrainConfig
 from pram.features.base import Features
-from pram.recognition import (Recognizer, TrainingData, load_recognizer, loss_weights, recognition_precision,
-                              recognizer_config, save_recognizer, train_recognizer, weighted_cross_entropy)
+from pram.recognition import (Recognizer, TrainingData, TrainOptions, load_recognizer, loss_weights,
+                              recognition_precision, recognizer_config, save_recognizer, train_recognizer,
+                              weighted_cross_entropy)
 from pram.recognition.model import predicted_labels
 from pram.recognition.precision import LabelledPoints, query_labels
 from pram.recognition.samples import IGNORE, BatchSampler, Sample, transfer_labels
@@ -67,8 +68,8 @@ def test_loss_weights_match_formula():
 def test_tiny_model_overfits_tiny_map(tmp_path):
     torch.set_num_threads(1)
     data = synthetic_data()
-    summary = train_recognizer(tmp_path, preset="cpu", config=fast_config(), model_overrides=TINY,
-                               data=data, landmark_map=tiny_map(), progress=False)
+    summary = train_recognizer(tmp_path, fast_config(), TrainOptions(preset="cpu", model_overrides=TINY, data=data,
+                                                                     landmark_map=tiny_map(), progress=False))
     assert summary["steps"] == 150
     assert summary["validation_precision"] > 0.95
     model = load_recognizer(tmp_path / "recognizer.pt", "map-a")
@@ -95,20 +96,20 @@ def test_checkpoint_resumes(tmp_path):
     torch.set_num_threads(1)
     data = synthetic_data()
     cfg = fast_config(max_steps=10)
-    train_recognizer(tmp_path, config=cfg, model_overrides=TINY, data=data, landmark_map=tiny_map(), progress=False)
+    opts = TrainOptions(model_overrides=TINY, data=data, landmark_map=tiny_map(), progress=False)
+    train_recognizer(tmp_path, cfg, opts)
     ck1 = torch.load(tmp_path / "recognizer_last.pt", weights_only=False)
     assert ck1["state"]["step"] == 10
     assert ck1["optimizer"]["state"][0]["step"] == 10
-    summary = train_recognizer(tmp_path, config=dataclasses.replace(cfg, max_steps=25), model_overrides=TINY,
-                               data=data, landmark_map=tiny_map(), progress=False)
+    summary = train_recognizer(tmp_path, dataclasses.replace(cfg, max_steps=25), opts)
     ck2 = torch.load(tmp_path / "recognizer_last.pt", weights_only=False)
     assert summary["steps"] == 25 and ck2["state"]["step"] == 25
     assert ck2["optimizer"]["state"][0]["step"] == 25  # Adam moments continued, not restarted
     assert ck2["state"]["elapsed_s"] >= ck1["state"]["elapsed_s"]
     assert len(ck2["state"]["history"]) == 25
     # another map: the old checkpoint is not resumed
-    summary = train_recognizer(tmp_path, config=dataclasses.replace(cfg, max_steps=5), model_overrides=TINY,
-                               data=data, landmark_map=tiny_map("map-b"), progress=False)
+    summary = train_recognizer(tmp_path, dataclasses.replace(cfg, max_steps=5),
+                               dataclasses.replace(opts, landmark_map=tiny_map("map-b")))
     assert summary["steps"] == 5
 
 
@@ -118,11 +119,12 @@ def test_checkpoint_of_another_training_config_is_not_resumed(tmp_path):
     torch.set_num_threads(1)
     data = synthetic_data()
     cfg = fast_config(max_steps=6)
-    kw = dict(model_overrides=TINY, data=data, landmark_map=tiny_map(), progress=False)
-    train_recognizer(tmp_path, config=cfg, **kw)
+    opts = TrainOptions(model_overrides=TINY, data=data, landmark_map=tiny_map(), progress=False)
+    train_recognizer(tmp_path, cfg, opts)
     with pytest.raises(PramError, match="another training configuration.*jitter_px"):
-        train_recognizer(tmp_path, config=dataclasses.replace(cfg, jitter_px=2.0, max_steps=8), **kw)
-    summary = train_recognizer(tmp_path, config=dataclasses.replace(cfg, jitter_px=2.0, max_steps=3), force=True, **kw)
+        train_recognizer(tmp_path, dataclasses.replace(cfg, jitter_px=2.0, max_steps=8), opts)
+    summary = train_recognizer(tmp_path, dataclasses.replace(cfg, jitter_px=2.0, max_steps=3),
+                               dataclasses.replace(opts, force=True))
     assert summary["steps"] == 3  # started afresh, not resumed at step 6
     assert (tmp_path / "recognizer_last.pt.prev").is_file()
 

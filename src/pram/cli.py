@@ -174,12 +174,12 @@ def cmd_map(args) -> int:
 
 
 def cmd_train(args) -> int:
-    from .recognition.train import train_recognizer
+    from .recognition.train import TrainOptions, train_config, train_recognizer
     from .work import WorkDir
     work = WorkDir(args.work)
     work.info()  # a WORK folder, before any work
-    s = train_recognizer(Path(args.work), preset=args.preset, max_minutes=args.max_minutes,
-                         max_steps=args.max_steps, force=args.force, config=work.config().train)
+    s = train_recognizer(work, train_config(work.config().train, args.max_minutes, args.max_steps),
+                         TrainOptions(preset=args.preset, force=args.force))
     _print_table([(k, str(v)) for k, v in s.items() if not isinstance(v, (dict, list))], title="training:")
     return 0
 

@@ -7,7 +7,6 @@ overrides are applied by the CLI (or the caller) before a job starts.
 """
 from __future__ import annotations
 
-import dataclasses
 import logging
 import time
 from dataclasses import dataclass
@@ -187,7 +186,7 @@ def run_pram(datasets: Sequence[PosedDataset] | Sequence[str | Path], work: Path
              report: bool = False, force: bool = False) -> dict:
     """`pram run`: map + train + localize + evaluate; writes WORK/metrics.json (and WORK/report.html).
     A WORK that holds a finished map is only rebuilt with force (the old map kept as map.h5.prev)."""
-    from .recognition.train import train_recognizer
+    from .recognition.train import TrainOptions, train_config, train_recognizer
     from .validation import check_map_target, keep_previous, validate_datasets
 
     if not datasets:
@@ -204,9 +203,8 @@ def run_pram(datasets: Sequence[PosedDataset] | Sequence[str | Path], work: Path
     map_summary = map_datasets(datasets, work.root, cfg)
     t_map = time.perf_counter() - t0
     t0 = time.perf_counter()
-    train_cfg = cfg.train if max_steps is None else dataclasses.replace(cfg.train, max_steps=max_steps)
-    train_summary = train_recognizer(work.root, preset=preset, max_minutes=max_minutes, config=train_cfg,
-                                     force=force)
+    train_summary = train_recognizer(work, train_config(cfg.train, max_minutes, max_steps),
+                                     TrainOptions(preset=preset, force=force))
     t_train = time.perf_counter() - t0
     metrics, results, loc = localize_and_evaluate(work.root, datasets, cfg)
     add_run_metrics(metrics, results, map_summary["map_stats"], train_summary, cfg, t_map, t_train)

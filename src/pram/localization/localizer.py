@@ -28,8 +28,7 @@ from .. import PramError
 from ..config import LocalizerConfig, PramConfig
 from ..features.base import Features
 from ..geometry import Camera, Pose
-from .base import (STAGES, BaseLocalizer, CandidateAttempt, LocalizationResult, check_camera,  # noqa: F401
-                   pose_confidence, query_image, zero_timings)
+from .base import BaseLocalizer, CandidateAttempt, LocalizationResult, pose_confidence
 from .matching import LandmarkMatcher, landmark_views
 from .pose import BACKENDS, PoseEstimate, estimate_pose
 from .refine import (Refinement, covisible_landmarks, match_by_projection, query_unit_rows, refine_with_covisible,

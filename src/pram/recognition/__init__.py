@@ -2,4 +2,4 @@
 from .model import Recognizer, count_parameters, load_recognizer, recognizer_config, save_recognizer  # noqa: F401
 from .precision import LabelledPoints, aggregate_precision, labelled_points, recognition_precision  # noqa: F401
 from .samples import Sample, TrainingData, load_reference_samples, training_data  # noqa: F401
-from .train import loss_weights, train_recognizer, weighted_cross_entropy  # noqa: F401
+from .train import TrainOptions, loss_weights, train_config, train_recognizer, weighted_cross_entropy  # noqa: F401

@@ -9,6 +9,14 @@ WORK/recognizer_last.pt holds everything to resume (weights, optimizer, step, el
 WORK/recognizer.pt is the best model by precision on held-out augmented reference views. It is only
 replaced by a model that is better on those views than the one already there (or with force), and
 the one it replaces is kept as recognizer.pt.prev.
+
+`train_recognizer(work, config, options)` runs the steps in order: the training data (`prepare_data`),
+the model (`TrainingRun`: seeded model, optimizer and batch generator), the checkpoint to resume
+(`TrainingRun.resume`), the bar a new model must pass (`TrainingRun.set_bar`), the loop
+(`TrainingRun.loop`: batches, validations, plateaus, checkpoints) and the summary (`TrainingRun.finish`).
+The schedule, the augmentation and the seed are the TrainConfig (saved with the checkpoint, and
+compared when resuming); the model preset and how the run runs (force, resume, device, data given
+directly) are its TrainOptions.
 """
 from __future__ import annotations
 
@@ -16,8 +24,9 @@ import dataclasses
 import logging
 import math
 import time
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 import torch
@@ -32,7 +41,6 @@ from .model import Recognizer, count_parameters, predicted_labels, recognizer_co
 from .samples import IGNORE, BatchSampler, Sample, TrainingData, training_data
 
 logger = logging.getLogger("pram")
-
 
 
 def loss_weights(labels: torch.Tensor) -> torch.Tensor:
@@ -85,9 +93,81 @@ def evaluate_samples(model: Recognizer, samples: list[Sample]) -> dict[str, floa
     return {"precision": correct / max(total, 1), "precision_labelled": correct_l / max(total_l, 1)}
 
 
-def _load_map_meta(work: Path, landmark_map: Any) -> tuple[str, int]:
+@dataclass
+class TrainOptions:
+    """The model preset and how one training run runs, besides its TrainConfig."""
+    preset: str = "cpu"  # the model size (recognition.model presets: cpu, paper)
+    # start afresh even from a checkpoint of another model or training configuration, and replace
+    # recognizer.pt by this run's best even if it is worse
+    force: bool = False
+    resume: bool = True  # from WORK/recognizer_last.pt when it was made for the same map and configuration
+    model_overrides: dict[str, Any] | None = None  # RecognizerConfig fields over the preset's (tests, experiments)
+    data: TrainingData | None = None  # the training data, instead of making it from WORK (tests)
+    landmark_map: Any = None  # the map (or a stand-in with map_id, num_landmarks) instead of WORK/map.h5
+    num_threads: int | None = None  # torch threads
+    device: str | torch.device | None = None  # None: cuda when available, else cpu
+    progress: bool = True  # the tqdm bar
+    # run after each validation with the model and the validation record (experiments); its time is not
+    # counted in the training time
+    on_eval: Callable[[Recognizer, dict[str, Any]], Any] | None = None
+
+
+def train_config(config: TrainConfig | None = None, max_minutes: float | None = None,
+                 max_steps: int | None = None) -> TrainConfig:
+    """A copy of `config` (default TrainConfig()) with the command line's caps over it, checked
+    (`pram train --max-minutes / --max-steps`, `pram run`)."""
+    from ..validation import check_minutes
+    cfg = dataclasses.replace(config or TrainConfig())
+    if max_minutes is not None:
+        cfg.max_minutes = check_minutes(max_minutes)
+    if max_steps is not None:
+        cfg.max_steps = int(max_steps)
+    return cfg
+
+
+def train_recognizer(work: Path | str | WorkDir, config: TrainConfig | None = None,
+                     options: TrainOptions | None = None) -> dict[str, Any]:
+    """Train (or resume training) the recognizer of the map in WORK. Returns a summary dict that is also
+    written to WORK/training_summary.json."""
+    work = work if isinstance(work, WorkDir) else WorkDir(work)
+    cfg = train_config(config)
+    if cfg.max_steps is not None and cfg.max_steps < 0:
+        raise PramError(f"--max-steps must be >= 0, got {cfg.max_steps}")
+    opts = options or TrainOptions()
+    if opts.num_threads:
+        torch.set_num_threads(opts.num_threads)
+    device = torch.device(opts.device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    run = TrainingRun(work, cfg, opts, prepare_data(work, cfg, opts), device)
+    if opts.resume:
+        run.resume()
+    run.set_bar()
+    return run.finish(run.loop())
+
+
+@dataclass
+class PreparedData:
+    map_id: str  # the recognizer key of the map the recognizer is trained for
+    data: TrainingData
+    seconds: float  # to make it
+
+
+def prepare_data(work: WorkDir, cfg: TrainConfig, opts: TrainOptions) -> PreparedData:
+    """The map's key and landmark count, and the training data (made from WORK unless given)."""
+    map_id, num_landmarks = _load_map_meta(work, opts.landmark_map)
+    t0 = time.perf_counter()
+    data = opts.data
+    if data is None:
+        data = training_data(work.root, num_landmarks + 1, cfg.num_augmented, cfg.num_validation_views,
+                             seed=cfg.seed, densify_px=cfg.densify_labels_px)
+    seconds = time.perf_counter() - t0
+    if data.num_classes != num_landmarks + 1:
+        raise PramError(f"training data has {data.num_classes} classes, the map {num_landmarks + 1}")
+    return PreparedData(map_id, data, seconds)
+
+
+def _load_map_meta(work: WorkDir, landmark_map: Any) -> tuple[str, int]:
     if landmark_map is None:
-        path = WorkDir(work).map
+        path = work.map
         if not path.is_file():
             raise PramError(f"missing {path}; run `pram map` first")
         from ..mapfile import load_map
@@ -123,65 +203,67 @@ def _changed_training_fields(saved: dict[str, Any] | None, cfg: TrainConfig) -> 
     return [k for k in now if k in saved and k not in RESUMABLE_CHANGES and saved[k] != now[k]]
 
 
-def train_recognizer(work: Path | str, preset: str = "cpu", max_minutes: float | None = None, *,
-                     config: TrainConfig | None = None, model_overrides: dict[str, Any] | None = None,
-                     resume: bool = True, data: TrainingData | None = None, landmark_map: Any = None,
-                     num_threads: int | None = None, device: str | torch.device | None = None,
-                     progress: bool = True, on_eval: Any = None, max_steps: int | None = None,
-                     force: bool = False) -> dict[str, Any]:
-    """Train (or resume training) the recognizer of the map in WORK. Returns a summary dict that is also
-    written to WORK/training_summary.json. `data` / `landmark_map` may be given directly (tests).
-    on_eval(model, eval_record): optional hook run after each validation (experiments); its time is
-    not counted in the training time. force: start afresh even from a checkpoint of another model
-    configuration, and replace recognizer.pt by this run's best even if it is worse."""
-    from ..validation import check_minutes, keep_previous
-    work = Path(work)
-    cfg = dataclasses.replace(config or TrainConfig())
-    if max_minutes is not None:
-        cfg.max_minutes = check_minutes(max_minutes)
-    if max_steps is not None:
-        cfg.max_steps = int(max_steps)
-    if cfg.max_steps is not None and cfg.max_steps < 0:
-        raise PramError(f"--max-steps must be >= 0, got {cfg.max_steps}")
-    if num_threads:
-        torch.set_num_threads(num_threads)
-    device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
-    map_id, num_landmarks = _load_map_meta(work, landmark_map)
-    t_data = time.perf_counter()
-    if data is None:
-        data = training_data(work, num_landmarks + 1, cfg.num_augmented, cfg.num_validation_views, seed=cfg.seed,
-                             densify_px=cfg.densify_labels_px)
-    t_data = time.perf_counter() - t_data
-    if data.num_classes != num_landmarks + 1:
-        raise PramError(f"training data has {data.num_classes} classes, the map {num_landmarks + 1}")
+def fresh_state() -> dict[str, Any]:
+    """The training state recognizer_last.pt saves: step, time, validations, plateau bookkeeping."""
+    return {"step": 0, "elapsed_s": 0.0, "best_precision": -1.0, "history": [], "evals": [],
+            "lr_scale": 1.0, "lr_cuts": 0, "since_best": 0, "plateau_best": -1.0}
 
-    torch.manual_seed(cfg.seed)
-    mcfg = recognizer_config(preset, data.descriptor_dim, data.num_classes,
-                             **{"train_label0_share": label0_share(data.train), **(model_overrides or {})})
-    model = Recognizer(mcfg).to(device)
-    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    gen = torch.Generator().manual_seed(cfg.seed)
-    state = {"step": 0, "elapsed_s": 0.0, "best_precision": -1.0, "history": [], "evals": [],
-             "lr_scale": 1.0, "lr_cuts": 0, "since_best": 0, "plateau_best": -1.0}
 
-    last_path, best_path = WorkDir(work).recognizer_last, WorkDir(work).recognizer
-    if resume and last_path.is_file():
+class TrainingRun:
+    """One run of training: the seeded model, optimizer and batch generator, its state, and the steps
+    train_recognizer calls in turn (resume, set_bar, loop, finish)."""
+
+    def __init__(self, work: WorkDir, cfg: TrainConfig, opts: TrainOptions, prepared: PreparedData,
+                 device: torch.device):
+        self.work, self.cfg, self.opts, self.device = work, cfg, opts, device
+        self.map_id, self.data, self.data_seconds = prepared.map_id, prepared.data, prepared.seconds
+        self.last_path, self.best_path = work.recognizer_last, work.recognizer
+        self.build_model()
+        self.state = fresh_state()
+        self.total_steps = cfg.max_steps if cfg.max_steps is not None else cfg.horizon_steps
+        self.existing: float | None = None  # validation precision of the recognizer already in WORK
+        self.bar_precision = -1.0  # what a new best must pass to replace it
+        self.replaced = False  # recognizer.pt was replaced by this run (the old one kept as .prev)
+        self.ema_loss: float | None = None
+        self.ema_prec: float | None = None
+
+    def build_model(self) -> None:
+        """The model from the preset (seeded), its AdamW optimizer and the seeded batch generator."""
+        cfg, data = self.cfg, self.data
+        torch.manual_seed(cfg.seed)
+        self.mcfg = recognizer_config(self.opts.preset, data.descriptor_dim, data.num_classes,
+                                      **{"train_label0_share": label0_share(data.train),
+                                         **(self.opts.model_overrides or {})})
+        self.model = Recognizer(self.mcfg).to(self.device)
+        self.num_parameters = count_parameters(self.model)
+        self.opt = torch.optim.AdamW(self.model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+        self.gen = torch.Generator().manual_seed(cfg.seed)
+
+    # resume / checkpoint ------------------------------------------------------------------------
+    def resume(self) -> None:
+        """Go on from WORK/recognizer_last.pt when it was made for this map, model and training
+        configuration (caps aside). Another configuration of the same map is refused without force;
+        a checkpoint of another map (or with force) is kept as *.prev and the run starts afresh."""
+        from ..validation import keep_previous
+        last_path = self.last_path
+        if not last_path.is_file():
+            return
         try:  # our own file (optimizer and generator state): a full unpickle
             ck = torch.load(last_path, map_location="cpu", weights_only=False)
         except Exception as e:
             raise PramError(f"cannot resume from {last_path} ({type(e).__name__}); delete it to start afresh") from None
-        same_map = isinstance(ck, dict) and ck.get("map_id") == map_id
-        same_model = same_map and ck.get("config") == dataclasses.asdict(mcfg)
-        changed = _changed_training_fields(ck.get("train_config"), cfg) if same_map else []
+        same_map = isinstance(ck, dict) and ck.get("map_id") == self.map_id
+        same_model = same_map and ck.get("config") == dataclasses.asdict(self.mcfg)
+        changed = _changed_training_fields(ck.get("train_config"), self.cfg) if same_map else []
         if same_model and not changed:
-            model.load_state_dict(ck["state_dict"])
-            opt.load_state_dict(ck["optimizer"])
-            gen.set_state(ck["generator"])
+            self.model.load_state_dict(ck["state_dict"])
+            self.opt.load_state_dict(ck["optimizer"])
+            self.gen.set_state(ck["generator"])
             if "torch_rng" in ck:
                 torch.set_rng_state(ck["torch_rng"])
-            state = {**state, **ck["state"]}
-            logger.info("recognizer: resuming at step %d (%.1f min)", state["step"], state["elapsed_s"] / 60)
-        elif same_map and not force:
+            self.state = {**self.state, **ck["state"]}
+            logger.info("recognizer: resuming at step %d (%.1f min)", self.state["step"], self.state["elapsed_s"] / 60)
+        elif same_map and not self.opts.force:
             what = (f"another training configuration ({', '.join(changed)})" if same_model else
                     f"another model configuration (preset {ck.get('preset', 'unknown')})")
             raise PramError(f"{last_path} was trained with {what}; give --force to start afresh (the old "
@@ -190,64 +272,135 @@ def train_recognizer(work: Path | str, preset: str = "cpu", max_minutes: float |
             logger.warning("recognizer: %s belongs to another map, model or training config; starting afresh "
                            "(kept as %s.prev)", last_path, last_path.name)
             keep_previous(last_path)
-    # the recognizer already there sets the bar a new one must pass to replace it
-    existing = None if force else _existing_precision(best_path, map_id, data)
-    bar_precision = -1.0 if existing is None else existing
-    replaced = {"done": False}
 
-    sampler = BatchSampler(data.train, device)
-    if state["step"] == 0:  # start the head at the class priors: no steps spent learning them
-        counts = torch.bincount(sampler.labels[sampler.labels != IGNORE], minlength=data.num_classes).float()
-        with torch.no_grad():
-            model.head.bias.copy_(torch.log((counts + 1) / (counts.sum() + data.num_classes)))
-    budget_s = cfg.max_minutes * 60
-    n_params = count_parameters(model)
-    logger.info("recognizer: %s preset, %d parameters, %d training / %d validation samples",
-                preset, n_params, len(data.train), len(data.validation))
+    def set_bar(self) -> None:
+        """The recognizer already in WORK sets the bar a new one must pass to replace it (none with force)."""
+        self.existing = None if self.opts.force else _existing_precision(self.best_path, self.map_id, self.data)
+        self.bar_precision = -1.0 if self.existing is None else self.existing
 
-    total_steps = cfg.max_steps if cfg.max_steps is not None else cfg.horizon_steps
-
-    def lr_now(step: int) -> float:
-        """Warmup + cosine over the step budget (times the plateau cuts of a default run)."""
-        f = lr_factor(step / max(total_steps, 1), cfg.warmup_fraction, cfg.final_lr_fraction)
-        return cfg.lr * f * state["lr_scale"]
-
-    def save_last() -> None:
-        ck = {"map_id": map_id, "preset": preset, "config": dataclasses.asdict(mcfg),
-              "train_config": dataclasses.asdict(cfg), "state_dict": model.state_dict(),
-              "optimizer": opt.state_dict(), "generator": gen.get_state(), "torch_rng": torch.get_rng_state(),
-              "state": state}
-        with atomic_path(last_path) as tmp:
+    def save_checkpoint(self) -> None:
+        """WORK/recognizer_last.pt: everything to resume (saving does not change the weights)."""
+        ck = {"map_id": self.map_id, "preset": self.opts.preset, "config": dataclasses.asdict(self.mcfg),
+              "train_config": dataclasses.asdict(self.cfg), "state_dict": self.model.state_dict(),
+              "optimizer": self.opt.state_dict(), "generator": self.gen.get_state(),
+              "torch_rng": torch.get_rng_state(), "state": self.state}
+        with atomic_path(self.last_path) as tmp:
             torch.save(ck, tmp)
 
-    def run_eval() -> float:
+    # the loop -------------------------------------------------------------------------------------
+    def lr_now(self, step: int) -> float:
+        """Warmup + cosine over the step budget (times the plateau cuts of a default run)."""
+        cfg = self.cfg
+        f = lr_factor(step / max(self.total_steps, 1), cfg.warmup_fraction, cfg.final_lr_fraction)
+        return cfg.lr * f * self.state["lr_scale"]
+
+    def loop(self) -> str:
+        """Train until a stop: max_steps, the horizon, a plateau or the max_minutes cap. Returns which."""
+        cfg, state = self.cfg, self.state
+        self.sampler = BatchSampler(self.data.train, self.device)
+        if state["step"] == 0:  # start the head at the class priors: no steps spent learning them
+            labels = self.sampler.labels
+            counts = torch.bincount(labels[labels != IGNORE], minlength=self.data.num_classes).float()
+            with torch.no_grad():
+                self.model.head.bias.copy_(torch.log((counts + 1) / (counts.sum() + self.data.num_classes)))
+        budget_s = cfg.max_minutes * 60
+        logger.info("recognizer: %s preset, %d parameters, %d training / %d validation samples",
+                    self.opts.preset, self.num_parameters, len(self.data.train), len(self.data.validation))
+        self.model.train()
+        self.t_start = time.perf_counter() - state["elapsed_s"]
+        last_ckpt = state["elapsed_s"]
+        stopped_by = None
+        bar = tqdm(total=self.total_steps, initial=min(state["step"], self.total_steps), desc="train recognizer",
+                   unit="step", disable=not self.opts.progress)
+        while True:
+            if state["step"] >= self.total_steps:
+                stopped_by = "max_steps" if cfg.max_steps is not None else "horizon"
+                break
+            if state.get("stopped_by") == "plateau" and cfg.max_steps is None:
+                stopped_by = "plateau"  # a finished plateau run resumed: nothing more to do
+                break
+            if state["elapsed_s"] >= budget_s:
+                stopped_by = "max_minutes"
+                break
+            lr = self.train_step()
+            bar.update(1)
+            if state["step"] % 20 == 0:
+                bar.set_postfix(loss=f"{self.ema_loss:.3f}", prec=f"{self.ema_prec:.3f}", lr=f"{lr:.1e}")
+            if state["step"] % cfg.eval_every_steps == 0:
+                self.t_start += self.validate()
+                state["elapsed_s"] = time.perf_counter() - self.t_start
+                if self.plateau_stop():
+                    stopped_by = "plateau"
+                    break
+            if state["elapsed_s"] - last_ckpt >= cfg.checkpoint_every_s:  # saving does not change the weights
+                self.save_checkpoint()
+                last_ckpt = state["elapsed_s"]
+        bar.close()
+        return stopped_by
+
+    def train_step(self) -> float:
+        """One batch: forward, weighted loss, backward, clipped AdamW step; the history row. Returns the
+        learning rate it used."""
+        cfg, state, model = self.cfg, self.state, self.model
+        lr = self.lr_now(state["step"])
+        for g in self.opt.param_groups:
+            g["lr"] = lr
+        b = self.sampler.batch(self.gen, cfg.batch_size, cfg.min_keypoints, cfg.max_keypoints, cfg.jitter_px,
+                               cfg.scale_range, cfg.shift_range, cfg.rotation_deg, cfg.track_swap)
+        logits = model(b["keypoints"], b["descriptors"], b["image_size"], b["mask"])
+        loss = weighted_cross_entropy(logits, b["labels"], cfg.label_smoothing)
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        if cfg.grad_clip:
+            torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+        self.opt.step()
+        with torch.no_grad():
+            known = b["labels"] != IGNORE
+            pred = predicted_labels(logits.softmax(-1), self.mcfg.train_label0_share)
+            prec = float(((pred == b["labels"]) & known).sum() / known.sum().clamp(min=1))
+        loss_v = loss.item()
+        self.ema_loss = loss_v if self.ema_loss is None else 0.9 * self.ema_loss + 0.1 * loss_v
+        self.ema_prec = prec if self.ema_prec is None else 0.9 * self.ema_prec + 0.1 * prec
+        state["step"] += 1
+        state["elapsed_s"] = time.perf_counter() - self.t_start
+        state["history"].append((state["step"], state["elapsed_s"] / 60, loss_v, prec, lr))
+        return lr
+
+    # validation -----------------------------------------------------------------------------------
+    def validate(self) -> float:
+        """Precision on the held-out views; a new best of this run that passes the bar replaces
+        recognizer.pt (the old one kept as .prev once); the plateau count. Returns the seconds the
+        on_eval hook took (not training time)."""
+        from ..validation import keep_previous
+        cfg, state, model = self.cfg, self.state, self.model
         model.eval()
-        r = evaluate_samples(model, data.validation)
+        r = evaluate_samples(model, self.data.validation)
         model.train()
         state["evals"].append({"step": state["step"], "minutes": state["elapsed_s"] / 60, **r})
         run_best = r["precision"] > state["best_precision"]
         if run_best:
             state["best_precision"] = r["precision"]
-        if run_best and r["precision"] > bar_precision:
-            if not replaced["done"]:
-                keep_previous(best_path)
-                replaced["done"] = True
-            save_recognizer(best_path, model, map_id, step=state["step"], validation=r,
+        if run_best and r["precision"] > self.bar_precision:
+            if not self.replaced:
+                keep_previous(self.best_path)
+                self.replaced = True
+            save_recognizer(self.best_path, model, self.map_id, step=state["step"], validation=r,
                             minutes=state["elapsed_s"] / 60, train_config=dataclasses.asdict(cfg))
         if r["precision"] > state["plateau_best"] + cfg.plateau_min_delta:
             state["plateau_best"], state["since_best"] = r["precision"], 0
         else:
             state["since_best"] += 1
-        if on_eval is not None:
-            t0 = time.perf_counter()
-            model.eval()
-            on_eval(model, state["evals"][-1])
-            model.train()
-            return time.perf_counter() - t0
-        return 0.0
+        if self.opts.on_eval is None:
+            return 0.0
+        t0 = time.perf_counter()
+        model.eval()
+        self.opts.on_eval(model, state["evals"][-1])
+        model.train()
+        return time.perf_counter() - t0
 
-    def plateau_stop() -> bool:
+    def plateau_stop(self) -> bool:
         """Without a step budget: cut the learning rate at a plateau; stop at the one after the last cut."""
+        cfg, state = self.cfg, self.state
         if cfg.max_steps is not None or state["since_best"] < cfg.plateau_patience:
             return False
         if state["lr_cuts"] >= cfg.plateau_max_cuts:
@@ -259,86 +412,43 @@ def train_recognizer(work: Path | str, preset: str = "cpu", max_minutes: float |
                     state["lr_scale"])
         return False
 
-    model.train()
-    t_start = time.perf_counter() - state["elapsed_s"]
-    last_ckpt = state["elapsed_s"]
-    ema_loss = ema_prec = None
-    stopped_by = None
-    bar = tqdm(total=total_steps, initial=min(state["step"], total_steps), desc="train recognizer", unit="step", disable=not progress)
-    while True:
-        if state["step"] >= total_steps:
-            stopped_by = "max_steps" if cfg.max_steps is not None else "horizon"
-            break
-        if state.get("stopped_by") == "plateau" and cfg.max_steps is None:
-            stopped_by = "plateau"  # a finished plateau run resumed: nothing more to do
-            break
-        if state["elapsed_s"] >= budget_s:
-            stopped_by = "max_minutes"
-            break
-        lr = lr_now(state["step"])
-        for g in opt.param_groups:
-            g["lr"] = lr
-        b = sampler.batch(gen, cfg.batch_size, cfg.min_keypoints, cfg.max_keypoints, cfg.jitter_px,
-                          cfg.scale_range, cfg.shift_range, cfg.rotation_deg, cfg.track_swap)
-        logits = model(b["keypoints"], b["descriptors"], b["image_size"], b["mask"])
-        loss = weighted_cross_entropy(logits, b["labels"], cfg.label_smoothing)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        if cfg.grad_clip:
-            torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
-        opt.step()
-        with torch.no_grad():
-            known = b["labels"] != IGNORE
-            pred = predicted_labels(logits.softmax(-1), mcfg.train_label0_share)
-            prec = float(((pred == b["labels"]) & known).sum() / known.sum().clamp(min=1))
-        loss_v = loss.item()
-        ema_loss = loss_v if ema_loss is None else 0.9 * ema_loss + 0.1 * loss_v
-        ema_prec = prec if ema_prec is None else 0.9 * ema_prec + 0.1 * prec
-        state["step"] += 1
-        state["elapsed_s"] = time.perf_counter() - t_start
-        state["history"].append((state["step"], state["elapsed_s"] / 60, loss_v, prec, lr))
-        bar.update(1)
-        if state["step"] % 20 == 0:
-            bar.set_postfix(loss=f"{ema_loss:.3f}", prec=f"{ema_prec:.3f}", lr=f"{lr:.1e}")
-        if state["step"] % cfg.eval_every_steps == 0:
-            t_start += run_eval()
-            state["elapsed_s"] = time.perf_counter() - t_start
-            if plateau_stop():
-                stopped_by = "plateau"
-                break
-        if state["elapsed_s"] - last_ckpt >= cfg.checkpoint_every_s:  # saving does not change the weights
-            save_last()
-            last_ckpt = state["elapsed_s"]
-    bar.close()
-    state["stopped_by"] = stopped_by
-    if stopped_by == "max_minutes":
-        logger.warning("recognizer: stopped by the %.3g-minute cap at step %d; the same seed on another machine "
-                       "gives another model (give --max-steps for a reproducible run)", cfg.max_minutes, state["step"])
-    if not state["evals"] or state["evals"][-1]["step"] != state["step"]:
-        t_start += run_eval()
-    state["elapsed_s"] = time.perf_counter() - t_start
-    save_last()
-    write_training_curves(WorkDir(work).training_curves, state)
-    best = max(state["evals"], key=lambda e: e["precision"])
-    kept = existing is not None and not replaced["done"]
-    if kept:
-        logger.warning("recognizer: this run's best (%.3f) is no better than the recognizer already in %s "
-                       "(%.3f); kept it", best["precision"], work, existing)
-    summary = {"preset": preset, "map_id": map_id, "steps": state["step"],
-               "train_minutes": state["elapsed_s"] / 60, "data_seconds": t_data, "stopped_by": stopped_by,
-               "reproducible": stopped_by != "max_minutes",
-               "parameters": n_params, "recognizer_bytes": best_path.stat().st_size if best_path.exists() else 0,
-               "train_samples": len(data.train), "validation_samples": len(data.validation),
-               "best_step": best["step"], "validation_precision": existing if kept else best["precision"],
-               "run_validation_precision": best["precision"],
-               "validation_precision_labelled": best["precision_labelled"],
-               "kept_existing_recognizer": kept,
-               "final_train_loss": ema_loss, "final_train_precision": ema_prec,
-               "recognizer": str(best_path), "curves": str(WorkDir(work).training_curves)}
-    write_json(WorkDir(work).training_summary, summary)
-    logger.info("recognizer: %d steps in %.1f min (stopped by %s), validation precision %.3f", state["step"],
-                summary["train_minutes"], stopped_by, summary["validation_precision"])
-    return summary
+    # save -----------------------------------------------------------------------------------------
+    def finish(self, stopped_by: str) -> dict[str, Any]:
+        """The last validation (unless the last step had one), the checkpoint, the curves and
+        training_summary.json. Returns the summary."""
+        cfg, state, work = self.cfg, self.state, self.work
+        state["stopped_by"] = stopped_by
+        if stopped_by == "max_minutes":
+            logger.warning("recognizer: stopped by the %.3g-minute cap at step %d; the same seed on another machine "
+                           "gives another model (give --max-steps for a reproducible run)", cfg.max_minutes,
+                           state["step"])
+        if not state["evals"] or state["evals"][-1]["step"] != state["step"]:
+            self.t_start += self.validate()
+        state["elapsed_s"] = time.perf_counter() - self.t_start
+        self.save_checkpoint()
+        write_training_curves(work.training_curves, state)
+        best = max(state["evals"], key=lambda e: e["precision"])
+        kept = self.existing is not None and not self.replaced
+        if kept:
+            logger.warning("recognizer: this run's best (%.3f) is no better than the recognizer already in %s "
+                           "(%.3f); kept it", best["precision"], work.root, self.existing)
+        best_path = self.best_path
+        summary = {"preset": self.opts.preset, "map_id": self.map_id, "steps": state["step"],
+                   "train_minutes": state["elapsed_s"] / 60, "data_seconds": self.data_seconds,
+                   "stopped_by": stopped_by, "reproducible": stopped_by != "max_minutes",
+                   "parameters": self.num_parameters,
+                   "recognizer_bytes": best_path.stat().st_size if best_path.exists() else 0,
+                   "train_samples": len(self.data.train), "validation_samples": len(self.data.validation),
+                   "best_step": best["step"], "validation_precision": self.existing if kept else best["precision"],
+                   "run_validation_precision": best["precision"],
+                   "validation_precision_labelled": best["precision_labelled"],
+                   "kept_existing_recognizer": kept,
+                   "final_train_loss": self.ema_loss, "final_train_precision": self.ema_prec,
+                   "recognizer": str(best_path), "curves": str(work.training_curves)}
+        write_json(work.training_summary, summary)
+        logger.info("recognizer: %d steps in %.1f min (stopped by %s), validation precision %.3f", state["step"],
+                    summary["train_minutes"], stopped_by, summary["validation_precision"])
+        return summary
 
 
 def write_training_curves(path: Path, state: dict) -> None:
