@@ -170,7 +170,10 @@ def add_run_metrics(metrics: dict, results: dict, map_stats: dict, train_summary
     metrics.update({
         "map_bytes": int(st["map_bytes"]),
         "hierarchical_map_bytes": int(st["hierarchical_map_bytes"]),
-        "map": {"landmarks": int(st["landmarks"]), "points3d": int(st["points3d_kept"]), "vrfs": int(st["vrfs"])},
+        # points3d: SPEC's METRICS.json key, the map's points (those kept for landmark-wise matching)
+        "map": {"landmarks": int(st["landmarks"]), "points3d": int(st["points3d_kept"]),
+                "points3d_kept": int(st["points3d_kept"]),
+                "points3d_stored": int(st.get("points3d_stored", st["points3d_kept"])), "vrfs": int(st["vrfs"])},
         "features": cfg.features.name,
         "method": "pram",
         "map_build_s": map_build_s,
@@ -183,9 +186,10 @@ def add_run_metrics(metrics: dict, results: dict, map_stats: dict, train_summary
 
 def run_pram(datasets: Sequence[PosedDataset] | Sequence[str | Path], work: Path | str, cfg: PramConfig | None = None,
              preset: str = "cpu", max_minutes: float | None = None, max_steps: int | None = None,
-             report: bool = False, force: bool = False) -> dict:
+             report: bool = False, force: bool = False, model_overrides: dict[str, Any] | None = None) -> dict:
     """`pram run`: map + train + localize + evaluate; writes WORK/metrics.json (and WORK/report.html).
-    A WORK that holds a finished map is only rebuilt with force (the old map kept as map.h5.prev)."""
+    A WORK that holds a finished map is only rebuilt with force (the old map kept as map.h5.prev).
+    model_overrides: recognizer settings over the preset's (TrainOptions.model_overrides)."""
     from .recognition.train import TrainOptions, train_config, train_recognizer
     from .validation import check_map_target, keep_previous, validate_datasets
 
@@ -204,7 +208,7 @@ def run_pram(datasets: Sequence[PosedDataset] | Sequence[str | Path], work: Path
     t_map = time.perf_counter() - t0
     t0 = time.perf_counter()
     train_summary = train_recognizer(work, train_config(cfg.train, max_minutes, max_steps),
-                                     TrainOptions(preset=preset, force=force))
+                                     TrainOptions(preset=preset, force=force, model_overrides=model_overrides))
     t_train = time.perf_counter() - t0
     metrics, results, loc = localize_and_evaluate(work.root, datasets, cfg)
     add_run_metrics(metrics, results, map_summary["map_stats"], train_summary, cfg, t_map, t_train)
