@@ -271,14 +271,13 @@ def cmd_map(args) -> int:
 
 
 def cmd_train(args) -> int:
-    from .recognition.train import train_recognizer
+    from .recognition.train import TrainOptions, train_config, train_recognizer
     from .work import WorkDir
     work = WorkDir(args.work)
     work.info()  # a WORK folder, before any work
     over = _overrides(args)
-    s = train_recognizer(Path(args.work), preset=args.preset, max_minutes=args.max_minutes,
-                         max_steps=args.max_steps, force=args.force, config=work.config().updated(over).train,
-                         model_overrides=over.get("recognizer"))
+    s = train_recognizer(work, train_config(work.config().updated(over).train, args.max_minutes, args.max_steps),
+                         TrainOptions(preset=args.preset, force=args.force, model_overrides=over.get("recognizer")))
     _print_table([(k, str(v)) for k, v in s.items() if not isinstance(v, (dict, list))], title="training:")
     return 0
 

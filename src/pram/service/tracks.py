@@ -27,7 +27,6 @@ class ServedTrack:
     track_id: str
     generation: int  # of the map the tracker was made for
     tracker: Tracker
-    frames: int = 0  # frames run (the next one's frame_index)
     last_used: float = field(default_factory=time.monotonic)
     _turns: threading.Condition = field(default_factory=threading.Condition, repr=False)
     _next_ticket: int = 0
