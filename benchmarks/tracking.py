@@ -70,7 +70,7 @@ def summarize(seq: Sequence, out: dict) -> dict:
     for method, res in out.items():
         est = {n: Pose(r.R, np.asarray(r.t).reshape(3)) for n, r in res.items() if r.success}
         errs = pose_errors(est, seq.gt, names)
-        m = pose_metrics(errs, ((0.05, 5.0), (0.25, 2.0)))
+        m = pose_metrics(errs, ((0.01, 1.0), (0.02, 2.0), (0.05, 5.0), (0.25, 2.0)))
         totals = [res[n].timings_ms["total"] for n in names]
         m["median_ms"], m["mean_ms"] = float(np.median(totals)), float(np.mean(totals))
         m["median_stage_ms"] = {k: float(np.median([res[n].timings_ms.get(k, 0.0) for n in names]))

@@ -437,7 +437,7 @@ def test_tracking_benchmark_table_and_recovery(wall):
     assert [per_frame[f"f{i}"]["mode"] for i in (0, 1, 5)] == ["relocalized", "tracked", "relocalized"]
     assert all(v["inliers"] >= 64 for v in per_frame.values()) and rows["single"]["frames"]["f3"]["inliers"] >= 64
     md = bench.table([(seq.name, rows)])
-    assert "| wall with a cut | 10 | single image | 1.00 |" in md and "80 / 20 / 0 %" in md
+    assert "| wall with a cut | 10 | single image | 1.00 | 1.00 | 1.00 | 1.00 |" in md and "80 / 20 / 0 %" in md
     # several seeds: one mean row per sequence; --tracker FIELD=VALUE sets TrackerConfig fields
     means = bench.seed_means([(f"{seq.name}, seed 0", rows), (f"{seq.name}, seed 1", rows)], [0, 1])
     assert [n for n, _ in means] == ["wall with a cut, mean of seeds 0/1"]
