@@ -511,7 +511,7 @@ def test_7scenes_pgt_errors_leave_nothing_behind(tmp_path):
     cases = {
         "lacks a frame": ("".join(good.splitlines(True)[:-1]), f"no pseudo ground truth pose for frame {names[-1]}"),
         "too few fields": (good + "seq-02/frame-000009.color.png 1 0 0 0 0 0\n", r"chess.txt:5: expected"),
-        "not a number": (good.replace(" 525", " f525", 1), r"chess.txt:1: .*not a number"),
+        "not a number": (good.replace(" 525", " f525", 1), r"chess.txt:1: non-numeric"),
         "zero quaternion": (f"{names[0]} 0 0 0 0 1 2 3 525\n" + good, r"chess.txt:1: zero quaternion"),
         "negative focal": (good.replace(" 525", " -525", 1), r"chess.txt:1: focal"),
         "twice": (good + good.splitlines(True)[0], r"chess.txt:5: .*already given at .*chess.txt:1"),

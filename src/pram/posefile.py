@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Mapping
+from typing import Iterator, Mapping, Sequence
 
 import numpy as np
 
@@ -25,24 +25,37 @@ def write_poses(path: Path | str, poses: Mapping[str, Pose]) -> int:
     return len(poses)
 
 
-def read_poses(path: Path | str) -> dict[str, Pose]:
+def pose_lines(path: Path | str, extra: Sequence[str] = (), what: str = "pose file") -> Iterator[tuple[str, str, Pose, list[float]]]:
+    """The lines `name qw qx qy qz tx ty tz [extra...]` of a text file, checked: (where "file:line", name,
+    world->camera pose, the extra values). Blank and '#' lines are skipped; anything else malformed is
+    a PramError naming file:line."""
     path = Path(path)
     if not path.is_file():
-        raise PramError(f"pose file not found: {path}")
-    out: dict[str, Pose] = {}
-    for i, ln in enumerate(path.read_text().splitlines(), 1):
+        raise PramError(f"{what} not found: {path}")
+    try:
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as e:
+        raise PramError(f"cannot read {what} {path}: {e}") from None
+    form = " ".join(["name qw qx qy qz tx ty tz", *extra])
+    for i, ln in enumerate(text.splitlines(), 1):
         ln = ln.strip()
         if not ln or ln.startswith("#"):
             continue
-        p = ln.split()
-        if len(p) != 8:
-            raise PramError(f"{path}:{i}: expected 'name qw qx qy qz tx ty tz', got {ln!r}")
+        p, where = ln.split(), f"{path}:{i}"
+        if len(p) != 8 + len(extra):
+            raise PramError(f"{where}: expected '{form}', got {ln!r}")
         try:
             v = [float(x) for x in p[1:]]
         except ValueError:
-            raise PramError(f"{path}:{i}: non-numeric pose values") from None
-        check_pose_values(v[:4], v[4:], f"{path}:{i}")
-        if p[0] in out:
-            raise PramError(f"{path}:{i}: a second pose for {p[0]} (one line per query)")
-        out[p[0]] = Pose.from_qt(v[:4], v[4:])
+            raise PramError(f"{where}: non-numeric values in {ln!r}") from None
+        check_pose_values(v[:4], v[4:7], where)
+        yield where, p[0], Pose.from_qt(np.array(v[:4]) / np.linalg.norm(v[:4]), v[4:7]), v[7:]
+
+
+def read_poses(path: Path | str) -> dict[str, Pose]:
+    out: dict[str, Pose] = {}
+    for where, name, pose, _ in pose_lines(path):
+        if name in out:
+            raise PramError(f"{where}: a second pose for {name} (one line per query)")
+        out[name] = pose
     return out

@@ -15,7 +15,8 @@ from pathlib import Path
 import numpy as np
 
 from ... import PramError
-from ..layout import Camera, Pose
+from ...geometry import Camera, Pose
+from ...posefile import pose_lines
 
 # the frame size the pGT's focal length refers to (7-Scenes' RGB frames; 12-Scenes' in their 640x480 form)
 PGT_WIDTH, PGT_HEIGHT = 640, 480
@@ -36,38 +37,14 @@ def _frame_key(name: str) -> str:
 
 def read_pgt_file(path: Path) -> dict[str, PgtEntry]:
     """Every frame of one pGT file, keyed by `_frame_key`. A malformed line is a PramError naming file:line."""
-    path = Path(path)
-    if not path.is_file():
-        raise PramError(f"pseudo ground truth file not found: {path}")
-    try:
-        text = path.read_text()
-    except (OSError, UnicodeDecodeError) as e:
-        raise PramError(f"cannot read pseudo ground truth file {path}: {e}") from None
     out: dict[str, PgtEntry] = {}
-    for i, ln in enumerate(text.splitlines(), 1):
-        ln = ln.strip()
-        if not ln or ln.startswith("#"):
-            continue
-        parts = ln.split()
-        where = f"{path}:{i}"
-        if len(parts) != 9:
-            raise PramError(f"{where}: expected 'NAME qw qx qy qz tx ty tz f' (9 fields), got {len(parts)}")
-        try:
-            vals = [float(v) for v in parts[1:]]
-        except ValueError:
-            raise PramError(f"{where}: a pose or focal value is not a number: {ln!r}") from None
-        if not all(math.isfinite(v) for v in vals):
-            raise PramError(f"{where}: non-finite value in {ln!r}")
-        q, t, f = np.array(vals[:4]), np.array(vals[4:7]), vals[7]
-        norm = float(np.linalg.norm(q))
-        if norm < 1e-6:
-            raise PramError(f"{where}: zero quaternion")
-        if f <= 0:
-            raise PramError(f"{where}: focal length must be positive, got {f:g}")
-        key = _frame_key(parts[0])
+    for where, name, pose, (f,) in pose_lines(path, extra=("f",), what="pseudo ground truth file"):
+        if not math.isfinite(f) or f <= 0:
+            raise PramError(f"{where}: focal length must be a positive number, got {f:g}")
+        key = _frame_key(name)
         if key in out:
-            raise PramError(f"{where}: frame {parts[0]} already given at {out[key].source}")
-        out[key] = PgtEntry(Pose.from_qt(q / norm, t), f, where)
+            raise PramError(f"{where}: frame {name} already given at {out[key].source}")
+        out[key] = PgtEntry(pose, f, where)
     if not out:
         raise PramError(f"pseudo ground truth file lists no frame: {path}")
     return out
