@@ -38,8 +38,9 @@ def agreement(work: Path, neighbors: list[int], radius: float) -> dict[int, dict
     """Agreement with the true labels for each visibility neighbour count (the WORK is read once)."""
     import pycolmap
     from pram.datasets.layout import Camera
-    from pram.recognition.precision import labelled_points, query_labels
-    from pram.recognition.samples import load_reference_samples, scene_models
+    from pram.recognition.labels import labelled_points, scene_models
+    from pram.recognition.precision import query_labels
+    from pram.recognition.samples import load_reference_samples
     points = labelled_points(work)
     samples = {s.name: s for s in load_reference_samples(work)}
     models = scene_models(work)
@@ -79,8 +80,7 @@ def query_consistency(work: Path, dataset_paths: list[Path], min_score: float = 
     from pram.datasets.layout import load_datasets
     from pram.features.io import read_features
     from pram.localization.localizer import Localizer
-    from pram.recognition.precision import labelled_points
-    from pram.recognition.samples import scene_models
+    from pram.recognition.labels import labelled_points, scene_models
     loc = Localizer.from_work(work)
     loc.matcher.min_score = min_score
     datasets = load_datasets(dataset_paths)
@@ -121,7 +121,7 @@ def matched_labels(work: Path, dataset_paths: list[Path], num_views: int = 10) -
     from pram.config import MatcherConfig, ReconstructionConfig
     from pram.datasets.layout import load_datasets
     from pram.localization.localizer import Localizer
-    from pram.recognition.precision import labelled_points
+    from pram.recognition.labels import labelled_points
     from pram.recognition.samples import load_reference_samples, sample_features
     from pram.reconstruction import fundamental_from_poses, sampson_distance
     loc = Localizer.from_work(work)
@@ -161,7 +161,8 @@ def matched_labels(work: Path, dataset_paths: list[Path], num_views: int = 10) -
 
 def rule_agreement(work: Path, queries: list[dict], neighbors: list[int], radii: list[float]) -> list[dict]:
     """Agreement of the projection rule with the matched labels, per (neighbours, radius)."""
-    from pram.recognition.precision import labelled_points, query_labels
+    from pram.recognition.labels import labelled_points
+    from pram.recognition.precision import query_labels
     points = labelled_points(work)
     rows = []
     for n in neighbors:
@@ -184,7 +185,8 @@ def recognizer_agreement(work: Path, queries: list[dict]) -> dict[str, float]:
     against the projection labels, against the matched labels, and on the keypoints where they agree."""
     from pram.config import PramConfig
     from pram.localization.localizer import Localizer
-    from pram.recognition.precision import labelled_points, labels_and_predictions
+    from pram.recognition.labels import labelled_points
+    from pram.recognition.precision import labels_and_predictions
     loc = Localizer.from_work(work)
     ev = PramConfig().evaluation
     points = labelled_points(work)

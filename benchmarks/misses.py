@@ -123,7 +123,7 @@ def analyse(work: Path, dataset_args: list[str], seen_keypoints: int = 32, corre
     from tqdm import tqdm
     from pram.datasets.layout import load_datasets
     from pram.localization import Localizer
-    from pram.recognition.precision import labelled_points
+    from pram.recognition.labels import labelled_points
     datasets = load_datasets(dataset_args)
     from pram.work import WorkDir
     cfg = WorkDir(work).config()

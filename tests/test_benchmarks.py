@@ -98,7 +98,8 @@ def _evaluated_precision(work, queries) -> float:
     """precision@1 as the evaluation computes it (recognition_precision per query, pooled)."""
     from pram.config import PramConfig
     from pram.localization import Localizer
-    from pram.recognition.precision import aggregate_precision, labelled_points, recognition_precision
+    from pram.recognition.labels import labelled_points
+    from pram.recognition.precision import aggregate_precision, recognition_precision
     loc, ev, pts = Localizer.from_work(work), PramConfig().evaluation, labelled_points(work)
     res = [recognition_precision(loc.recognizer, pts, q["features"], q["K"], q["pose"].R, q["pose"].t,
                                  radius_px=ev.recognition_radius_px,

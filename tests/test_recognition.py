@@ -14,7 +14,8 @@ from pram.features.base import Features
 from pram.recognition import (Recognizer, TrainingData, load_recognizer, loss_weights, recognition_precision,
                               recognizer_config, save_recognizer, train_recognizer, weighted_cross_entropy)
 from pram.recognition.model import predicted_labels
-from pram.recognition.precision import LabelledPoints, query_labels
+from pram.recognition.labels import LabelledPoints
+from pram.recognition.precision import query_labels
 from pram.recognition.samples import IGNORE, BatchSampler, Sample, transfer_labels
 
 TINY = dict(num_blocks=1, num_heads=2, width=32, pos_hidden=(16, 32))
@@ -251,7 +252,7 @@ def test_query_labels_and_precision():
 
 
 def test_visible_points_come_from_the_nearest_reference_views():
-    from pram.recognition.precision import ReferenceViews
+    from pram.recognition.labels import ReferenceViews
     xyz = np.array([[0, 0, 2.0], [0.1, 0, 2.0], [0, 0.1, 2.0], [5, 5, 5.0]])
     labels = np.array([1, 2, 3, 4])
     z = np.array([0, 0, 1.0])

@@ -99,6 +99,23 @@ SUPPORTED_MODELS = {
 }
 
 
+def check_camera_values(model: str, width: int, height: int, params: Sequence[float], where: str = "") -> None:
+    """Sizes positive, parameters finite, focal lengths positive, a known model (SUPPORTED_MODELS)."""
+    at = f"{where}: " if where else ""
+    if model not in SUPPORTED_MODELS:
+        raise PramError(f"{at}unsupported camera model {model!r} (supported: {', '.join(SUPPORTED_MODELS)})")
+    params = np.asarray(params, dtype=np.float64).ravel()
+    if len(params) != SUPPORTED_MODELS[model]:
+        raise PramError(f"{at}camera model {model} needs {SUPPORTED_MODELS[model]} parameters, got {len(params)}")
+    if int(width) <= 0 or int(height) <= 0:
+        raise PramError(f"{at}camera size {width}x{height} must be positive")
+    if not np.all(np.isfinite(params)):
+        raise PramError(f"{at}camera parameters must be finite numbers, got {params.tolist()}")
+    focal = params[:1] if model in ("SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL") else params[:2]
+    if np.any(focal <= 0):
+        raise PramError(f"{at}camera focal length must be positive, got {focal.tolist()}")
+
+
 @dataclass
 class Camera:
     model: str
@@ -108,7 +125,6 @@ class Camera:
 
     def __post_init__(self) -> None:
         self.params = np.asarray(self.params, dtype=np.float64)
-        from .validation import check_camera_values  # known model, positive sizes and focal, finite values
         check_camera_values(self.model, self.width, self.height, self.params)
 
     @property

@@ -125,7 +125,8 @@ def recognition_precision_on_queries(loc, results: dict[str, LocalizationResult]
     """Evaluation only: the keypoints the localizer extracted, labelled from the query's GT pose (never
     seen by the localizer) with every labelled 3D point of WORK (pruned ones too: they are still on their
     landmark's surface)."""
-    from .recognition.precision import labelled_points, recognition_precision
+    from .recognition.labels import labelled_points
+    from .recognition.precision import recognition_precision
     points = labelled_points(work)
     correct = total = 0
     for ds in datasets:

@@ -41,24 +41,6 @@ def check_image_names(names: Iterable[str], where: str = "") -> None:
         check_image_name(n, where)
 
 
-def check_camera_values(model: str, width: int, height: int, params: Sequence[float], where: str = "") -> None:
-    """Sizes positive, parameters finite, focal lengths positive, a known model (see layout.SUPPORTED_MODELS)."""
-    from .geometry import SUPPORTED_MODELS
-    at = f"{where}: " if where else ""
-    if model not in SUPPORTED_MODELS:
-        raise PramError(f"{at}unsupported camera model {model!r} (supported: {', '.join(SUPPORTED_MODELS)})")
-    params = np.asarray(params, dtype=np.float64).ravel()
-    if len(params) != SUPPORTED_MODELS[model]:
-        raise PramError(f"{at}camera model {model} needs {SUPPORTED_MODELS[model]} parameters, got {len(params)}")
-    if int(width) <= 0 or int(height) <= 0:
-        raise PramError(f"{at}camera size {width}x{height} must be positive")
-    if not np.all(np.isfinite(params)):
-        raise PramError(f"{at}camera parameters must be finite numbers, got {params.tolist()}")
-    focal = params[:1] if model in ("SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL") else params[:2]
-    if np.any(focal <= 0):
-        raise PramError(f"{at}camera focal length must be positive, got {focal.tolist()}")
-
-
 def check_pose_values(qvec: Sequence[float], tvec: Sequence[float], where: str = "") -> None:
     at = f"{where}: " if where else ""
     q, t = np.asarray(qvec, dtype=np.float64), np.asarray(tvec, dtype=np.float64)

@@ -26,6 +26,7 @@ from .. import PramError
 from ..features.base import Extractor, Features
 from ..features.io import read_features_group, write_features
 from ..work import WorkDir
+from .labels import labelled_points, nearest_labels, read_point_labels, scene_models
 
 logger = logging.getLogger("pram")
 
@@ -58,31 +59,6 @@ class TrainingData:
 # Reading the WORK folder
 
 
-def scene_models(work: Path) -> dict[str, Path]:
-    """scene name -> COLMAP model folder ('' for the model of a single-scene WORK)."""
-    dirs = WorkDir(work).scene_model_dirs()
-    return {"": next(iter(dirs.values()))} if len(dirs) == 1 else dirs
-
-
-def read_point_labels(path: Path, scenes: Sequence[str]) -> dict[str, dict[int, int]]:
-    """point_labels.h5 -> scene -> {point3D_id: label}. A single-scene WORK may use any group name."""
-    if not path.is_file():
-        raise PramError(f"missing {path}; run `pram map` first")
-    out: dict[str, dict[int, int]] = {}
-    with h5py.File(path, "r") as f:
-        groups = list(f.keys())
-        for scene in scenes:
-            if scene in f:
-                g = f[scene]
-            elif len(groups) == 1 and len(scenes) == 1:
-                g = f[groups[0]]
-            else:
-                raise PramError(f"{path} has no labels for scene {scene!r} (groups: {', '.join(groups)})")
-            ids, labels = g["point3D_ids"][()], g["labels"][()]
-            out[scene] = dict(zip(ids.astype(np.int64).tolist(), labels.astype(np.int64).tolist()))
-    return out
-
-
 def _observations(model_dir: Path) -> dict[str, tuple[np.ndarray, np.ndarray, Any, Any]]:
     """image name -> (point2D indices with a 3D point, their point3D ids, cam_from_world (3, 4), camera)."""
     import pycolmap
@@ -96,19 +72,6 @@ def _observations(model_dir: Path) -> dict[str, tuple[np.ndarray, np.ndarray, An
                 pid.append(p.point3D_id)
         out[img.name] = (np.asarray(idx, np.int64), np.asarray(pid, np.int64),
                          np.asarray(img.cam_from_world().matrix()), rec.cameras[img.camera_id])
-    return out
-
-
-def nearest_labels(points_xy: np.ndarray, point_labels: np.ndarray, keypoints: np.ndarray, radius_px: float,
-                   fill: int = 0) -> np.ndarray:
-    """Per keypoint, the label of the nearest of points_xy within radius_px, else `fill`."""
-    from scipy.spatial import cKDTree
-    out = np.full(len(keypoints), fill, np.int64)
-    if len(points_xy) == 0 or len(keypoints) == 0:
-        return out
-    dist, j = cKDTree(points_xy).query(keypoints, k=1)
-    ok = dist <= radius_px
-    out[ok] = point_labels[j[ok]]
     return out
 
 
@@ -144,7 +107,6 @@ def load_reference_samples(work: Path | str, features_path: Path | str | None = 
     samples = []
     points = None
     if densify_px > 0:
-        from .precision import labelled_points  # the map's labelled points and reference views
         points = labelled_points(work)
     with h5py.File(features_path, "r") as f:
         for scene_index, (scene, model_dir) in enumerate(models.items()):
