@@ -11,15 +11,15 @@ import pycolmap
 import pytest
 
 from pram import PramError
-from pram.baseline import (HierarchicalLocalizer, RetrievalIndex, build_retrieval_index, lift_matches,
-                           load_or_build_index, reference_images, run_baseline, vlad)
-from pram.baseline.hierarchical import ReferenceImage
+from pram.baseline.hierarchical import HierarchicalLocalizer, ReferenceImage, lift_matches, reference_images
+from pram.baseline.run import run_baseline
 from pram.config import BaselineConfig
 from pram.datasets.layout import Camera, Pose, write_dataset
 from pram.features.base import Features
 from pram.features.io import write_features
 from pram.features.sift import NearestNeighborMatcher
 from pram.geometry import pose_error
+from pram.retrieval import RetrievalIndex, build_retrieval_index, load_or_build_index, vlad
 from pram.work import WorkDir, WorkInfo
 
 W, H, F = 640, 480, 500.0

@@ -1,7 +1,7 @@
 """The hierarchical method (HM, the approach of hloc) on pram's reference map and features.
 
 Per query: extract local features; retrieve the top k reference images by global descriptor (VLAD,
-pram.baseline.retrieval) over every scene of the map; match the query against each retrieved image with
+pram.retrieval) over every scene of the map; match the query against each retrieved image with
 the same matcher PRAM uses; lift each match whose reference keypoint has a 3D point to a 2D-3D match;
 P3P LO-RANSAC (12 px) then non-linear refinement on the inliers (pycolmap's estimate_absolute_pose +
 refine_absolute_pose, i.e. estimate_and_refine_absolute_pose split in two so each half is timed).
@@ -34,7 +34,7 @@ from ..features.io import read_features_group
 from ..geometry import Camera
 from ..localization.base import BaseLocalizer, LocalizationResult, check_camera, pose_confidence, zero_timings
 from ..localization.pose import PoseEstimate, _as_pycolmap_camera, ransac_options
-from .retrieval import RetrievalIndex, load_or_build_index
+from ..retrieval import RetrievalIndex, load_or_build_index
 
 logger = logging.getLogger("pram")
 

@@ -1,4 +1,5 @@
-"""Global image retrieval for the hierarchical baseline: VLAD over the local descriptors.
+"""Global image retrieval, VLAD over the local descriptors: the hierarchical baseline's retrieval of
+reference images (pram.baseline) and the retrieval pairs of SfM (pram.sfm).
 
 No pretrained global model is available offline, so the global descriptor is VLAD (Jegou et al. 2010)
 built from the map itself: a k-means vocabulary fitted on the reference images' local descriptors
@@ -24,9 +25,9 @@ import h5py
 import numpy as np
 from tqdm import tqdm
 
-from .. import PramError
-from ..config import BaselineConfig
-from ..io_utils import atomic_path
+from . import PramError
+from .config import BaselineConfig
+from .io_utils import atomic_path
 
 logger = logging.getLogger("pram")
 
