@@ -123,7 +123,7 @@ def matched_labels(work: Path, dataset_paths: list[Path], num_views: int = 10) -
     from pram.localization.localizer import Localizer
     from pram.recognition.labels import labelled_points
     from pram.recognition.samples import load_reference_samples, sample_features
-    from pram.reconstruction import fundamental_from_poses, sampson_distance
+    from pram.mapping.reconstruction import fundamental_from_poses, sampson_distance
     loc = Localizer.from_work(work)
     loc.matcher.min_score = MatcherConfig().min_score
     epipolar_px = ReconstructionConfig().epipolar_threshold_px

@@ -336,7 +336,7 @@ def test_run_baseline_end_to_end_synthetic(tmp_path, monkeypatch):
     work = tmp_path / "work"
     write_map(work, [s], datasets=[str(root.resolve())])
     import pram.features
-    import pram.mapping  # noqa: F401  (imported before the patch, so it keeps the real registry)
+    import pram.mapping.build  # noqa: F401  (imported before the patch, so it keeps the real registry)
     monkeypatch.setattr(pram.features, "get_extractor", lambda cfg, device=None: CodedImageExtractor(views))
     m = run_baseline([root], work)
     assert m["method"] == "hierarchical" and m["num_queries"] == 3 and m["num_localized"] == 3

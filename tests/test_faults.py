@@ -111,7 +111,7 @@ def test_bad_names_in_query_list_and_gt(tmp_path):
 
 
 def test_link_images_never_leaves_its_folder(tmp_path):
-    from pram.reconstruction import _link_images
+    from pram.mapping.reconstruction import _link_images
     with pytest.raises(PramError):
         _link_images(tmp_path / "t", {"../../../escape/images/x.png": tmp_path / "x.png"})
     assert not (tmp_path.parent / "escape").exists() and not (tmp_path / "escape").exists()
@@ -329,7 +329,8 @@ def test_features_reextracted_when_an_image_changes(tmp_path):
 
 
 def test_killed_map_resumes_extraction(scene, tmp_path, monkeypatch):
-    import pram.mapping as mapping
+    import pram.mapping.build as mapping
+    from pram.work import WorkDir
     from pram.config import PramConfig
     from pram.datasets.layout import load_datasets
     cfg = PramConfig().updated({"features": {"name": "sift"}})
@@ -346,10 +347,10 @@ def test_killed_map_resumes_extraction(scene, tmp_path, monkeypatch):
     monkeypatch.setattr(mapping, "_read_mapping_image", dying)
     work = tmp_path / "W"
     with pytest.raises(KeyboardInterrupt):
-        mapping.build_reference_models(datasets, work, cfg)
+        mapping.build_reference_models(datasets, WorkDir(work), cfg)
     assert (work / "features.partial.h5").is_file() and not (work / "features.h5").exists()
     calls["n"] = 100
-    s = mapping.build_reference_models(datasets, work, cfg)
+    s = mapping.build_reference_models(datasets, WorkDir(work), cfg)
     assert s["features"]["skipped"] == 5 and s["features"]["extracted"] == 11
     assert (work / "features.h5").is_file() and not (work / "features.partial.h5").exists()
 

@@ -2,7 +2,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from pram.reconstruction import fundamental_from_poses, pairs_exhaustive, pairs_from_poses, sampson_distance
+from pram.mapping.reconstruction import fundamental_from_poses, pairs_exhaustive, pairs_from_poses, sampson_distance
 from pram.datasets.layout import Camera
 from helpers import look_at
 
@@ -55,7 +55,7 @@ def test_match_pairs_restarts_a_damaged_matches_file(tmp_path):
     import h5py
     from pram.features.base import Features, Matcher, Matches
     from pram.features.io import write_features
-    from pram.reconstruction import match_pairs
+    from pram.mapping.reconstruction import match_pairs
 
     class Identity(Matcher):
         name = "identity"

@@ -8,7 +8,8 @@ import pytest
 
 from pram.config import PramConfig
 from pram.datasets.layout import load_datasets
-from pram.mapping import build_reference_models
+from pram.mapping.build import build_reference_models
+from pram.work import WorkDir
 
 
 def check_gt_poses_kept(rec: pycolmap.Reconstruction, ds) -> None:
@@ -23,7 +24,7 @@ def check_gt_poses_kept(rec: pycolmap.Reconstruction, ds) -> None:
 def test_fountain_reference_model(shared_data, tmp_path):
     ds = load_datasets([shared_data("strecha-fountain-p11")])
     work = tmp_path / "W"
-    s = build_reference_models(ds, work, PramConfig())
+    s = build_reference_models(ds, WorkDir(work), PramConfig())
     scene = s["scenes"]["strecha-fountain-p11"]
     rec = pycolmap.Reconstruction(str(work / "sfm"))
     check_gt_poses_kept(rec, ds[0])
@@ -36,7 +37,7 @@ def test_fountain_reference_model(shared_data, tmp_path):
     xy = np.array([p.xy for p in img.points2D])
     assert np.allclose(xy, f.keypoints + 0.5, atol=1e-4)
     # a second run resumes: nothing extracted or matched again
-    s2 = build_reference_models(ds, work, PramConfig())
+    s2 = build_reference_models(ds, WorkDir(work), PramConfig())
     assert s2["features"]["extracted"] == 0 and s2["matching"]["matched"] == 0
     assert s2["scenes"]["strecha-fountain-p11"]["points3d"] > 0
 
@@ -44,7 +45,7 @@ def test_fountain_reference_model(shared_data, tmp_path):
 @pytest.mark.slow
 def test_7scenes_reference_model(shared_data, tmp_path):
     ds = load_datasets([shared_data("7scenes-redkitchen-a")])
-    s = build_reference_models(ds, tmp_path / "W", PramConfig())
+    s = build_reference_models(ds, WorkDir(tmp_path / "W"), PramConfig())
     rec = pycolmap.Reconstruction(str(tmp_path / "W" / "sfm"))
     check_gt_poses_kept(rec, ds[0])
     scene = s["scenes"]["7scenes-redkitchen-a"]
@@ -54,7 +55,7 @@ def test_7scenes_reference_model(shared_data, tmp_path):
 @pytest.mark.slow
 def test_multi_scene_models(shared_data, tmp_path):
     sets = load_datasets([shared_data("strecha-fountain-p11"), shared_data("strecha-entry-p10")])
-    build_reference_models(sets, tmp_path / "W", PramConfig())
+    build_reference_models(sets, WorkDir(tmp_path / "W"), PramConfig())
     for ds in sets:
         rec = pycolmap.Reconstruction(str(tmp_path / "W" / "sfm" / ds.name))
         assert all(img.name.startswith(ds.name + "/") for img in rec.images.values())
@@ -70,7 +71,7 @@ def test_sfm_without_poses(shared_data, tmp_path):
     shutil.copy(src / "mapping.txt", ds_dir / "mapping.txt")
     ds = load_datasets([ds_dir])
     assert not ds[0].has_mapping_poses
-    s = build_reference_models(ds, tmp_path / "W", PramConfig())
+    s = build_reference_models(ds, WorkDir(tmp_path / "W"), PramConfig())
     scene = s["scenes"]["fountain-unposed"]
     assert scene["method"] == "incremental SfM"
     assert scene["images_registered"] >= 6 and scene["points3d"] > 1000

@@ -159,17 +159,19 @@ def print_metrics(m: dict) -> None:
 
 
 def cmd_map(args) -> int:
-    from .own_place import checked_datasets, map_prepared
+    from .datasets.own import checked_datasets
+    from .pipeline import map_prepared
     from .work import WorkDir
-    datasets, made = checked_datasets(args.datasets, Path(args.out), force=args.force, sfm=args.sfm,
+    work = WorkDir(args.out)
+    datasets, made = checked_datasets(args.datasets, work, force=args.force, sfm=args.sfm,
                                       camera=args.camera, colmap=args.colmap, images=args.images)
     cfg = _config(args, datasets)
-    summary = map_prepared(datasets, made, Path(args.out), cfg, imported=args.colmap is not None,
+    summary = map_prepared(datasets, made, work, cfg, imported=args.colmap is not None,
                            metric=args.metric, known_distance=args.scale, force=args.force)
     print_map_summary(summary)
     if made is not None:
         print(f"dataset of the images: {made} (train / localize use it)")
-    print(f"map written to {WorkDir(args.out).map}")
+    print(f"map written to {work.map}")
     return 0
 
 
@@ -186,8 +188,10 @@ def cmd_train(args) -> int:
 
 def cmd_localize(args) -> int:
     from .pipeline import items_from_list, localize_work
-    from .validation import check_output_file, image_size_of, work_inputs
-    check_output_file(args.out, [*work_inputs(args.work), args.queries])
+    from .validation import check_output_file, image_size_of
+    from .work import WorkDir
+    work = WorkDir(args.work)
+    check_output_file(args.out, [*work.inputs(), args.queries])
     items = items_from_list(Path(args.queries), Path(args.images))
     present = [it for it in items if Path(it[1]).is_file()]
     if not present:
@@ -200,7 +204,7 @@ def cmd_localize(args) -> int:
         if size is not None and size != (int(cam.width), int(cam.height)):
             raise PramError(f"query {name}: intrinsics in {args.queries} are for {cam.width}x{cam.height}, "
                             f"the image is {size[0]}x{size[1]}")
-    run = localize_work(Path(args.work), items, Path(args.out))
+    run = localize_work(work, items, Path(args.out))
     unread = [n for n, r in run.results.items() if not r.success and r.reason and "image" in r.reason
               and ("not found" in r.reason or "cannot read" in r.reason)]
     if len(unread) == len(items):
@@ -256,12 +260,14 @@ def cmd_evaluate(args) -> int:
 def cmd_run(args) -> int:
     from .datasets.layout import load_datasets
     from .pipeline import run_pram
-    from .validation import check_map_target, check_output_file, work_inputs
-    check_map_target(args.out, args.force)
+    from .validation import check_map_target, check_output_file
+    from .work import WorkDir
+    work = WorkDir(args.out)
+    check_map_target(work, args.force)
     if args.json:
-        check_output_file(args.json, work_inputs(args.out), "--json")
+        check_output_file(args.json, work.inputs(), "--json")
     datasets = load_datasets(args.datasets)
-    m = run_pram(datasets, Path(args.out), _config(args, datasets), preset=args.preset,
+    m = run_pram(datasets, work, _config(args, datasets), preset=args.preset,
                  max_minutes=args.max_minutes, max_steps=args.max_steps, report=args.report, force=args.force)
     if args.json:
         from .io_utils import write_json
@@ -272,11 +278,13 @@ def cmd_run(args) -> int:
 
 def cmd_baseline(args) -> int:
     from .baseline.run import run_baseline
-    from .validation import check_output_dir, check_output_file, work_inputs
-    check_output_dir(args.out)
+    from .validation import check_output_dir, check_output_file
+    from .work import WorkDir
+    work = WorkDir(args.out)
+    check_output_dir(work.root)
     if args.json:
-        check_output_file(args.json, work_inputs(args.out), "--json")
-    m = run_baseline(args.datasets, Path(args.out), features=args.features)
+        check_output_file(args.json, work.inputs(), "--json")
+    m = run_baseline(args.datasets, work, features=args.features)
     if args.json:
         from .io_utils import write_json
         write_json(args.json, m)
@@ -287,10 +295,12 @@ def cmd_baseline(args) -> int:
 def cmd_demo(args) -> int:
     from .demo.run import run_demo
     from .validation import check_map_target
-    check_map_target(args.out, args.force)
-    m = run_demo(Path(args.out), seed=args.seed, max_minutes=args.max_minutes, force=args.force)
+    from .work import WorkDir
+    work = WorkDir(args.out)
+    check_map_target(work, args.force)
+    m = run_demo(work, seed=args.seed, max_minutes=args.max_minutes, force=args.force)
     print_metrics(m)
-    print(f"report: {Path(args.out) / 'report.html'}")
+    print(f"report: {work.report}")
     return 0
 
 

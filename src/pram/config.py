@@ -56,7 +56,7 @@ class ReconstructionConfig:
 
 @dataclass
 class SfmConfig:
-    """Structure from motion for images without poses (pram.sfm)."""
+    """Structure from motion for images without poses (pram.mapping.sfm)."""
     exhaustive_max_images: int = 20  # up to this many images every pair is matched
     retrieval_neighbors: int = 10  # else: each image with its top-k by VLAD retrieval ...
     sequential_neighbors: int = 3  # ... and the next k by name (frames of a video sort in order)

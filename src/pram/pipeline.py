@@ -1,14 +1,16 @@
 """Whole jobs, used by the CLI, the benchmarks and the Python API: map, localize, evaluate, run.
 
-The stages themselves live in their packages (reconstruction in pram.mapping, the landmark map in
-pram.landmarks, training in pram.recognition, localization in pram.localization); this module only
-chains them over a WORK folder (pram.work.WorkDir). Configuration arrives complete: command-line
-overrides are applied by the CLI (or the caller) before a job starts.
+The stages themselves live in their packages (the reference models in pram.mapping, the landmark map in
+pram.landmarks, training in pram.recognition, localization in pram.localization, metrics in
+pram.evaluation); this module only chains them over a WORK folder (pram.work.WorkDir), which the
+entry points open once (`WorkDir.of`: a path or an open WorkDir) and pass down. Configuration arrives
+complete: command-line overrides are applied by the CLI (or the caller) before a job starts.
 """
 from __future__ import annotations
 
 import dataclasses
 import logging
+import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,7 +24,7 @@ from .datasets.layout import PosedDataset, load_datasets, read_queries_with_intr
 from .datasets.prepare import detect_preset
 from .evaluation import pose_errors, pose_metrics
 from .geometry import Camera
-from .io_utils import write_json
+from .io_utils import read_json, write_json
 from .localization.base import LocalizationResult, median_timings
 from .posefile import write_poses
 from .work import WorkDir
@@ -46,14 +48,14 @@ def config_for(datasets: Sequence[PosedDataset], preset: str | None = None) -> P
 
 
 # map -----------------------------------------------------------------------------------------
-def map_datasets(datasets: Sequence[PosedDataset], work: Path | str, cfg: PramConfig) -> dict:
+def map_datasets(datasets: Sequence[PosedDataset], work: WorkDir | Path | str, cfg: PramConfig) -> dict:
     """`pram map`: reference models, then the landmark map. Returns the summary."""
     from .landmarks.build import build_landmark_map
-    from .mapping import build_reference_models
+    from .mapping.build import build_reference_models
 
-    work = WorkDir(work)
+    work = WorkDir.of(work)
     t0 = time.perf_counter()
-    summary = build_reference_models(datasets, work.root, cfg)
+    summary = build_reference_models(datasets, work, cfg)
     t1 = time.perf_counter()
     stats = build_landmark_map(work.load_scene_models(), work.features, work.root, cfg.landmarks,
                                cfg.features.name)
@@ -64,6 +66,76 @@ def map_datasets(datasets: Sequence[PosedDataset], work: Path | str, cfg: PramCo
     summary["map_stats"] = stats
     write_json(work.map_summary, summary)
     return summary
+
+
+def _set_metric(work: WorkDir, metric: bool) -> None:
+    """Whether the map's unit is the metre, in map_stats.json and datasets.json."""
+    for path in (work.map_stats, work.datasets_json):
+        if path.is_file():
+            d = read_json(path)
+            d["metric"] = metric
+            write_json(path, d)
+
+
+def scale_to_known_distance(work: WorkDir | Path | str, cfg: PramConfig, a: str, b: str, metres: float) -> float:
+    """Scale WORK's SfM model so that the camera centres of images a and b are `metres` apart, then
+    rebuild the landmark map from it (the map becomes metric). Returns the scale factor."""
+    from .landmarks.build import build_landmark_map
+    from .mapping.scale import scale_reference_model
+    work = WorkDir.of(work)
+    factor = scale_reference_model(work, a, b, metres)
+    build_landmark_map(work.load_scene_models(), work.features, work.root, cfg.landmarks, cfg.features.name)
+    return factor
+
+
+def map_prepared(datasets: Sequence[PosedDataset], made: Path | None, work: WorkDir, cfg: PramConfig, *,
+                 imported: bool = False, metric: bool = False, known_distance: str | None = None,
+                 force: bool = False) -> dict:
+    """`pram map` on datasets from datasets.own.checked_datasets (own place or posed datasets); the
+    dataset folder made in WORK is removed again if the map fails (nothing half-made is left looking
+    finished). force: the finished map WORK holds is kept as map.h5.prev. known_distance: --scale."""
+    from .mapping.scale import parse_known_distance
+    from .validation import keep_previous
+    known = parse_known_distance(known_distance) if known_distance else None
+    if force:
+        keep_previous(work.map)
+    try:
+        summary = map_datasets(datasets, work, cfg)
+        if known:
+            factor = scale_to_known_distance(work, cfg, *known)
+            summary["map_stats"] = read_json(work.map_stats)
+            for s in summary["scenes"].values():
+                s["metric"], s["scale_factor"] = True, factor
+            _set_metric(work, True)
+            summary["map_stats"]["metric"] = True
+    except BaseException:
+        if made is not None:
+            shutil.rmtree(made, ignore_errors=True)
+        raise
+    if imported:
+        for s in summary["scenes"].values():
+            s["method"] = "triangulation (poses of the imported COLMAP model)"
+            s["metric"] = metric
+        if not metric and not known:
+            _set_metric(work, False)
+            summary["map_stats"]["metric"] = False
+    summary["dataset"] = str(made) if made else None
+    write_json(work.map_summary, summary)
+    return summary
+
+
+def map_own_place(inputs: Sequence[str | Path], work: WorkDir | Path | str, cfg: PramConfig | None = None, *,
+                  sfm: bool = False, camera: str | None = None, colmap: str | Path | None = None,
+                  images: str | Path | None = None, metric: bool = False,
+                  known_distance: str | None = None, force: bool = False) -> dict:
+    """`pram map` for every kind of input (the Python API of the command), with its checks: a WORK
+    holding a finished map is only rebuilt with force, and bad inputs fail before any work."""
+    from .datasets.own import checked_datasets
+    work = WorkDir.of(work)
+    datasets, made = checked_datasets(inputs, work, force=force, sfm=sfm, camera=camera, colmap=colmap,
+                                      images=images)
+    return map_prepared(datasets, made, work, cfg or config_for(datasets), imported=colmap is not None,
+                        metric=metric, known_distance=known_distance, force=force)
 
 
 # localize ------------------------------------------------------------------------------------
@@ -183,7 +255,8 @@ def add_run_metrics(metrics: dict, results: dict, map_stats: dict, train_summary
     return metrics
 
 
-def run_pram(datasets: Sequence[PosedDataset] | Sequence[str | Path], work: Path | str, cfg: PramConfig | None = None,
+def run_pram(datasets: Sequence[PosedDataset] | Sequence[str | Path], work: WorkDir | Path | str,
+             cfg: PramConfig | None = None,
              preset: str = "cpu", max_minutes: float | None = None, max_steps: int | None = None,
              report: bool = False, force: bool = False) -> dict:
     """`pram run`: map + train + localize + evaluate; writes WORK/metrics.json (and WORK/report.html).
@@ -193,16 +266,16 @@ def run_pram(datasets: Sequence[PosedDataset] | Sequence[str | Path], work: Path
 
     if not datasets:
         raise PramError("no dataset given")
+    work = WorkDir.of(work)
     check_map_target(work, force)
     if not isinstance(datasets[0], PosedDataset):
         datasets = load_datasets(datasets)
     validate_datasets(datasets)
     cfg = cfg or config_for(datasets)
-    work = WorkDir(work)
     if force:
         keep_previous(work.map)
     t0 = time.perf_counter()
-    map_summary = map_datasets(datasets, work.root, cfg)
+    map_summary = map_datasets(datasets, work, cfg)
     t_map = time.perf_counter() - t0
     t0 = time.perf_counter()
     train_cfg = cfg.train if max_steps is None else dataclasses.replace(cfg.train, max_steps=max_steps)

@@ -1,5 +1,5 @@
 """Global image retrieval, VLAD over the local descriptors: the hierarchical baseline's retrieval of
-reference images (pram.baseline) and the retrieval pairs of SfM (pram.sfm).
+reference images (pram.baseline) and the retrieval pairs of SfM (pram.mapping.sfm).
 
 No pretrained global model is available offline, so the global descriptor is VLAD (Jegou et al. 2010)
 built from the map itself: a k-means vocabulary fitted on the reference images' local descriptors

@@ -15,6 +15,7 @@ from typing import Iterable, Sequence
 import numpy as np
 
 from . import PramError
+from .work import WorkDir
 
 PREVIOUS_SUFFIX = ".prev"  # a replaced finished artefact is kept under its name + this
 
@@ -150,19 +151,12 @@ def check_output_dir(path: Path | str, what: str = "--out") -> Path:
     return path
 
 
-def work_inputs(work: Path | str) -> list[Path]:
-    """Every file of WORK a command may read."""
-    from .work import WorkDir
-    return WorkDir(work).inputs()
-
-
-def check_map_target(work: Path | str, force: bool) -> None:
+def check_map_target(work: WorkDir, force: bool) -> None:
     """`pram map/run --out WORK`: a WORK holding a finished map is only rebuilt with --force."""
-    from .work import WorkDir
-    check_output_dir(work)
-    finished = WorkDir(work).map
+    check_output_dir(work.root)
+    finished = work.map
     if finished.is_file() and not force:
-        raise PramError(f"{work} already holds a finished map ({finished.name}); give --force to rebuild it "
+        raise PramError(f"{work.root} already holds a finished map ({finished.name}); give --force to rebuild it "
                         f"(the old map is kept as {finished.name}{PREVIOUS_SUFFIX}) or choose another --out")
 
 

@@ -3,6 +3,7 @@
 No other module spells a WORK file name: they ask a `WorkDir` for the path.
 
     dataset/                 a plain image folder or an imported COLMAP model as a dataset
+    scene/                   the dataset `pram demo` generates
     datasets.json            which datasets, scenes, features and configuration the WORK was built from
     features.h5, matches.h5  local features of the mapping images and their verified matches
     sfm/ or sfm/<scene>/     reference COLMAP model(s): one scene uses sfm/, several sfm/<scene>/
@@ -35,8 +36,15 @@ class WorkInfo:
 
 
 class WorkDir:
+    """A WORK folder. Opened once, by the CLI or an API entry point (`WorkDir.of`), and passed down."""
+
     def __init__(self, root: Path | str):
         self.root = Path(root)
+
+    @classmethod
+    def of(cls, work: "WorkDir | Path | str") -> "WorkDir":
+        """The WorkDir itself, or one opened on a path (for API entry points that take either)."""
+        return work if isinstance(work, WorkDir) else cls(work)
 
     def __repr__(self) -> str:
         return f"WorkDir({str(self.root)!r})"
@@ -50,6 +58,11 @@ class WorkDir:
     def own_dataset(self) -> Path:
         """The dataset made from a plain image folder or an imported COLMAP model (pram.datasets.own)."""
         return self.root / "dataset"
+
+    @property
+    def demo_scene(self) -> Path:
+        """The dataset `pram demo` generates (pram.demo)."""
+        return self.root / "scene"
 
     @property
     def features(self) -> Path:

@@ -35,6 +35,7 @@ from ..geometry import Camera
 from ..localization.base import BaseLocalizer, LocalizationResult, check_camera, pose_confidence, zero_timings
 from ..localization.pose import PoseEstimate, _as_pycolmap_camera, ransac_options
 from ..retrieval import RetrievalIndex, load_or_build_index
+from ..work import WorkDir
 
 logger = logging.getLogger("pram")
 
@@ -171,15 +172,14 @@ class HierarchicalLocalizer(BaseLocalizer):
                             f"(e.g. {missing[0]}); delete WORK/retrieval.h5 to rebuild it")
 
     @classmethod
-    def from_work(cls, work: Path | str, cfg: PramConfig | None = None, device=None,
+    def from_work(cls, work: WorkDir | Path | str, cfg: PramConfig | None = None, device=None,
                   index_path: Path | str | None = None) -> "HierarchicalLocalizer":
-        """WORK/features.h5 + WORK/sfm (pram.mapping) and WORK/retrieval.h5 (built here when missing or
+        """WORK/features.h5 + WORK/sfm (pram.mapping.build) and WORK/retrieval.h5 (built here when missing or
         out of date; index_path puts it elsewhere, e.g. for a read-only WORK). Queries are always
         extracted with the feature settings the WORK was built with; cfg gives the matcher and the
         BaselineConfig (None: the WORK's configuration and the default BaselineConfig)."""
         from ..features import get_extractor, get_matcher
-        from ..work import WorkDir
-        work = WorkDir(work)
+        work = WorkDir.of(work)
         info = work.info()
         work_cfg = PramConfig.from_dict(info.config or {})
         if cfg is None:  # the baseline section saved with a map is only the defaults of that day

@@ -17,9 +17,8 @@ from .hierarchical import HierarchicalLocalizer
 
 logger = logging.getLogger("pram")
 
-def reusable_work(work: Path, datasets: Sequence[PosedDataset], features: str | None = None) -> bool:
+def reusable_work(work: WorkDir, datasets: Sequence[PosedDataset], features: str | None = None) -> bool:
     """True when WORK already holds the reference model of exactly these datasets (and features)."""
-    work = WorkDir(work)
     if not work.datasets_json.is_file() or not work.features.is_file():
         return False
     try:
@@ -33,21 +32,20 @@ def reusable_work(work: Path, datasets: Sequence[PosedDataset], features: str | 
     return work.has_models()
 
 
-def ensure_reference_map(datasets: Sequence[PosedDataset], work: Path, features: str | None = None,
+def ensure_reference_map(datasets: Sequence[PosedDataset], work: WorkDir, features: str | None = None,
                          cfg: PramConfig | None = None) -> tuple[PramConfig, float]:
-    """Reuse WORK's reference model when it matches, else build it (pram.mapping resumes). Returns the
+    """Reuse WORK's reference model when it matches, else build it (pram.mapping.build resumes). Returns the
     configuration to localize with (the map's features and matcher, cfg's baseline settings) and the
     seconds spent building."""
-    from ..mapping import build_reference_models
+    from ..mapping.build import build_reference_models
     from ..pipeline import config_for
-    work = Path(work)
     wanted = features or (cfg.features.name if cfg is not None else None)
     t_build = 0.0
     if reusable_work(work, datasets, wanted):
-        logger.info("baseline: reusing the reference model in %s", work)
+        logger.info("baseline: reusing the reference model in %s", work.root)
     else:
-        if WorkDir(work).map.is_file():  # rebuilding would orphan a finished PRAM map
-            raise PramError(f"{work} holds a finished map of other datasets or features; the baseline "
+        if work.map.is_file():  # rebuilding would orphan a finished PRAM map
+            raise PramError(f"{work.root} holds a finished map of other datasets or features; the baseline "
                             "would replace its reference model: choose another --out")
         build_cfg = cfg if cfg is not None else config_for(datasets)
         if features:
@@ -55,19 +53,19 @@ def ensure_reference_map(datasets: Sequence[PosedDataset], work: Path, features:
         t0 = time.perf_counter()
         build_reference_models(datasets, work, build_cfg)
         t_build = time.perf_counter() - t0
-    map_cfg = WorkDir(work).config()
+    map_cfg = work.config()
     # the map's features and matcher; the baseline settings are the caller's (or today's defaults)
     map_cfg = dataclasses.replace(map_cfg, baseline=cfg.baseline if cfg is not None else BaselineConfig())
     return map_cfg, t_build
 
 
-def evaluate_hierarchical(loc: HierarchicalLocalizer, datasets: Sequence[PosedDataset], work: Path) -> dict:
+def evaluate_hierarchical(loc: HierarchicalLocalizer, datasets: Sequence[PosedDataset], work: WorkDir) -> dict:
     """Localize every query of the datasets, write WORK/poses_hierarchical.txt, return METRICS.json."""
     from ..pipeline import evaluate_results, localize_items, query_items
     items = query_items(datasets)
     if not items:
         raise PramError("the datasets list no queries to localize")
-    run = localize_items(loc, items, WorkDir(work).poses_hierarchical)
+    run = localize_items(loc, items, work.poses_hierarchical)
     results = run.results
     metrics = evaluate_results(results, datasets)
     mb = loc.map_bytes()
@@ -89,13 +87,13 @@ def evaluate_hierarchical(loc: HierarchicalLocalizer, datasets: Sequence[PosedDa
     return metrics
 
 
-def run_baseline(dataset_args: Sequence[str | Path], work: Path, features: str | None = None,
+def run_baseline(dataset_args: Sequence[str | Path], work: WorkDir | Path | str, features: str | None = None,
                  cfg: PramConfig | None = None) -> dict:
     """`pram baseline DATASET... --out WORK`: reference model (reused when WORK has it), retrieval index,
     localize every query with the hierarchical method. Writes WORK/poses_hierarchical.txt and
     WORK/metrics_hierarchical.json; returns the METRICS.json dict (method "hierarchical")."""
     datasets = load_datasets(dataset_args)
-    work = Path(work)
+    work = WorkDir.of(work)
     t0 = time.perf_counter()
     loc_cfg, t_build = ensure_reference_map(datasets, work, features, cfg)
     loc = HierarchicalLocalizer.from_work(work, loc_cfg)
@@ -104,5 +102,5 @@ def run_baseline(dataset_args: Sequence[str | Path], work: Path, features: str |
     metrics["map_build_s"] = t_build
     metrics["setup_s"] = t_map - t_build  # load the map, build or load the retrieval index
     metrics["training_s"] = float(loc.index.build_s)  # HM "trains" only its vocabulary
-    write_json(WorkDir(work).metrics_hierarchical, metrics)
+    write_json(work.metrics_hierarchical, metrics)
     return metrics

@@ -4,19 +4,23 @@ existing COLMAP (or hloc `sfm`) model with its images.
 A plain folder or a COLMAP model becomes a dataset folder inside WORK (WORK/dataset/: images/ a link to
 the images, mapping.txt listing every image, gt/ for an imported model's poses, and
 mapping_intrinsics.txt "name MODEL W H params..." when one camera was given), so that `pram train` and
-`pram localize` work on it unchanged.
+`pram localize` work on it unchanged. `checked_datasets` turns the inputs of `pram map` into its datasets.
 """
 from __future__ import annotations
 
 import dataclasses
+import shutil
+from collections.abc import Sequence
 from pathlib import Path
 
 from .. import PramError
-from ..geometry import Camera, Pose
+from ..geometry import Camera, Pose, parse_camera
 from ..io_utils import atomic_dir
+from ..work import WorkDir
 from .layout import (
     PosedDataset,
     load_dataset,
+    load_datasets,
     read_queries_with_intrinsics,
     write_colmap_text_model,
 )
@@ -126,3 +130,54 @@ def write_colmap_dataset(model_dir: Path | str, images_dir: Path | str, root: Pa
         (tmp / "mapping.txt").write_text("".join(f"{n}\n" for n in names))
         (tmp / "queries.txt").write_text("")
     return root
+
+
+def own_datasets(inputs: Sequence[str | Path], work: WorkDir, *, sfm: bool = False, camera: str | None = None,
+                 colmap: str | Path | None = None, images: str | Path | None = None
+                 ) -> tuple[list[PosedDataset], Path | None]:
+    """The datasets `pram map` maps for these arguments, and the dataset folder made inside WORK (None
+    when the inputs were datasets already)."""
+    cam = parse_camera(camera) if camera else None
+    if colmap is not None:
+        if inputs:
+            raise PramError("--colmap takes no DATASET arguments (give the images with --images)")
+        if images is None:
+            raise PramError("--colmap needs --images DIR (the folder the model's image names are relative to)")
+        root = write_colmap_dataset(colmap, images, work.own_dataset)
+        return [load_own_dataset(root)], root
+    if images is not None:
+        raise PramError("--images goes with --colmap; a plain image folder is given as IMAGES_DIR")
+    if not inputs:
+        raise PramError("give DATASET..., an IMAGES_DIR, or --colmap MODEL_DIR --images DIR")
+    if len(inputs) == 1 and is_plain_images_dir(inputs[0]):
+        root = write_images_dataset(inputs[0], work.own_dataset, cam)
+        try:
+            return [load_own_dataset(root)], root
+        except PramError:
+            shutil.rmtree(root, ignore_errors=True)
+            raise
+    datasets = [add_mapping_intrinsics(ds) for ds in load_datasets(inputs)]
+    if cam is not None:
+        for ds in datasets:
+            for n in ds.mapping:
+                ds.cameras[n] = cam
+    if sfm:
+        datasets = [without_poses(ds) for ds in datasets]
+    return datasets, None
+
+
+def checked_datasets(inputs: Sequence[str | Path], work: WorkDir, *, force: bool = False, **kinds
+                     ) -> tuple[list[PosedDataset], Path | None]:
+    """own_datasets after the checks that come before any work: WORK may be (re)built (a finished map
+    only with force), and the datasets' names, cameras and image sizes are valid. `kinds`: the
+    keyword arguments of own_datasets."""
+    from ..validation import check_map_target, validate_datasets
+    check_map_target(work, force)
+    datasets, made = own_datasets(inputs, work, **kinds)
+    try:
+        validate_datasets(datasets)
+    except BaseException:
+        if made is not None:
+            shutil.rmtree(made, ignore_errors=True)
+        raise
+    return datasets, made

@@ -6,6 +6,7 @@ import time
 from pathlib import Path
 
 from ..config import PramConfig
+from ..work import WorkDir
 from .scene import generate_scene
 
 logger = logging.getLogger("pram")
@@ -20,18 +21,18 @@ def demo_config() -> PramConfig:
     })
 
 
-def run_demo(out: Path, seed: int = 0, max_minutes: float = 8.0, num_mapping: int = 30,
+def run_demo(out: WorkDir | Path | str, seed: int = 0, max_minutes: float = 8.0, num_mapping: int = 30,
              num_queries: int = 15, force: bool = False) -> dict:
     from ..pipeline import run_pram
     from ..validation import check_map_target
-    out = Path(out)
-    check_map_target(out, force)  # before the scene is generated into it
+    work = WorkDir.of(out)
+    check_map_target(work, force)  # before the scene is generated into it
     t0 = time.perf_counter()
-    scene = generate_scene(out / "scene", seed=seed, num_mapping=num_mapping, num_queries=num_queries)
+    scene = generate_scene(work.demo_scene, seed=seed, num_mapping=num_mapping, num_queries=num_queries)
     logger.info("scene generated in %.1f s", time.perf_counter() - t0)
-    metrics = run_pram([scene], out, preset="cpu", max_minutes=max_minutes, report=True, cfg=demo_config(),
+    metrics = run_pram([scene], work, preset="cpu", max_minutes=max_minutes, report=True, cfg=demo_config(),
                        force=force)
     metrics["demo_total_s"] = time.perf_counter() - t0
     from ..io_utils import write_json
-    write_json(out / "metrics.json", metrics)
+    write_json(work.metrics, metrics)
     return metrics

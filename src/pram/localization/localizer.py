@@ -27,6 +27,7 @@ from .. import PramError
 from ..config import LocalizerConfig, PramConfig
 from ..features.base import Features
 from ..geometry import Camera, Pose
+from ..work import WorkDir
 from .base import (STAGES, BaseLocalizer, CandidateAttempt, LocalizationResult, check_camera,  # noqa: F401
                    pose_confidence, query_image, zero_timings)
 from .matching import LandmarkMatcher, landmark_views
@@ -98,14 +99,13 @@ class Localizer(BaseLocalizer):
             self.landmark_matcher(int(extractor.descriptor_dim))
 
     @classmethod
-    def from_work(cls, work: Path | str, cfg: PramConfig | None = None, device=None) -> "Localizer":
+    def from_work(cls, work: WorkDir | Path | str, cfg: PramConfig | None = None, device=None) -> "Localizer":
         """WORK/map.h5 + WORK/recognizer.pt + the map's feature models. cfg None: the configuration the
         WORK folder was built with (datasets.json), else the defaults."""
         from ..features import get_extractor, get_matcher
         from ..mapfile import load_map
         from ..recognition.model import load_recognizer
-        from ..work import WorkDir
-        work = WorkDir(work)
+        work = WorkDir.of(work)
         m = load_map(work.map)
         if cfg is None:
             cfg = work.config()

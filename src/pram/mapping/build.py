@@ -1,4 +1,4 @@
-"""`pram map`: datasets -> features.h5 -> matches -> reference 3D model(s) in WORK/sfm."""
+"""The reference models of `pram map`: datasets -> features.h5 -> matches -> 3D model(s) in WORK/sfm."""
 from __future__ import annotations
 
 import logging
@@ -11,13 +11,13 @@ from typing import Sequence
 import h5py
 import pycolmap
 
-from . import PramError
-from .config import PramConfig
-from .datasets.layout import PosedDataset
-from .features import get_extractor, get_matcher, matcher_name
-from .features.io import extract_images, read_features_group
-from .io_utils import atomic_dir
-from .work import WorkDir, WorkInfo
+from .. import PramError
+from ..config import PramConfig
+from ..datasets.layout import PosedDataset
+from ..features import get_extractor, get_matcher, matcher_name
+from ..features.io import extract_images, read_features_group
+from ..io_utils import atomic_dir
+from ..work import WorkDir, WorkInfo
 from .reconstruction import (
     match_pairs, model_summary, pairs_from_poses, triangulate_known_poses,
 )
@@ -48,7 +48,7 @@ def _feature_files(work: WorkDir, signature: str) -> tuple[Path, Path]:
 
 
 def _has_stale(features_path: Path, sources: dict[str, Path]) -> bool:
-    from .features.io import stale_names
+    from ..features.io import stale_names
     try:
         with h5py.File(features_path, "r") as f:
             return bool(stale_names(f, sources))
@@ -90,9 +90,8 @@ def images_without_points(rec: pycolmap.Reconstruction) -> list[str]:
     return sorted(im.name for im in rec.images.values() if im.num_points3D == 0)
 
 
-def build_reference_models(datasets: Sequence[PosedDataset], work: Path, cfg: PramConfig) -> dict:
+def build_reference_models(datasets: Sequence[PosedDataset], work: WorkDir, cfg: PramConfig) -> dict:
     """Extract features, match and reconstruct every scene. WORK/sfm is replaced only on success."""
-    work = WorkDir(work)
     work.root.mkdir(parents=True, exist_ok=True)
     timings: dict[str, float] = {}
     extractor = get_extractor(cfg.features)

@@ -13,12 +13,12 @@ import numpy as np
 import pycolmap
 from tqdm import tqdm
 
-from . import PramError
-from .config import ReconstructionConfig
-from .datasets.layout import write_colmap_text_model
-from .features.base import Features, Matcher
-from .features.io import read_features_group
-from .geometry import Camera, Pose
+from .. import PramError
+from ..config import ReconstructionConfig
+from ..datasets.layout import write_colmap_text_model
+from ..features.base import Features, Matcher
+from ..features.io import read_features_group
+from ..geometry import Camera, Pose
 
 logger = logging.getLogger("pram")
 pycolmap.logging.minloglevel = 2  # COLMAP's INFO/WARNING chatter goes nowhere; errors still show
@@ -26,7 +26,7 @@ pycolmap.logging.minloglevel = 2  # COLMAP's INFO/WARNING chatter goes nowhere; 
 
 def _link_images(tmp: Path, image_paths: dict[str, Path]) -> Path:
     """A folder where each model image name resolves to its file (names may carry a scene prefix)."""
-    from .validation import check_image_name
+    from ..validation import check_image_name
     root = tmp / "images"
     for name, src in image_paths.items():
         dst = root / check_image_name(name, "reference model")  # never a link outside tmp

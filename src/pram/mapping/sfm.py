@@ -13,10 +13,10 @@ import numpy as np
 import pycolmap
 from tqdm import tqdm
 
-from . import PramError
-from .config import PramConfig, ReconstructionConfig, SfmConfig
-from .features.base import Features
-from .geometry import Camera
+from .. import PramError
+from ..config import PramConfig, ReconstructionConfig, SfmConfig
+from ..features.base import Features
+from ..geometry import Camera
 from .reconstruction import (
     _link_images,
     _triangulation_options,
@@ -39,7 +39,7 @@ def pairs_sequential(names: Sequence[str], window: int) -> list[tuple[str, str]]
 
 def pairs_from_retrieval(names: Sequence[str], features_path: Path, k: int, cfg: PramConfig) -> list[tuple[str, str]]:
     """Each image with its top-k others by VLAD similarity over the images' own local descriptors."""
-    from .retrieval import build_retrieval_index
+    from ..retrieval import build_retrieval_index
     if k <= 0 or len(names) < 2:
         return []
     index = build_retrieval_index(features_path, names, cfg.baseline)
