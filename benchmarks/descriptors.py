@@ -45,7 +45,7 @@ def localize_side_by_side(work: Path, dataset: Path, map_paths: dict[str, Path],
     Recalls are means over the seeds (each seed's in `recall_per_seed`); errors and inliers are the
     first seed's."""
     from pram.datasets.layout import Pose, load_datasets
-    from pram.evaluation import pose_errors, pose_metrics
+    from pram.evaluation.metrics import pose_errors, pose_metrics
     from pram.io_utils import read_image
     from pram.localization import Localizer
     from pram.mapfile import load_map

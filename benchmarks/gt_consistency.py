@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
-from pram.evaluation import load_gt_poses
+from pram.evaluation.metrics import load_gt_poses
 from pram.geometry import rotation_angle_deg
 
 

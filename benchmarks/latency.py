@@ -61,7 +61,7 @@ def measure(work: Path, dataset: Path, max_queries: int | None = None, threads: 
     """Time every query of `dataset` with the localizer of `work` (in this process); see the module doc."""
     import torch
     from pram.datasets.layout import Pose, load_datasets, read_image
-    from pram.evaluation import pose_errors, pose_metrics
+    from pram.evaluation.metrics import pose_errors, pose_metrics
     from pram.localization import Localizer
 
     if threads:

@@ -37,7 +37,7 @@ if str(ROOT / "src") not in sys.path:
     sys.path.insert(0, str(ROOT / "src"))
 
 from pram.datasets.layout import Pose  # noqa: E402
-from pram.evaluation import pose_errors, pose_metrics  # noqa: E402
+from pram.evaluation.metrics import pose_errors, pose_metrics  # noqa: E402
 
 
 @dataclass
@@ -107,7 +107,7 @@ def summarize(seq: Sequence, out: dict) -> dict:
 
 def sevenscenes_sequences(data: Path) -> list[Sequence]:
     from pram.datasets.layout import read_queries_with_intrinsics
-    from pram.evaluation import load_gt_poses
+    from pram.evaluation.metrics import load_gt_poses
     gt = load_gt_poses(data / "gt")
     cams = read_queries_with_intrinsics(data / "queries_with_intrinsics.txt")
     camera = next(iter(cams.values()))

@@ -21,7 +21,7 @@ from pram.datasets.layout import (
 )
 from pram.datasets.own import list_images, write_images_dataset
 from pram.datasets.video import VideoConfig, dataset_from_video
-from pram.evaluation_align import Sim3, evaluate_pose_file_aligned, ransac_sim3, umeyama
+from pram.evaluation.align import Sim3, evaluate_pose_file_aligned, ransac_sim3, umeyama
 from pram.geometry import Pose, qvec_to_rotmat
 from pram.pipeline import map_datasets, map_own_place, scale_to_known_distance
 from pram.posefile import write_poses

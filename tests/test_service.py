@@ -196,7 +196,7 @@ def test_track_streams_are_those_of_a_local_tracker_and_stay_apart(trained, serv
     from pram.localization import Localizer, Tracker
     import cv2
     from pram.demo.scene import build_scene, render_view
-    from pram.evaluation import load_gt_poses
+    from pram.evaluation.metrics import load_gt_poses
     from pram.io_utils import read_json
     scene, work = trained
     cam = next(iter(camera_lines(scene).values()))

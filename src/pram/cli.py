@@ -226,7 +226,7 @@ def gt_record(gt: Path) -> dict:
 
 
 def cmd_evaluate(args) -> int:
-    from .evaluation import evaluate_pose_file
+    from .evaluation.metrics import evaluate_pose_file
     from .io_utils import write_json
     from .validation import check_output_file
     if args.json:
@@ -236,7 +236,7 @@ def cmd_evaluate(args) -> int:
             inputs += [p for p in Path(args.align).rglob("*") if p.is_file()]
         check_output_file(args.json, inputs, "--json")
     if args.align:
-        from .evaluation_align import evaluate_pose_file_aligned
+        from .evaluation.align import evaluate_pose_file_aligned
         m = evaluate_pose_file_aligned(Path(args.poses), Path(args.gt), Path(args.queries), Path(args.align))
     else:
         m = evaluate_pose_file(Path(args.poses), Path(args.gt), Path(args.queries))

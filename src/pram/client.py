@@ -110,5 +110,5 @@ class PramClient:
 
 
 def pose_line(name: str, answer: dict) -> str:
-    """The pose-file line `name qw qx qy qz tx ty tz` of a successful answer (as pram.evaluation writes)."""
+    """The pose-file line `name qw qx qy qz tx ty tz` of a successful answer (as pram.posefile writes)."""
     return name + " " + " ".join(f"{v:.10f}" for v in (*answer["qvec"], *answer["tvec"]))

@@ -22,7 +22,7 @@ from . import PramError
 from .config import PramConfig, preset_config
 from .datasets.layout import PosedDataset, load_datasets, read_queries_with_intrinsics
 from .datasets.prepare import detect_preset
-from .evaluation import pose_errors, pose_metrics
+from .evaluation.metrics import pose_errors, pose_metrics
 from .geometry import Camera
 from .io_utils import read_json, write_json
 from .localization.base import LocalizationResult, median_timings

@@ -154,7 +154,7 @@ img { max-width: 100%; } .queries { display: flex; flex-wrap: wrap; gap: 12px; }
 
 def write_report(work: Path, datasets: Sequence[PosedDataset], results: dict, metrics: dict, loc=None,
                  title: str = "pram localization report") -> Path:
-    from .evaluation import pose_errors
+    from .evaluation.metrics import pose_errors
     from .landmarks.viz import landmark_figure
 
     work = WorkDir(work)

@@ -10,10 +10,11 @@ from pathlib import Path
 
 import numpy as np
 
-from . import PramError
-from .evaluation import load_gt_poses, pose_errors, pose_metrics, read_query_list
-from .geometry import Pose, rotation_angle_deg
-from .posefile import read_poses
+from .. import PramError
+from ..geometry import Pose, rotation_angle_deg
+from ..posefile import read_poses
+from ..work import WorkDir
+from .metrics import load_gt_poses, pose_errors, pose_metrics, read_query_list
 
 logger = logging.getLogger("pram")
 
@@ -87,20 +88,19 @@ def ransac_sim3(src: np.ndarray, dst: np.ndarray, threshold: float, iterations: 
     return umeyama(src[best], dst[best]), best
 
 
-def work_camera_poses(work: Path | str) -> dict[str, Pose]:
+def work_camera_poses(work: WorkDir) -> dict[str, Pose]:
     """Image name -> pose of every registered image of WORK's reference model(s)."""
-    from .work import WorkDir
     out = {}
-    for rec in WorkDir(work).load_scene_models().values():
+    for rec in work.load_scene_models().values():
         for image_id in rec.reg_image_ids():
             img = rec.images[image_id]
             out[img.name] = Pose.from_rigid3d(img.cam_from_world())
     if not out:
-        raise PramError(f"no registered images in the reference model of {work}")
+        raise PramError(f"no registered images in the reference model of {work.root}")
     return out
 
 
-def work_camera_centres(work: Path | str) -> dict[str, np.ndarray]:
+def work_camera_centres(work: WorkDir) -> dict[str, np.ndarray]:
     """Image name -> camera centre of every image of WORK's reference model(s)."""
     return {n: p.center for n, p in work_camera_poses(work).items()}
 
@@ -130,7 +130,7 @@ def _match_names(names: Sequence[str], gt: dict) -> dict[str, str]:
     return out
 
 
-def align_to_gt(work: Path | str, gt_dir: Path | str, threshold: float | None = None,
+def align_to_gt(work: WorkDir, gt_dir: Path | str, threshold: float | None = None,
                 use_orientations: bool = False) -> tuple[Sim3, dict]:
     """The similarity from WORK's frame to the GT's: RANSAC over the mapping-image camera centres, then
     (use_orientations) a least-squares fit on the inliers' centres and camera axes. The residual (centre
@@ -140,7 +140,7 @@ def align_to_gt(work: Path | str, gt_dir: Path | str, threshold: float | None = 
     centres = {n: p.center for n, p in poses.items()}
     pairs = _match_names(list(centres), gt)
     if len(pairs) < 3:
-        raise PramError(f"only {len(pairs)} images of {work}'s map have a GT pose in {gt_dir}: cannot align "
+        raise PramError(f"only {len(pairs)} images of {work.root}'s map have a GT pose in {gt_dir}: cannot align "
                         f"(names must be the same)")
     names = sorted(pairs)
     src = np.stack([centres[n] for n in names])
@@ -167,11 +167,11 @@ def align_to_gt(work: Path | str, gt_dir: Path | str, threshold: float | None = 
 
 
 def evaluate_pose_file_aligned(poses_path: Path | str, gt_dir: Path | str, queries_path: Path | str,
-                               work: Path | str, thresholds=None, use_orientations: bool = False) -> dict:
+                               work: WorkDir | Path | str, thresholds=None, use_orientations: bool = False) -> dict:
     """`pram evaluate --align WORK`: METRICS.json's accuracy part after the alignment, with an
     `alignment` section (scale, inliers, median / max camera-centre error of the mapping images)."""
-    from .config import EvalConfig
-    sim, stats = align_to_gt(work, gt_dir, use_orientations=use_orientations)
+    from ..config import EvalConfig
+    sim, stats = align_to_gt(WorkDir.of(work), gt_dir, use_orientations=use_orientations)
     if stats["median_rotation_error_deg"] > EvalConfig.align_rotation_warn_deg:
         logger.warning("after the alignment the map's mapping cameras are turned a median %.1f deg (max %.1f) "
                        "from the GT's: the map and the GT disagree on more than their frame, and recall at "

@@ -6,11 +6,10 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
-from . import PramError
-from .datasets.layout import read_colmap_text_model
-from .geometry import Pose, pose_error
-from .posefile import read_poses, write_poses  # noqa: F401 (pose files of the evaluated results)
-
+from .. import PramError
+from ..datasets.layout import read_colmap_text_model
+from ..geometry import Pose, pose_error
+from ..posefile import read_poses
 
 
 def recall_key(t_m: float, r_deg: float) -> str:
@@ -51,7 +50,7 @@ def pose_metrics(errors: dict[str, tuple[float, float]],
     dt = np.array([e[0] for e in errors.values()])
     dr = np.array([e[1] for e in errors.values()])
     if thresholds is None:
-        from .config import EvalConfig
+        from ..config import EvalConfig
         thresholds = EvalConfig().thresholds
     recall = {}
     for t_m, r_deg in thresholds:
