@@ -44,10 +44,11 @@ def localize_side_by_side(work: Path, dataset: Path, map_paths: dict[str, Path],
     """Every query extracted once, localized with every map under every RANSAC seed (None: WORK's).
     Recalls are means over the seeds (each seed's in `recall_per_seed`); errors and inliers are the
     first seed's."""
-    from pram.datasets.layout import Pose, load_datasets
+    from pram.datasets.layout import load_datasets
     from pram.evaluation.metrics import pose_errors, pose_metrics
+    from pram.geometry import Pose
     from pram.io_utils import read_image
-    from pram.localization import Localizer
+    from pram.localization.localizer import Localizer
     from pram.mapfile import load_map
     maps = {k: load_map(p) for k, p in map_paths.items()}
     keys = {m.recognizer_key for m in maps.values()}

@@ -37,7 +37,7 @@ import numpy as np
 def agreement(work: Path, neighbors: list[int], radius: float) -> dict[int, dict[str, float]]:
     """Agreement with the true labels for each visibility neighbour count (the WORK is read once)."""
     import pycolmap
-    from pram.datasets.layout import Camera
+    from pram.geometry import Camera
     from pram.recognition.labels import labelled_points, scene_models
     from pram.recognition.precision import query_labels
     from pram.recognition.samples import load_reference_samples
@@ -121,9 +121,9 @@ def matched_labels(work: Path, dataset_paths: list[Path], num_views: int = 10) -
     from pram.config import MatcherConfig, ReconstructionConfig
     from pram.datasets.layout import load_datasets
     from pram.localization.localizer import Localizer
+    from pram.mapping.reconstruction import fundamental_from_poses, sampson_distance
     from pram.recognition.labels import labelled_points
     from pram.recognition.samples import load_reference_samples, sample_features
-    from pram.mapping.reconstruction import fundamental_from_poses, sampson_distance
     loc = Localizer.from_work(work)
     loc.matcher.min_score = MatcherConfig().min_score
     epipolar_px = ReconstructionConfig().epipolar_threshold_px

@@ -60,9 +60,11 @@ def rss_parts_mb() -> dict[str, float]:
 def measure(work: Path, dataset: Path, max_queries: int | None = None, threads: int | None = None) -> dict:
     """Time every query of `dataset` with the localizer of `work` (in this process); see the module doc."""
     import torch
-    from pram.datasets.layout import Pose, load_datasets, read_image
+    from pram.datasets.layout import load_datasets
     from pram.evaluation.metrics import pose_errors, pose_metrics
-    from pram.localization import Localizer
+    from pram.geometry import Pose
+    from pram.io_utils import read_image
+    from pram.localization.localizer import Localizer
 
     if threads:
         torch.set_num_threads(int(threads))

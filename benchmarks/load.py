@@ -117,7 +117,8 @@ def start_server(work: Path, workers: int, queue: int, log: Path) -> tuple[subpr
 
 def single_localize(loc, item) -> tuple[dict, float]:
     """What `pram localize` does for one query: read the image, localize it. (pose, ms)"""
-    from pram.datasets.layout import parse_camera, read_image
+    from pram.geometry import parse_camera
+    from pram.io_utils import read_image
     _, path, cam = item
     t0 = time.perf_counter()
     r = loc.localize(read_image(path), parse_camera(cam))
@@ -224,7 +225,7 @@ def main() -> None:
     ap.add_argument("--log", type=Path, default=Path("load-server.log"))
     args = ap.parse_args()
 
-    from pram.localization import Localizer
+    from pram.localization.localizer import Localizer
     items = queries(args.dataset)
     if args.queries > 0:
         items = items[: args.queries]

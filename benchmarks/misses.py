@@ -122,7 +122,7 @@ def analyse(work: Path, dataset_args: list[str], seen_keypoints: int = 32, corre
             overrides: dict[str, dict] | None = None) -> dict:
     from tqdm import tqdm
     from pram.datasets.layout import load_datasets
-    from pram.localization import Localizer
+    from pram.localization.localizer import Localizer
     from pram.recognition.labels import labelled_points
     datasets = load_datasets(dataset_args)
     from pram.work import WorkDir

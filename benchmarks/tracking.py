@@ -36,8 +36,8 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT / "src") not in sys.path:
     sys.path.insert(0, str(ROOT / "src"))
 
-from pram.datasets.layout import Pose  # noqa: E402
 from pram.evaluation.metrics import pose_errors, pose_metrics  # noqa: E402
+from pram.geometry import Pose  # noqa: E402
 
 
 @dataclass
@@ -51,8 +51,8 @@ class Sequence:
 
 def run_sequence(loc, seq: Sequence, single_cache: dict, tracker_cfg=None) -> dict:
     """Localize every frame both ways; the single-image results of a frame seen before are reused."""
-    from pram.datasets.layout import read_image
-    from pram.localization import Tracker
+    from pram.io_utils import read_image
+    from pram.localization.tracker import Tracker
     tracker = Tracker(loc, tracker_cfg)
     single, tracked = {}, {}
     for name, source, camera in seq.frames:
@@ -282,7 +282,7 @@ def main() -> None:
     tracker_cfg = tracker_config(args.tracker)
     if not args.work7 and not args.demo:
         ap.error("give --work7 and/or --demo")
-    from pram.localization import Localizer
+    from pram.localization.localizer import Localizer
     summaries: list[tuple[str, dict]] = []
     jobs = []
     if args.work7:

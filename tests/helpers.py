@@ -6,7 +6,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from pram.datasets.layout import Camera, Pose, write_dataset
+from pram.datasets.layout import write_dataset
+from pram.geometry import Camera, Pose
 
 
 def look_at_rt(center, target, up=(0, 0, 1.0)) -> tuple[np.ndarray, np.ndarray]:

@@ -14,11 +14,11 @@ from pram import PramError
 from pram.baseline.hierarchical import HierarchicalLocalizer, ReferenceImage, lift_matches, reference_images
 from pram.baseline.run import run_baseline
 from pram.config import BaselineConfig
-from pram.datasets.layout import Camera, Pose, write_dataset
+from pram.datasets.layout import write_dataset
 from pram.features.base import Features
 from pram.features.io import write_features
 from pram.features.sift import NearestNeighborMatcher
-from pram.geometry import pose_error
+from pram.geometry import Camera, Pose, pose_error
 from pram.retrieval import RetrievalIndex, build_retrieval_index, load_or_build_index, vlad
 from pram.work import WorkDir, WorkInfo
 
@@ -196,8 +196,9 @@ def test_retrieval_real_7scenes_adjacent_frame(shared_data, tmp_path):
     """Real kitchen (XFeat): a video frame two frames after a mapping frame (not itself in the map)
     retrieves that mapping frame first among the mapping images."""
     from pram.config import FeatureConfig
-    from pram.datasets.layout import load_dataset, read_image
+    from pram.datasets.layout import load_dataset
     from pram.features import get_extractor
+    from pram.io_utils import read_image
     root = shared_data("7scenes-redkitchen-a")
     ds = load_dataset(root)
     frames = sorted(p.name for p in (root / "images").iterdir())

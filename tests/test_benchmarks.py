@@ -97,7 +97,7 @@ def tiny_work(tiny_scene, tmp_path_factory):
 def _evaluated_precision(work, queries) -> float:
     """precision@1 as the evaluation computes it (recognition_precision per query, pooled)."""
     from pram.config import PramConfig
-    from pram.localization import Localizer
+    from pram.localization.localizer import Localizer
     from pram.recognition.labels import labelled_points
     from pram.recognition.precision import aggregate_precision, recognition_precision
     loc, ev, pts = Localizer.from_work(work), PramConfig().evaluation, labelled_points(work)

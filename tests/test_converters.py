@@ -17,10 +17,9 @@ import pytest
 
 from pram import PramError
 from pram.datasets.converters import aachen, cambridge, nvm
-from pram.datasets.layout import (Camera, Pose, expand_dataset_args, load_dataset, load_datasets,
-                                  write_colmap_text_model)
+from pram.datasets.layout import expand_dataset_args, load_dataset, load_datasets, write_colmap_text_model
 from pram.datasets.prepare import detect_preset, prepare_dataset, write_submission
-from pram.geometry import rotmat_to_qvec
+from pram.geometry import Camera, Pose, rotmat_to_qvec
 
 RNG = np.random.default_rng(0)
 

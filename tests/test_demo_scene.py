@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 
 from pram import PramError
-from pram.datasets.layout import Pose, load_dataset
-from pram.demo import WORLD_UP, Scene, build_scene, camera_paths, demo_camera, generate_scene, render, render_view
-from pram.demo.render import Quad, opencv_K
-from pram.geometry import project_pinhole as project
+from pram.datasets.layout import load_dataset
+from pram.demo.render import Quad, opencv_K, render
+from pram.demo.scene import WORLD_UP, Scene, build_scene, camera_paths, demo_camera, generate_scene, render_view
+from pram.geometry import Pose, project_pinhole as project
 
 
 def _rot(rvec) -> np.ndarray:

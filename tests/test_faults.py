@@ -20,7 +20,8 @@ import torch
 
 from pram import PramError
 from pram.cli import main
-from pram.datasets.layout import Camera, load_dataset, read_colmap_text_model
+from pram.datasets.layout import load_dataset, read_colmap_text_model
+from pram.geometry import Camera
 from helpers import tiny_dataset
 
 PROGRESS = re.compile(r"\d+%\||\d+/\d+ \[|\?\w+/s\]")  # a tqdm bar
@@ -330,9 +331,9 @@ def test_features_reextracted_when_an_image_changes(tmp_path):
 
 def test_killed_map_resumes_extraction(scene, tmp_path, monkeypatch):
     import pram.mapping.build as mapping
-    from pram.work import WorkDir
     from pram.config import PramConfig
     from pram.datasets.layout import load_datasets
+    from pram.work import WorkDir
     cfg = PramConfig().updated({"features": {"name": "sift"}})
     datasets = load_datasets([scene])
     calls = {"n": 0}

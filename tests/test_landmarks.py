@@ -12,7 +12,7 @@ import pytest
 from pram import PramError
 from pram.config import LandmarkConfig
 from pram.geometry import rotmat_to_qvec
-from pram.landmarks import build_landmark_map
+from pram.landmarks.build import build_landmark_map
 from pram.landmarks.cluster import choose_num_landmarks, cluster_points
 from pram.landmarks.covisibility import covisibility
 from pram.landmarks.descriptors import medoid_index, point_descriptors

@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 
 from pram import PramError
-from pram.datasets.layout import (
-    Camera, expand_dataset_args, load_dataset, load_datasets, read_image, read_queries_with_intrinsics,
-)
+from pram.datasets.layout import expand_dataset_args, load_dataset, load_datasets, read_queries_with_intrinsics
+from pram.geometry import Camera
+from pram.io_utils import read_image
 from helpers import tiny_dataset
 
 

@@ -9,16 +9,16 @@ import pytest
 
 from pram import PramError
 from pram.config import LocalizerConfig
-from pram.datasets.layout import Camera
 from pram.features.base import Features
 from pram.features.sift import NearestNeighborMatcher
-from pram.geometry import pose_error, rotmat_to_qvec
-from pram.localization import (Localizer, covisible_landmarks, estimate_pose, landmark_view, match_by_projection,
-                               rank_landmarks)
-from pram.posefile import read_poses, write_poses
+from pram.geometry import Camera, pose_error, project_points, rotmat_to_qvec
 from pram.localization.base import LocalizationResult
-from pram.localization.pose import project_points
+from pram.localization.localizer import Localizer, rank_landmarks
+from pram.localization.matching import landmark_view
+from pram.localization.pose import estimate_pose
+from pram.localization.refine import covisible_landmarks, match_by_projection
 from pram.mapfile import LandmarkMap
+from pram.posefile import read_poses, write_poses
 from helpers import look_at_rt as look_at
 
 W, H = 640, 480

@@ -2,8 +2,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from pram.geometry import Camera
 from pram.mapping.reconstruction import fundamental_from_poses, pairs_exhaustive, pairs_from_poses, sampson_distance
-from pram.datasets.layout import Camera
 from helpers import look_at
 
 

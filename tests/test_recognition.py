@@ -11,12 +11,11 @@ import torch
 from pram import PramError
 from pram.config import TrainConfig
 from pram.features.base import Features
-from pram.recognition import (Recognizer, TrainingData, load_recognizer, loss_weights, recognition_precision,
-                              recognizer_config, save_recognizer, train_recognizer, weighted_cross_entropy)
-from pram.recognition.model import predicted_labels
 from pram.recognition.labels import LabelledPoints
-from pram.recognition.precision import query_labels
-from pram.recognition.samples import IGNORE, BatchSampler, Sample, transfer_labels
+from pram.recognition.model import Recognizer, load_recognizer, predicted_labels, recognizer_config, save_recognizer
+from pram.recognition.precision import query_labels, recognition_precision
+from pram.recognition.samples import IGNORE, BatchSampler, Sample, TrainingData, transfer_labels
+from pram.recognition.train import loss_weights, train_recognizer, weighted_cross_entropy
 
 TINY = dict(num_blocks=1, num_heads=2, width=32, pos_hidden=(16, 32))
 

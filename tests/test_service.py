@@ -143,8 +143,9 @@ def post(url: str, fields: dict, files: dict | None = None, token: str | None = 
 
 
 def test_answered_poses_are_those_of_the_localizer_and_of_pram_localize(trained, server, tmp_path, capsys):
-    from pram.datasets.layout import parse_camera, read_image
-    from pram.localization import Localizer
+    from pram.geometry import parse_camera
+    from pram.io_utils import read_image
+    from pram.localization.localizer import Localizer
     scene, work = trained
     cams = camera_lines(scene)
     mapping = (scene / "mapping.txt").read_text().split()[:6]
@@ -192,8 +193,10 @@ def test_answered_poses_are_those_of_the_localizer_and_of_pram_localize(trained,
 def test_track_streams_are_those_of_a_local_tracker_and_stay_apart(trained, server, tmp_path, capsys):
     """POST /v1/track: each track id gets its own Tracker; interleaved streams answer exactly what a
     Tracker of their own answers frame by frame; reset starts a track again."""
-    from pram.datasets.layout import Pose, parse_camera, read_image
-    from pram.localization import Localizer, Tracker
+    from pram.geometry import Pose, parse_camera
+    from pram.io_utils import read_image
+    from pram.localization.localizer import Localizer
+    from pram.localization.tracker import Tracker
     import cv2
     from pram.demo.scene import build_scene, render_view
     from pram.evaluation.metrics import load_gt_poses
@@ -259,7 +262,7 @@ def test_track_streams_are_those_of_a_local_tracker_and_stay_apart(trained, serv
 
 
 def test_track_registry_is_bounded_and_forgets_idle_and_reloaded_tracks(trained):
-    from pram.localization import Localizer
+    from pram.localization.localizer import Localizer
     from pram.service.maps import ServedMap
     from pram.service.tracks import TrackRegistry
     loc = Localizer.from_work(trained[1])

@@ -9,12 +9,11 @@ import pytest
 
 from pram.cli import main
 from pram.config import LocalizerConfig, TrackerConfig
-from pram.datasets.layout import Camera
 from pram.features.base import Features
 from pram.features.sift import NearestNeighborMatcher
-from pram.geometry import pose_error, rotmat_to_qvec
-from pram.localization import Localizer, Tracker, predict_pose, tracking_stats
-from pram.localization.pose import project_points
+from pram.geometry import Camera, pose_error, project_points, rotmat_to_qvec
+from pram.localization.localizer import Localizer
+from pram.localization.tracker import Tracker, predict_pose, tracking_stats
 from pram.mapfile import LandmarkMap
 from helpers import look_at_rt as look_at
 
@@ -393,7 +392,7 @@ def test_tracking_benchmark_table_and_recovery(wall):
     import sys
     from pathlib import Path
 
-    from pram.datasets.layout import Pose
+    from pram.geometry import Pose
     spec = importlib.util.spec_from_file_location(
         "bench_tracking", Path(__file__).resolve().parents[1] / "benchmarks" / "tracking.py")
     bench = importlib.util.module_from_spec(spec)

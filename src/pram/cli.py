@@ -348,7 +348,7 @@ def cmd_data_prepare(args) -> int:
 
 def cmd_serve(args) -> int:
     from .config import ServeConfig
-    from .service import serve
+    from .service.server import serve
     cfg = ServeConfig(host=args.host, port=args.port, workers=args.workers, queue_size=args.queue,
                       max_upload_mb=args.max_upload_mb, max_pixels=args.max_pixels, max_tracks=args.max_tracks)
 
@@ -360,7 +360,7 @@ def cmd_serve(args) -> int:
 
 def cmd_query(args) -> int:
     from .client import PramClient, pose_line
-    from .service import read_token
+    from .service.server import read_token
     client = PramClient(args.url, read_token(args.token_file))
     if args.track:
         answer = client.track(args.track, Path(args.image), args.camera, args.map)

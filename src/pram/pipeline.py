@@ -174,7 +174,7 @@ def localize_items(localizer, items: Sequence[QueryItem], out: Path | str) -> Lo
 def localize_work(work: Path | str, items: Sequence[QueryItem], out: Path | str,
                   cfg: PramConfig | None = None) -> LocalizationRun:
     """`pram localize`: WORK's map and recognizer, queries -> pose file."""
-    from .localization import Localizer
+    from .localization.localizer import Localizer
     return localize_items(Localizer.from_work(work, cfg), items, out)
 
 
@@ -222,7 +222,7 @@ def localize_and_evaluate(work: Path | str, datasets: Sequence[PosedDataset], cf
     """Localize every query of the datasets with WORK's map and recognizer (WORK/poses.txt), compare with
     GT. Returns (metrics with recall, errors, median timing_ms and recognition precision, the per-query
     results, the Localizer)."""
-    from .localization import Localizer
+    from .localization.localizer import Localizer
     work = WorkDir(work)
     items = query_items(datasets)
     if not items:

@@ -159,7 +159,7 @@ def write_report(work: Path, datasets: Sequence[PosedDataset], results: dict, me
 
     work = WorkDir(work)
     if loc is None:
-        from .localization import Localizer
+        from .localization.localizer import Localizer
         loc = Localizer.from_work(work.root)
     gt = {ds.prefix + n: p for ds in datasets for n, p in ds.poses.items()}
     queries = [ds.prefix + q for ds in datasets for q in ds.queries]

@@ -16,8 +16,8 @@ from typing import Iterable, Sequence
 import numpy as np
 
 from .. import PramError
-from ..geometry import SUPPORTED_MODELS, Camera, Pose, parse_camera  # noqa: F401 (the dataset layout's types)
-from ..io_utils import decode_image, read_image  # noqa: F401
+from ..geometry import Camera, Pose, parse_camera
+from ..io_utils import read_image
 from ..validation import check_image_name, check_pose_values
 
 @dataclass

@@ -12,10 +12,10 @@ from typing import Callable, Mapping
 
 from .. import PramError
 from ..config import DATASET_PRESETS
+from ..geometry import Pose
 from ..io_utils import read_json
 from .converters import aachen, cambridge, sevenscenes, twelvescenes
 from .converters.common import MARKER
-from .layout import Pose
 
 logger = logging.getLogger("pram")
 

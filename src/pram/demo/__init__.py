@@ -1,3 +1,6 @@
-"""A self-contained demo: a procedural textured room rendered into a posed-image dataset."""
-from .render import Quad, RenderOutput, render  # noqa: F401
-from .scene import WORLD_UP, Scene, build_scene, camera_paths, demo_camera, generate_scene, render_view  # noqa: F401
+"""A self-contained demo: a procedural textured room rendered into a posed-image dataset.
+
+scene.py    the room, its cameras and generate_scene (the dataset)
+render.py   the renderer; texture.py the procedural textures
+run.py      `pram demo`: generate, map, train, localize, evaluate, report
+"""

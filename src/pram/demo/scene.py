@@ -23,7 +23,8 @@ import numpy as np
 from tqdm import tqdm
 
 from .. import PramError
-from ..datasets.layout import Camera, Pose, write_dataset
+from ..datasets.layout import write_dataset
+from ..geometry import Camera, Pose
 from ..io_utils import atomic_dir, write_json
 from .render import Quad, RenderOutput, opencv_K, render
 from .texture import bake_lighting, make_texture

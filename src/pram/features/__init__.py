@@ -9,7 +9,7 @@ import importlib
 
 from .. import PramError
 from ..config import FeatureConfig, MatcherConfig
-from .base import Extractor, Features, Matcher, Matches, default_device  # noqa: F401
+from .base import Extractor, Matcher
 
 EXTRACTORS = {
     "xfeat": "pram.features.xfeat:XFeatExtractor",

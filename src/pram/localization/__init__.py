@@ -1,8 +1,9 @@
-"""Localization by sparse landmark recognition (paper Algorithm 1)."""
-from .base import (STAGES, BaseLocalizer, CandidateAttempt, LocalizationResult, check_camera,  # noqa: F401
-                   median_timings)
-from .localizer import Candidates, Localizer, rank_landmarks  # noqa: F401
-from .matching import LandmarkMatcher, LandmarkView, landmark_view, landmark_views  # noqa: F401
-from .pose import PoseEstimate, estimate_pose  # noqa: F401
-from .refine import covisible_landmarks, match_by_projection, refine_with_covisible  # noqa: F401
-from .tracker import TrackedFrame, Tracker, predict_pose, tracking_stats  # noqa: F401
+"""Localization by sparse landmark recognition (paper Algorithm 1).
+
+base.py       LocalizationResult and BaseLocalizer, shared with the hierarchical method
+localizer.py  Localizer: PRAM's Algorithm 1 (recognition, ranking, verification, refinement)
+matching.py   landmark-wise 2D-3D matching
+pose.py       RANSAC + non-linear refinement (one RansacConfig)
+refine.py     refinement with co-visible landmarks; radius_search.py its C inner loop
+tracker.py    Tracker: frame-to-frame localization of a sequence; sequence.py `pram track`
+"""

@@ -1,8 +1,9 @@
 """What every localizer shares: its result, its interface (one image, many images, timings).
 
-PRAM (pram.localization.Localizer) and the hierarchical method (pram.baseline.HierarchicalLocalizer)
-both implement `BaseLocalizer`; the CLI, `pram run`, the report, the service and the benchmarks read
-a `LocalizationResult` and never recompute what it holds.
+PRAM (pram.localization.localizer.Localizer) and the hierarchical method
+(pram.baseline.hierarchical.HierarchicalLocalizer) both implement `BaseLocalizer`; the CLI, `pram run`,
+the report, the service and the benchmarks read a `LocalizationResult` and never recompute what it
+holds.
 """
 from __future__ import annotations
 

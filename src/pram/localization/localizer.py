@@ -28,8 +28,8 @@ from ..config import LocalizerConfig, PramConfig
 from ..features.base import Features
 from ..geometry import Camera, Pose
 from ..work import WorkDir
-from .base import (STAGES, BaseLocalizer, CandidateAttempt, LocalizationResult, check_camera,  # noqa: F401
-                   pose_confidence, query_image, zero_timings)
+from .base import (BaseLocalizer, CandidateAttempt, LocalizationResult, check_camera, pose_confidence,
+                   zero_timings)
 from .matching import LandmarkMatcher, landmark_views
 from .pose import BACKENDS, PoseEstimate, estimate_pose
 from .refine import covisible_landmarks, query_unit_rows, refine_with_covisible, refine_with_matcher, unit_rows

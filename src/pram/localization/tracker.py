@@ -33,7 +33,8 @@ from ..geometry import Camera
 from ..io_utils import read_image
 from ..features.base import Features
 from ..geometry import pose_error, rotmat_to_qvec
-from .localizer import LocalizationResult, Localizer, check_camera, query_image
+from .base import LocalizationResult, check_camera, query_image
+from .localizer import Localizer
 from .pose import PoseEstimate, estimate_pose
 from .refine import match_by_projection, query_unit_rows, refine_with_covisible
 

@@ -1,6 +1,8 @@
-"""Sparse landmark recognition (paper Sec. 3.3): model, training samples, training, precision."""
-from .model import Recognizer, count_parameters, load_recognizer, recognizer_config, save_recognizer  # noqa: F401
-from .labels import LabelledPoints, labelled_points  # noqa: F401
-from .precision import aggregate_precision, recognition_precision  # noqa: F401
-from .samples import Sample, TrainingData, load_reference_samples, training_data  # noqa: F401
-from .train import loss_weights, train_recognizer, weighted_cross_entropy  # noqa: F401
+"""Sparse landmark recognition (paper Sec. 3.3).
+
+model.py      the transformer (Recognizer, thread-safe predict), checkpoints
+labels.py     the map's labelled 3D points and the labelling rule (training and evaluation)
+samples.py    training samples and augmented views
+train.py      train_recognizer
+precision.py  precision@1 on query keypoints (evaluation only)
+"""

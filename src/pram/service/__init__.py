@@ -7,4 +7,3 @@ metrics.py  Prometheus metrics
 page.py     the page at / (drop an image, see its pose in the map's 3D view)
 server.py   token, binding, uvicorn
 """
-from .server import bind, read_token, serve  # noqa: F401

@@ -53,7 +53,7 @@ def map_info(name: str, work: Path, loc) -> dict[str, Any]:
     cam = None
     if m.num_landmarks:
         model = m.vrf_camera_model[first]
-        from ..datasets.layout import SUPPORTED_MODELS
+        from ..geometry import SUPPORTED_MODELS
         n = SUPPORTED_MODELS.get(model, 0)
         w, h = (int(v) for v in m.vrf_camera_size[first])
         cam = f"{model} {w} {h} " + " ".join(f"{v:g}" for v in m.vrf_camera_params[first][:n])
@@ -78,7 +78,7 @@ def load_served_map(name: str, work: Path | str, loader: Callable | None = None)
     whatever its kind, is one PramError: a corrupt file can raise from h5py or torch."""
     work = Path(work)
     if loader is None:
-        from ..localization import Localizer
+        from ..localization.localizer import Localizer
         loader = Localizer.from_work
     t0 = time.perf_counter()
     if not (work / "map.h5").is_file():

@@ -13,7 +13,7 @@ import time
 from collections import OrderedDict
 from dataclasses import dataclass, field
 
-from ..localization import Tracker
+from ..localization.tracker import Tracker
 from .maps import ServedMap
 
 TRACK_ID = re.compile(r"[A-Za-z0-9._:-]{1,64}")

@@ -20,8 +20,9 @@ from pathlib import Path, PurePosixPath
 from typing import Mapping, Sequence
 
 from ... import PramError
+from ...geometry import Camera, Pose
 from ...io_utils import atomic_path
-from ..layout import Camera, Pose, read_queries_with_intrinsics
+from ..layout import read_queries_with_intrinsics
 from .common import image_size, write_prepared
 from .nvm import colmap_camera_from_nvm, read_nvm
 

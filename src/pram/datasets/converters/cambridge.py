@@ -23,8 +23,7 @@ from typing import Sequence
 import numpy as np
 
 from ... import PramError
-from ...geometry import qvec_to_rotmat
-from ..layout import Camera, Pose
+from ...geometry import Camera, Pose, qvec_to_rotmat
 from .common import image_size, pose_from_center, select_scenes, stride, write_group_marker, write_prepared
 from .nvm import NvmModel, colmap_camera_from_nvm, read_nvm
 

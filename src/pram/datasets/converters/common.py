@@ -11,8 +11,9 @@ import numpy as np
 from tqdm import tqdm
 
 from ... import PramError
+from ...geometry import Camera, Pose
 from ...io_utils import atomic_dir, write_json
-from ..layout import Camera, Pose, write_dataset
+from ..layout import write_dataset
 
 logger = logging.getLogger("pram")
 

@@ -32,8 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from ... import PramError
-from ...geometry import camera_center, qvec_to_rotmat
-from ..layout import Camera, Pose
+from ...geometry import Camera, Pose, camera_center, qvec_to_rotmat
 
 logger = logging.getLogger("pram")
 

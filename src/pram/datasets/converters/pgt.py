@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from ... import PramError
-from ..layout import Camera, Pose
+from ...geometry import Camera, Pose
 
 # the frame size the pGT's focal length refers to (7-Scenes' RGB frames; 12-Scenes' in their 640x480 form)
 PGT_WIDTH, PGT_HEIGHT = 640, 480

@@ -22,7 +22,7 @@ from typing import Sequence
 import numpy as np
 
 from ... import PramError
-from ..layout import Camera, Pose
+from ...geometry import Camera, Pose
 from .common import pose_from_cam_to_world, read_matrix4, select_scenes, stride, write_group_marker, write_prepared
 from .pgt import PseudoGT, truth_record
 
