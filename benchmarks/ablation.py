@@ -84,7 +84,8 @@ def landmark_variant(base: Path, work: Path, cfg, max_minutes: float) -> float:
     work.mkdir(parents=True, exist_ok=True)
     for name in ("sfm", "features.h5", "matches.h5", "datasets.json"):
         _link_or_copy(base / name, work / name)
-    build_landmark_map(WorkDir(work).load_scene_models(), work / "features.h5", work, cfg.landmarks, cfg.features.name)
+    wd = WorkDir(work)
+    build_landmark_map(wd.load_scene_models(), wd.features, wd, cfg.landmarks, cfg.features.name)
     if load_map(work / "map.h5").recognizer_key == load_map(base / "map.h5").recognizer_key:
         for name in ("recognizer.pt", "recognizer_last.pt"):
             (work / name).unlink(missing_ok=True)

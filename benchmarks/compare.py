@@ -58,8 +58,9 @@ def relocalize_pram(datasets, work: Path) -> dict:
     import json
     from pram.pipeline import add_run_metrics, localize_and_evaluate
     from pram.work import WorkDir
-    cfg = WorkDir(work).config()
-    metrics, results, _ = localize_and_evaluate(work, datasets, cfg)
+    wd = WorkDir(work)
+    cfg = wd.config()
+    metrics, results, _ = localize_and_evaluate(wd, datasets, cfg)
     st = json.loads((work / "map_stats.json").read_text())
     train = json.loads((work / "training_summary.json").read_text())
     previous = json.loads((work / "compare.json").read_text())["pram"] if (work / "compare.json").is_file() else {}

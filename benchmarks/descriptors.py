@@ -35,7 +35,7 @@ def build_maps(work: Path, encodings: list[str], out_dir: Path) -> dict[str, dic
     stats = {}
     for enc in encodings:
         lcfg = dataclasses.replace(cfg.landmarks, descriptor_encoding=enc)
-        stats[enc] = build_landmark_map(models, wd.features, out_dir / enc, lcfg, cfg.features.name)
+        stats[enc] = build_landmark_map(models, wd.features, WorkDir(out_dir / enc), lcfg, cfg.features.name)
     return stats
 
 

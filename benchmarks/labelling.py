@@ -33,8 +33,10 @@ from pathlib import Path
 
 import numpy as np
 
+from pram.work import WorkDir
 
-def agreement(work: Path, neighbors: list[int], radius: float) -> dict[int, dict[str, float]]:
+
+def agreement(work: WorkDir, neighbors: list[int], radius: float) -> dict[int, dict[str, float]]:
     """Agreement with the true labels for each visibility neighbour count (the WORK is read once)."""
     import pycolmap
     from pram.geometry import Camera
@@ -73,7 +75,7 @@ def _plain(ds, name: str) -> str:
     return name[len(ds.prefix):] if ds.prefix and name.startswith(ds.prefix) else name
 
 
-def query_consistency(work: Path, dataset_paths: list[Path], min_score: float = 0.5) -> dict[str, np.ndarray]:
+def query_consistency(work: WorkDir, dataset_paths: list[Path], min_score: float = 0.5) -> dict[str, np.ndarray]:
     """Distances (px) between matched keypoints and the projection of their 3D point: 'query' under
     the queries' GT poses, 'reference' under the reference images' own poses."""
     import pycolmap
@@ -101,7 +103,7 @@ def query_consistency(work: Path, dataset_paths: list[Path], min_score: float = 
                 continue
             ref = points.views.names[near[0]]
             fq = loc.extractor.extract(ds.read_image(q))
-            fr = read_features(work / "features.h5", ref)
+            fr = read_features(work.features, ref)
             idx = np.asarray(loc.matcher.match(fq, fr).indices).reshape(-1, 2)
             img, pr, cam = images[ref], ds.poses[_plain(ds, ref)], ds.cameras[_plain(ds, ref)]
             for a, b in idx:
@@ -116,7 +118,7 @@ def query_consistency(work: Path, dataset_paths: list[Path], min_score: float = 
     return {k: np.asarray(v) for k, v in out.items()}
 
 
-def matched_labels(work: Path, dataset_paths: list[Path], num_views: int = 10) -> list[dict]:
+def matched_labels(work: WorkDir, dataset_paths: list[Path], num_views: int = 10) -> list[dict]:
     """Per query: its features and the labels it would get as a reference image (see the module doc)."""
     from pram.config import MatcherConfig, ReconstructionConfig
     from pram.datasets.layout import load_datasets
@@ -159,7 +161,7 @@ def matched_labels(work: Path, dataset_paths: list[Path], num_views: int = 10) -
     return out
 
 
-def rule_agreement(work: Path, queries: list[dict], neighbors: list[int], radii: list[float]) -> list[dict]:
+def rule_agreement(work: WorkDir, queries: list[dict], neighbors: list[int], radii: list[float]) -> list[dict]:
     """Agreement of the projection rule with the matched labels, per (neighbours, radius)."""
     from pram.recognition.labels import labelled_points
     from pram.recognition.precision import query_labels
@@ -180,7 +182,7 @@ def rule_agreement(work: Path, queries: list[dict], neighbors: list[int], radii:
     return rows
 
 
-def recognizer_agreement(work: Path, queries: list[dict]) -> dict[str, float]:
+def recognizer_agreement(work: WorkDir, queries: list[dict]) -> dict[str, float]:
     """Precision@1 of WORK's recognizer (the localizer's keypoint sets, the evaluation's label rule)
     against the projection labels, against the matched labels, and on the keypoints where they agree."""
     from pram.config import PramConfig
@@ -219,8 +221,9 @@ def main() -> None:
                     help="with --match-truth: the recognizer's precision@1 against both labellings")
     args = ap.parse_args()
     from pram import PramError
+    work = WorkDir(args.work)
     try:
-        rows = list(agreement(args.work, args.neighbors, args.radius).items())
+        rows = list(agreement(work, args.neighbors, args.radius).items())
     except PramError as e:
         sys.exit(f"error: {e}")
     print("| visibility neighbours | agreement with the true labels | labelled share | keypoints |")
@@ -229,7 +232,7 @@ def main() -> None:
         print(f"| {n or 'all points'} | {r['agreement']:.3f} | {r['labelled_share']:.3f} | {r['keypoints']:,} |")
     if args.queries:
         try:
-            d = query_consistency(args.work, args.queries)
+            d = query_consistency(work, args.queries)
         except PramError as e:
             sys.exit(f"error: {e}")
         print("\n| keypoint vs projection of its 3D point | matches | median px | within radius | within 5 px | 90th pct px |")
@@ -241,17 +244,17 @@ def main() -> None:
                       f"| {np.mean(v <= 5):.3f} | {np.percentile(v, 90):.1f} |")
         if args.match_truth:
             try:
-                queries = matched_labels(args.work, args.queries)
+                queries = matched_labels(work, args.queries)
             except PramError as e:
                 sys.exit(f"error: {e}")
             zero = np.mean(np.concatenate([q["truth"] for q in queries]) == 0)
             print(f"\nmatched labels: {len(queries)} queries, label-0 share {zero:.3f}\n")
             print("| visibility neighbours | radius px | agreement with the matched labels | label-0 share |")
             print("|---|---|---|---|")
-            for r in rule_agreement(args.work, queries, args.neighbors, args.radii):
+            for r in rule_agreement(work, queries, args.neighbors, args.radii):
                 print(f"| {r['neighbors'] or 'all points'} | {r['radius']:g} | {r['agreement']:.3f} | {r['zero_share']:.3f} |")
             if args.recognizer:
-                a = recognizer_agreement(args.work, queries)
+                a = recognizer_agreement(work, queries)
                 print("\n| recognizer precision@1 against | value |\n|---|---|")
                 print(f"| the projection rule (pram evaluate) | {a['vs_rule']:.3f} |")
                 print(f"| the matched labels | {a['vs_matched']:.3f} |")

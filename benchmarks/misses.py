@@ -126,7 +126,8 @@ def analyse(work: Path, dataset_args: list[str], seen_keypoints: int = 32, corre
     from pram.recognition.labels import labelled_points
     datasets = load_datasets(dataset_args)
     from pram.work import WorkDir
-    cfg = WorkDir(work).config()
+    work = WorkDir.of(work)
+    cfg = work.config()
     loc = Localizer.from_work(work, cfg.updated(overrides) if overrides else cfg)
     points = labelled_points(work)
     rows = []
@@ -134,7 +135,7 @@ def analyse(work: Path, dataset_args: list[str], seen_keypoints: int = 32, corre
         scene = ds.name if len(datasets) > 1 else None
         for q in tqdm([q for q in ds.queries if q in ds.poses], desc="misses", unit="img"):
             rows.append(analyse_query(loc, points, ds, q, scene, seen_keypoints, correct_px))
-    return {"work": str(work), "datasets": [ds.name for ds in datasets], "queries": len(rows),
+    return {"work": str(work.root), "datasets": [ds.name for ds in datasets], "queries": len(rows),
             "recall_5cm_5deg": float(np.mean([r["cause"] is None for r in rows])) if rows else 0.0,
             "recall_25cm_2deg": float(np.mean([within(r["error"], 0.25, 2.0) for r in rows])) if rows else 0.0,
             "median_ms": float(np.median([r["total_ms"] for r in rows])) if rows else 0.0,

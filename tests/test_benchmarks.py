@@ -100,7 +100,8 @@ def _evaluated_precision(work, queries) -> float:
     from pram.localization.localizer import Localizer
     from pram.recognition.labels import labelled_points
     from pram.recognition.precision import aggregate_precision, recognition_precision
-    loc, ev, pts = Localizer.from_work(work), PramConfig().evaluation, labelled_points(work)
+    from pram.work import WorkDir
+    loc, ev, pts = Localizer.from_work(work), PramConfig().evaluation, labelled_points(WorkDir.of(work))
     res = [recognition_precision(loc.recognizer, pts, q["features"], q["K"], q["pose"].R, q["pose"].t,
                                  radius_px=ev.recognition_radius_px,
                                  visibility_neighbors=ev.recognition_visibility_neighbors,
@@ -109,8 +110,9 @@ def _evaluated_precision(work, queries) -> float:
 
 
 def test_labelling_checks_the_precision_labels_on_a_tiny_run(tiny_scene, tiny_work):
+    from pram.work import WorkDir
     labelling = _script("labelling")
-    work = tiny_work
+    work = WorkDir(tiny_work)
     agree = labelling.agreement(work, [0, 10], 3.0)
     assert set(agree) == {0, 10} and all(0 < r["agreement"] <= 1 for r in agree.values())
     d = labelling.query_consistency(work, [tiny_scene], min_score=0.0)

@@ -21,6 +21,7 @@ from pram.landmarks.ground import estimate_up, project_to_ground
 from pram.landmarks.prune import make_projector, prune_landmark, prune_landmark_to_coverage, radius_steps
 from pram.landmarks.vrf import image_order, landmark_image_counts, select_vrfs
 from pram.mapfile import load_map
+from pram.work import WorkDir
 from helpers import look_at_rt as look_at
 
 
@@ -275,7 +276,7 @@ def test_build_landmark_map_multi_scene(tmp_path):
     write_features(tmp_path / "features.h5", {**fa, **fb})
     cfg = LandmarkConfig(num_landmarks=6)
     work = tmp_path / "work"
-    stats = build_landmark_map({"a": rec_a, "b": rec_b}, tmp_path / "features.h5", work, cfg, "synthetic")
+    stats = build_landmark_map({"a": rec_a, "b": rec_b}, tmp_path / "features.h5", WorkDir(work), cfg, "synthetic")
     for f in ("map.h5", "point_labels.h5", "map_stats.json", "landmarks.html", "landmarks_topdown.png"):
         assert (work / f).is_file(), f
     assert json.loads((work / "map_stats.json").read_text())["landmarks"] == 12
@@ -317,14 +318,14 @@ def test_build_auto_and_bad_input(tmp_path):
     rng = np.random.default_rng(6)
     rec, feats = synthetic_scene(tmp_path, rng)
     write_features(tmp_path / "features.h5", feats)
-    stats = build_landmark_map({"s": rec}, tmp_path / "features.h5", tmp_path / "w",
+    stats = build_landmark_map({"s": rec}, tmp_path / "features.h5", WorkDir(tmp_path / "w"),
                                LandmarkConfig(num_landmarks="auto", auto_min_support=100), "synthetic")
     assert stats["scenes"]["s"]["auto_trials"]
     assert stats["landmarks"] >= 4
     with pytest.raises(PramError):
-        build_landmark_map({"s": rec}, tmp_path / "missing.h5", tmp_path / "w", LandmarkConfig(), "x")
+        build_landmark_map({"s": rec}, tmp_path / "missing.h5", WorkDir(tmp_path / "w"), LandmarkConfig(), "x")
     with pytest.raises(PramError):
-        build_landmark_map({"s": rec}, tmp_path / "features.h5", tmp_path / "w",
+        build_landmark_map({"s": rec}, tmp_path / "features.h5", WorkDir(tmp_path / "w"),
                            LandmarkConfig(num_landmarks="many"), "x")
 
 
@@ -335,7 +336,7 @@ def test_build_with_int8_descriptors_keeps_the_landmarks_and_shrinks_the_map(tmp
     stats = {}
     for enc in ("float16", "int8"):
         cfg = LandmarkConfig(num_landmarks=4, descriptor_encoding=enc)
-        stats[enc] = build_landmark_map({"a": rec}, tmp_path / "features.h5", tmp_path / enc, cfg, "synthetic")
+        stats[enc] = build_landmark_map({"a": rec}, tmp_path / "features.h5", WorkDir(tmp_path / enc), cfg, "synthetic")
     f16, i8 = stats["float16"], stats["int8"]
     assert i8["descriptor_encoding"] == "int8" and f16["descriptor_encoding"] == "float16"
     assert i8["landmarks_id"] == f16["landmarks_id"] and i8["map_id"] != f16["map_id"]
@@ -348,6 +349,6 @@ def test_build_with_int8_descriptors_keeps_the_landmarks_and_shrinks_the_map(tmp
     err = np.abs(m8.descriptors - m16.descriptors.astype(np.float32))
     assert np.all(err <= np.abs(m16.descriptors).max(0).astype(np.float32) / 254 * 1.1 + 4e-3)
     with pytest.raises(PramError, match="unknown descriptor encoding"):
-        build_landmark_map({"a": rec}, tmp_path / "features.h5", tmp_path / "bad", LandmarkConfig(descriptor_encoding="int4"),
-                           "synthetic")
+        build_landmark_map({"a": rec}, tmp_path / "features.h5", WorkDir(tmp_path / "bad"),
+                           LandmarkConfig(descriptor_encoding="int4"), "synthetic")
     assert not (tmp_path / "bad" / "map.h5").exists()

@@ -180,7 +180,7 @@ def cmd_train(args) -> int:
     from .work import WorkDir
     work = WorkDir(args.work)
     work.info()  # a WORK folder, before any work
-    s = train_recognizer(Path(args.work), preset=args.preset, max_minutes=args.max_minutes,
+    s = train_recognizer(work, preset=args.preset, max_minutes=args.max_minutes,
                          max_steps=args.max_steps, force=args.force, config=work.config().train)
     _print_table([(k, str(v)) for k, v in s.items() if not isinstance(v, (dict, list))], title="training:")
     return 0
@@ -237,7 +237,8 @@ def cmd_evaluate(args) -> int:
         check_output_file(args.json, inputs, "--json")
     if args.align:
         from .evaluation.align import evaluate_pose_file_aligned
-        m = evaluate_pose_file_aligned(Path(args.poses), Path(args.gt), Path(args.queries), Path(args.align))
+        from .work import WorkDir
+        m = evaluate_pose_file_aligned(Path(args.poses), Path(args.gt), Path(args.queries), WorkDir(args.align))
     else:
         m = evaluate_pose_file(Path(args.poses), Path(args.gt), Path(args.queries))
     m["method"] = "pram"
@@ -307,6 +308,7 @@ def cmd_demo(args) -> int:
 def cmd_track(args) -> int:
     from .geometry import parse_camera
     from .localization.sequence import read_frame_list, track_to_files, video_frame_count, video_frames
+    from .work import WorkDir
     try:
         camera = parse_camera(args.camera) if args.camera else None
     except PramError as e:
@@ -326,7 +328,7 @@ def cmd_track(args) -> int:
             raise PramError("give --images DIR and --list ORDERED_LIST (or --video FILE)")
         frames = read_frame_list(Path(args.list), Path(args.images), camera)[::args.step][:args.max_frames]
         total = len(frames)
-    s = track_to_files(Path(args.work), frames, Path(args.out), args.json, total=total)
+    s = track_to_files(WorkDir(args.work), frames, Path(args.out), args.json, total=total)
     _print_table([("frames", str(s["num_frames"])),
                   ("tracked / relocalized / lost", f"{100 * s['tracked_share']:.0f} / "
                    f"{100 * s['relocalized_share']:.0f} / {100 * s['lost_share']:.0f} %"),

@@ -57,7 +57,7 @@ def map_datasets(datasets: Sequence[PosedDataset], work: WorkDir | Path | str, c
     t0 = time.perf_counter()
     summary = build_reference_models(datasets, work, cfg)
     t1 = time.perf_counter()
-    stats = build_landmark_map(work.load_scene_models(), work.features, work.root, cfg.landmarks,
+    stats = build_landmark_map(work.load_scene_models(), work.features, work, cfg.landmarks,
                                cfg.features.name)
     summary["timings_s"]["landmarks"] = time.perf_counter() - t1
     summary["timings_s"]["total"] = time.perf_counter() - t0
@@ -84,7 +84,7 @@ def scale_to_known_distance(work: WorkDir | Path | str, cfg: PramConfig, a: str,
     from .mapping.scale import scale_reference_model
     work = WorkDir.of(work)
     factor = scale_reference_model(work, a, b, metres)
-    build_landmark_map(work.load_scene_models(), work.features, work.root, cfg.landmarks, cfg.features.name)
+    build_landmark_map(work.load_scene_models(), work.features, work, cfg.landmarks, cfg.features.name)
     return factor
 
 
@@ -171,7 +171,7 @@ def localize_items(localizer, items: Sequence[QueryItem], out: Path | str) -> Lo
     return LocalizationRun(results, median_timings(results.values(), localizer.stages))
 
 
-def localize_work(work: Path | str, items: Sequence[QueryItem], out: Path | str,
+def localize_work(work: WorkDir | Path | str, items: Sequence[QueryItem], out: Path | str,
                   cfg: PramConfig | None = None) -> LocalizationRun:
     """`pram localize`: WORK's map and recognizer, queries -> pose file."""
     from .localization.localizer import Localizer
@@ -193,7 +193,7 @@ def evaluate_results(results: dict[str, LocalizationResult], datasets: Sequence[
 
 
 def recognition_precision_on_queries(loc, results: dict[str, LocalizationResult],
-                                     datasets: Sequence[PosedDataset], cfg: PramConfig, work: Path) -> float | None:
+                                     datasets: Sequence[PosedDataset], cfg: PramConfig, work: WorkDir) -> float | None:
     """Evaluation only: the keypoints the localizer extracted, labelled from the query's GT pose (never
     seen by the localizer) with every labelled 3D point of WORK (pruned ones too: they are still on their
     landmark's surface)."""
@@ -217,22 +217,22 @@ def recognition_precision_on_queries(loc, results: dict[str, LocalizationResult]
     return correct / total if total else None
 
 
-def localize_and_evaluate(work: Path | str, datasets: Sequence[PosedDataset], cfg: PramConfig,
+def localize_and_evaluate(work: WorkDir | Path | str, datasets: Sequence[PosedDataset], cfg: PramConfig,
                           precision: bool = True) -> tuple[dict, dict[str, LocalizationResult], Any]:
     """Localize every query of the datasets with WORK's map and recognizer (WORK/poses.txt), compare with
     GT. Returns (metrics with recall, errors, median timing_ms and recognition precision, the per-query
     results, the Localizer)."""
     from .localization.localizer import Localizer
-    work = WorkDir(work)
+    work = WorkDir.of(work)
     items = query_items(datasets)
     if not items:
         raise PramError("the datasets list no queries to localize")
-    loc = Localizer.from_work(work.root, cfg)
+    loc = Localizer.from_work(work, cfg)
     run = localize_items(loc, items, work.poses)
     metrics = evaluate_results(run.results, datasets, cfg)
     metrics["timing_ms"] = run.timing_ms
     metrics["recognition_precision_at_1"] = (
-        recognition_precision_on_queries(loc, run.results, datasets, cfg, work.root) if precision else None)
+        recognition_precision_on_queries(loc, run.results, datasets, cfg, work) if precision else None)
     return metrics, run.results, loc
 
 
@@ -279,13 +279,13 @@ def run_pram(datasets: Sequence[PosedDataset] | Sequence[str | Path], work: Work
     t_map = time.perf_counter() - t0
     t0 = time.perf_counter()
     train_cfg = cfg.train if max_steps is None else dataclasses.replace(cfg.train, max_steps=max_steps)
-    train_summary = train_recognizer(work.root, preset=preset, max_minutes=max_minutes, config=train_cfg,
+    train_summary = train_recognizer(work, preset=preset, max_minutes=max_minutes, config=train_cfg,
                                      force=force)
     t_train = time.perf_counter() - t0
-    metrics, results, loc = localize_and_evaluate(work.root, datasets, cfg)
+    metrics, results, loc = localize_and_evaluate(work, datasets, cfg)
     add_run_metrics(metrics, results, map_summary["map_stats"], train_summary, cfg, t_map, t_train)
     write_json(work.metrics, metrics)
     if report:
         from .report import write_report
-        write_report(work.root, datasets, results, metrics, loc=loc)
+        write_report(work, datasets, results, metrics, loc=loc)
     return metrics

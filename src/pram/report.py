@@ -152,15 +152,14 @@ img { max-width: 100%; } .queries { display: flex; flex-wrap: wrap; gap: 12px; }
 """
 
 
-def write_report(work: Path, datasets: Sequence[PosedDataset], results: dict, metrics: dict, loc=None,
+def write_report(work: WorkDir, datasets: Sequence[PosedDataset], results: dict, metrics: dict, loc=None,
                  title: str = "pram localization report") -> Path:
     from .evaluation.metrics import pose_errors
     from .landmarks.viz import landmark_figure
 
-    work = WorkDir(work)
     if loc is None:
         from .localization.localizer import Localizer
-        loc = Localizer.from_work(work.root)
+        loc = Localizer.from_work(work)
     gt = {ds.prefix + n: p for ds in datasets for n, p in ds.poses.items()}
     queries = [ds.prefix + q for ds in datasets for q in ds.queries]
     est = {n: r.pose for n, r in results.items() if r.success}

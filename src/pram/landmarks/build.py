@@ -237,14 +237,14 @@ def build_scene(scene: str, rec: pycolmap.Reconstruction, ff: h5py.File, cfg: La
         n_obs=len(sd.obs_point))
 
 
-def build_landmark_map(models: dict[str, pycolmap.Reconstruction], features_path: Path, work: Path,
+def build_landmark_map(models: dict[str, pycolmap.Reconstruction], features_path: Path, work: WorkDir,
                        cfg: LandmarkConfig, feature_name: str) -> dict:
     """Build the landmark map of one or more scenes and write WORK/map.h5, point_labels.h5,
     map_stats.json, landmarks.html and landmarks_topdown.png. Returns the statistics."""
     if not models:
         raise PramError("no reference model to build a landmark map from")
     check_encoding(cfg.descriptor_encoding)
-    features_path, work = Path(features_path), WorkDir(work)
+    features_path = Path(features_path)
     if not features_path.is_file():
         raise PramError(f"features file not found: {features_path}")
     t0 = time.perf_counter()

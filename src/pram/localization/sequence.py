@@ -9,6 +9,7 @@ import numpy as np
 
 from .. import PramError
 from ..geometry import Camera, Pose, parse_camera
+from ..work import WorkDir
 
 logger = logging.getLogger("pram")
 
@@ -100,19 +101,18 @@ def _decode(cap, first: np.ndarray, camera: Camera, step: int, max_frames: int |
         cap.release()
 
 
-def track_to_files(work: Path | str, frames, out: Path | str, stats_path: Path | str | None = None,
+def track_to_files(work: WorkDir | Path | str, frames, out: Path | str, stats_path: Path | str | None = None,
                    total: int | None = None, cfg=None) -> dict:
     """Track the frames with WORK's map, write the poses of the localized frames (POSES.txt) and, with
     stats_path, the statistics (tracking_stats). Returns the statistics."""
     from ..io_utils import write_json
     from ..posefile import write_poses
-    from ..work import WorkDir
     from .localizer import Localizer
     from .tracker import Tracker, tracking_stats
-    work = WorkDir(work)
+    work = WorkDir.of(work)
     if not work.map.is_file():
         raise PramError(f"no map in {work.root} (expected {work.map}): run `pram map` and `pram train` first")
-    tracker = Tracker(Localizer.from_work(work.root), cfg)
+    tracker = Tracker(Localizer.from_work(work), cfg)
     result = tracker.track_sequence(frames, total=total)
     stats = tracking_stats(result)
     write_poses(out, {f.name: Pose(f.R, np.asarray(f.t, np.float64).reshape(3)) for f in result if f.success})

@@ -20,9 +20,9 @@ from ..geometry import camera_center
 from ..work import WorkDir
 
 
-def scene_models(work: Path) -> dict[str, Path]:
+def scene_models(work: WorkDir) -> dict[str, Path]:
     """scene name -> COLMAP model folder ('' for the model of a single-scene WORK)."""
-    dirs = WorkDir(work).scene_model_dirs()
+    dirs = work.scene_model_dirs()
     return {"": next(iter(dirs.values()))} if len(dirs) == 1 else dirs
 
 
@@ -130,12 +130,11 @@ class LabelledPoints:
                    list(m.scene_names))
 
 
-def labelled_points(work: Path | str) -> LabelledPoints:
+def labelled_points(work: WorkDir) -> LabelledPoints:
     """Every labelled 3D point of WORK (sfm/ models + point_labels.h5)."""
     import pycolmap
-    work = Path(work)
     models = scene_models(work)
-    labels_of = read_point_labels(WorkDir(work).point_labels, list(models))
+    labels_of = read_point_labels(work.point_labels, list(models))
     xyz, lab, sc = [], [], []
     centers, directions, view_scene, view_points, view_names = [], [], [], [], []
     for i, (scene, d) in enumerate(models.items()):

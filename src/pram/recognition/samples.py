@@ -92,18 +92,17 @@ def densified_labels(keypoints: np.ndarray, labels: np.ndarray, has_point: np.nd
     return out
 
 
-def load_reference_samples(work: Path | str, features_path: Path | str | None = None,
+def load_reference_samples(work: WorkDir, features_path: Path | str | None = None,
                            densify_px: float = 0.0) -> list[Sample]:
     """One sample per registered reference image of WORK/sfm, labelled from WORK/point_labels.h5.
     Sample names are the feature names (prefixed '<scene>/' in a multi-scene map). densify_px > 0:
     keypoints without a 3D point take the label of a point of the 10 nearest reference views projecting
     within that many pixels (densified_labels), else 0."""
-    work = Path(work)
-    features_path = Path(features_path or WorkDir(work).features)
+    features_path = Path(features_path or work.features)
     if not features_path.is_file():
         raise PramError(f"missing {features_path}; run `pram map` first")
     models = scene_models(work)
-    point_labels = read_point_labels(WorkDir(work).point_labels, list(models))
+    point_labels = read_point_labels(work.point_labels, list(models))
     samples = []
     points = None
     if densify_px > 0:
@@ -131,7 +130,7 @@ def load_reference_samples(work: Path | str, features_path: Path | str | None = 
                 samples.append(Sample(fname, feats.keypoints, feats.descriptors, feats.image_size, labels,
                                       point_ids))
     if not samples:
-        raise PramError(f"no reference images in {WorkDir(work).sfm}")
+        raise PramError(f"no reference images in {work.sfm}")
     n_lab = sum(int((s.labels > 0).sum()) for s in samples)
     n_all = sum(len(s) for s in samples)
     logger.info("recognizer: %d reference images, %d keypoints, %.0f%% labelled",
@@ -217,29 +216,27 @@ def build_views(samples: Sequence[Sample], locate: Callable[[str], Path], extrac
     return views
 
 
-def training_data(work: Path | str, num_classes: int, num_augmented: int = 2, num_validation_views: int = 40,
+def training_data(work: WorkDir, num_classes: int, num_augmented: int = 2, num_validation_views: int = 40,
                   extractor: Extractor | None = None, seed: int = 0, densify_px: float = 0.0) -> TrainingData:
     """Reference samples + augmented views for training; held-out augmented views (of a spread of
     reference images, with their own warps) for model selection. Without images (no datasets.json or
     no extractor) training uses the reference samples only and validation re-uses them."""
-    work = Path(work)
     ref = load_reference_samples(work, densify_px=densify_px)
     top = max(int(s.labels.max()) for s in ref)
     if top >= num_classes:
         raise PramError(f"point labels go up to {top} but the map has {num_classes - 1} landmarks; "
                         "point_labels.h5 and map.h5 disagree, run `pram map` again")
-    locate = WorkDir(work).image_locator()
+    locate = work.image_locator()
     train, val = list(ref), []
     if locate is not None and extractor is None and (num_augmented > 0 or num_validation_views > 0):
         from ..features import get_extractor
-        work_dir = WorkDir(work)
-        extractor = get_extractor(dataclasses.replace(work_dir.config().features, name=work_dir.info().features))
+        extractor = get_extractor(dataclasses.replace(work.config().features, name=work.info().features))
     if locate is not None and extractor is not None:
         missing = [s.name for s in ref if not locate(s.name).is_file()]
         if missing:
             logger.warning("recognizer: images not found (e.g. %s); no augmented views", locate(missing[0]))
         else:
-            cache = WorkDir(work).recognizer_views
+            cache = work.recognizer_views
             train += build_views(ref, locate, extractor, num_augmented, cache, seed, tag="train")
             if num_validation_views > 0:
                 pick = np.linspace(0, len(ref) - 1, min(num_validation_views, len(ref))).round().astype(int)

@@ -85,9 +85,9 @@ def evaluate_samples(model: Recognizer, samples: list[Sample]) -> dict[str, floa
     return {"precision": correct / max(total, 1), "precision_labelled": correct_l / max(total_l, 1)}
 
 
-def _load_map_meta(work: Path, landmark_map: Any) -> tuple[str, int]:
+def _load_map_meta(work: WorkDir, landmark_map: Any) -> tuple[str, int]:
     if landmark_map is None:
-        path = WorkDir(work).map
+        path = work.map
         if not path.is_file():
             raise PramError(f"missing {path}; run `pram map` first")
         from ..mapfile import load_map
@@ -123,7 +123,7 @@ def _changed_training_fields(saved: dict[str, Any] | None, cfg: TrainConfig) -> 
     return [k for k in now if k in saved and k not in RESUMABLE_CHANGES and saved[k] != now[k]]
 
 
-def train_recognizer(work: Path | str, preset: str = "cpu", max_minutes: float | None = None, *,
+def train_recognizer(work: WorkDir | Path | str, preset: str = "cpu", max_minutes: float | None = None, *,
                      config: TrainConfig | None = None, model_overrides: dict[str, Any] | None = None,
                      resume: bool = True, data: TrainingData | None = None, landmark_map: Any = None,
                      num_threads: int | None = None, device: str | torch.device | None = None,
@@ -135,7 +135,7 @@ def train_recognizer(work: Path | str, preset: str = "cpu", max_minutes: float |
     not counted in the training time. force: start afresh even from a checkpoint of another model
     configuration, and replace recognizer.pt by this run's best even if it is worse."""
     from ..validation import check_minutes, keep_previous
-    work = Path(work)
+    work = WorkDir.of(work)
     cfg = dataclasses.replace(config or TrainConfig())
     if max_minutes is not None:
         cfg.max_minutes = check_minutes(max_minutes)
@@ -164,7 +164,7 @@ def train_recognizer(work: Path | str, preset: str = "cpu", max_minutes: float |
     state = {"step": 0, "elapsed_s": 0.0, "best_precision": -1.0, "history": [], "evals": [],
              "lr_scale": 1.0, "lr_cuts": 0, "since_best": 0, "plateau_best": -1.0}
 
-    last_path, best_path = WorkDir(work).recognizer_last, WorkDir(work).recognizer
+    last_path, best_path = work.recognizer_last, work.recognizer
     if resume and last_path.is_file():
         try:  # our own file (optimizer and generator state): a full unpickle
             ck = torch.load(last_path, map_location="cpu", weights_only=False)
@@ -318,12 +318,12 @@ def train_recognizer(work: Path | str, preset: str = "cpu", max_minutes: float |
         t_start += run_eval()
     state["elapsed_s"] = time.perf_counter() - t_start
     save_last()
-    write_training_curves(WorkDir(work).training_curves, state)
+    write_training_curves(work.training_curves, state)
     best = max(state["evals"], key=lambda e: e["precision"])
     kept = existing is not None and not replaced["done"]
     if kept:
         logger.warning("recognizer: this run's best (%.3f) is no better than the recognizer already in %s "
-                       "(%.3f); kept it", best["precision"], work, existing)
+                       "(%.3f); kept it", best["precision"], work.root, existing)
     summary = {"preset": preset, "map_id": map_id, "steps": state["step"],
                "train_minutes": state["elapsed_s"] / 60, "data_seconds": t_data, "stopped_by": stopped_by,
                "reproducible": stopped_by != "max_minutes",
@@ -334,8 +334,8 @@ def train_recognizer(work: Path | str, preset: str = "cpu", max_minutes: float |
                "validation_precision_labelled": best["precision_labelled"],
                "kept_existing_recognizer": kept,
                "final_train_loss": ema_loss, "final_train_precision": ema_prec,
-               "recognizer": str(best_path), "curves": str(WorkDir(work).training_curves)}
-    write_json(WorkDir(work).training_summary, summary)
+               "recognizer": str(best_path), "curves": str(work.training_curves)}
+    write_json(work.training_summary, summary)
     logger.info("recognizer: %d steps in %.1f min (stopped by %s), validation precision %.3f", state["step"],
                 summary["train_minutes"], stopped_by, summary["validation_precision"])
     return summary
