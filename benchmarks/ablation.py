@@ -20,13 +20,15 @@ import datetime
 import json
 import math
 import os
-import platform
 import shutil
 import sys
 import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT / "benchmarks") not in sys.path:  # benchmarks/_common.py, also when the tests load this file
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+from _common import machine  # noqa: E402
 
 
 def _link_or_copy(src: Path, dst: Path) -> None:
@@ -188,8 +190,7 @@ def main() -> None:
         cmd = "python benchmarks/ablation.py " + " ".join(sys.argv[1:])
         with open(args.out, "a") as f:
             f.write(f"\n### Ablation (paper Table 8) on {', '.join(d.name for d in datasets)}, "
-                    f"{datetime.date.today()}\n\nCommand: `{cmd}`  \nMachine: {platform.machine()}, "
-                    f"{os.cpu_count()} cores, no GPU\n\n{md}\n")
+                    f"{datetime.date.today()}\n\nCommand: `{cmd}`  \nMachine: {machine()}\n\n{md}\n")
 
 
 if __name__ == "__main__":

@@ -19,13 +19,14 @@ from __future__ import annotations
 
 import argparse
 import datetime
-import os
-import platform
 import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = ROOT.parent / "shared" / "data"
+if str(ROOT / "benchmarks") not in sys.path:  # benchmarks/_common.py, also when the tests load this file
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+from _common import machine  # noqa: E402
 
 
 def default_groups() -> list[list[Path]]:
@@ -41,16 +42,6 @@ def default_groups() -> list[list[Path]]:
 
 def group_name(group: list[Path]) -> str:
     return "+".join(p.name for p in group) if len(group) < 3 else f"{group[0].name.split('-')[0]} ({len(group)} scenes)"
-
-
-def machine() -> str:
-    return f"{platform.machine()}, {os.cpu_count()} cores, {platform.python_version()}, no GPU" \
-        if not _cuda() else f"{platform.machine()}, {os.cpu_count()} cores, CUDA"
-
-
-def _cuda() -> bool:
-    import torch
-    return torch.cuda.is_available()
 
 
 def relocalize_pram(datasets, work: Path) -> dict:

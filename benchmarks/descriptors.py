@@ -22,8 +22,9 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from latency import machine  # noqa: E402
+if str(Path(__file__).resolve().parent) not in sys.path:  # benchmarks/_common.py, also when the tests load this file
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import machine  # noqa: E402
 
 
 def build_maps(work: Path, encodings: list[str], out_dir: Path) -> dict[str, dict]:

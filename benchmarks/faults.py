@@ -17,7 +17,6 @@ import datetime
 import hashlib
 import json
 import os
-import platform
 import re
 import shutil
 import signal
@@ -29,6 +28,9 @@ from pathlib import Path
 from typing import Callable
 
 ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT / "benchmarks") not in sys.path:  # benchmarks/_common.py, also when the tests load this file
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+from _common import machine  # noqa: E402
 FINISHED = ("map.h5", "recognizer.pt", "recognizer_last.pt", "features.h5", "matches.h5", "datasets.json",
             "sfm/images.bin", "sfm/points3D.bin", "sfm/cameras.bin")
 CASE_TIMEOUT_S = 300
@@ -429,8 +431,8 @@ def main() -> None:
     print(f"\n{len(rows)} cases: {summary}; the tiny WORK's finished files byte-identical afterwards: {identical} "
           f"({time.perf_counter() - t_all:.0f} s)")
     if args.out:
-        text = (f"Command: `python benchmarks/faults.py --out {args.out}`; machine: {platform.machine()}, "
-                f"{os.cpu_count()} cores, Python {platform.python_version()}; date: {datetime.date.today()}.\n\n"
+        text = (f"Command: `python benchmarks/faults.py --out {args.out}`; machine: {machine()}; "
+                f"date: {datetime.date.today()}.\n\n"
                 f"{table}\n\n{len(rows)} cases: {summary}. The tiny WORK's finished files ({', '.join(FINISHED)}) "
                 f"byte-identical afterwards: {identical}.\n")
         Path(args.out).write_text(text)

@@ -19,7 +19,6 @@ import argparse
 import datetime
 import json
 import os
-import platform
 import resource
 import subprocess
 import sys
@@ -30,13 +29,12 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT / "benchmarks") not in sys.path:  # benchmarks/_common.py, also when the tests load this file
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+from _common import machine  # noqa: E402
 STAGE_COLUMNS = (("decode", "decode"), ("features", "extraction"), ("recognition", "recognition"),
                  ("ranking", "ranking"), ("matching", "matching"), ("pose", "PnP+RANSAC"),
                  ("refinement", "refinement"), ("total", "total"))
-
-
-def machine() -> str:
-    return f"{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}, no GPU"
 
 
 def peak_rss_mb() -> float:

@@ -24,7 +24,6 @@ within (25 cm, 2 deg) by the tracker too.
 from __future__ import annotations
 
 import argparse
-import platform
 import sys
 import time
 from dataclasses import dataclass, field
@@ -35,6 +34,9 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT / "src") not in sys.path:
     sys.path.insert(0, str(ROOT / "src"))
+if str(ROOT / "benchmarks") not in sys.path:  # benchmarks/_common.py, also when the tests load this file
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+from _common import machine  # noqa: E402
 
 from pram.evaluation.metrics import pose_errors, pose_metrics  # noqa: E402
 from pram.geometry import Pose  # noqa: E402
@@ -258,11 +260,6 @@ def seed_means(summaries: list[tuple[str, dict]], seeds: list[int]) -> list[tupl
             rows[meth] = m
         out.append((f"{name}, mean of seeds {'/'.join(map(str, seeds))}", rows))
     return out
-
-
-def machine() -> str:
-    import os
-    return f"{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}"
 
 
 def main() -> None:

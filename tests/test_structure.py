@@ -302,3 +302,31 @@ def unused_pram_imports() -> list[str]:
 def test_no_unused_pram_imports():
     bad = unused_pram_imports()
     assert not bad, "pram names imported and never used (re-exports):\n" + "\n".join(bad)
+
+
+# the benchmarks -------------------------------------------------------------------------------
+def test_benchmarks_share_one_machine_line():
+    """One machine() (benchmarks/_common.py): no benchmark has its own copy or spells platform.machine()."""
+    import os
+    import sys
+    bench = SRC.parent / "benchmarks"
+    own, users = [], []
+    for path in sorted(bench.glob("*.py")):
+        if path.name == "_common.py":
+            continue
+        tree = ast.parse(path.read_text(), str(path))
+        own += [f"{path.name}:{n.lineno}" for n in ast.walk(tree)
+                if (isinstance(n, ast.FunctionDef) and n.name == "machine")
+                or (isinstance(n, ast.Attribute) and n.attr == "machine" and isinstance(n.value, ast.Name)
+                    and n.value.id == "platform")]
+        if any(isinstance(n, ast.ImportFrom) and n.module == "_common" for n in tree.body):
+            users.append(path.stem)
+    assert not own, f"a machine line of its own: {own}"
+    assert {"ablation", "compare", "descriptors", "faults", "latency", "tracking"} <= set(users)
+    sys.path.insert(0, str(bench))
+    try:
+        from _common import machine
+    finally:
+        sys.path.remove(str(bench))
+    line = machine()
+    assert f"{os.cpu_count()} cores" in line and ("no GPU" in line or "CUDA" in line)
