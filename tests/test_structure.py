@@ -1,4 +1,6 @@
-"""The package's layering, read from the source with `ast` (nothing is imported).
+"""The package's layering, read from the source with `ast` (nothing is imported): no import cycle, no
+import up the pipeline (LAYERS), every name imported from the module that defines it, no unused (re-
+exported) pram import, one machine line for the benchmarks.
 
 Every `import` / `from ... import` statement of a module under src/pram counts, at module level and
 inside functions alike (a function-level import is still a dependency; it only runs later). An import
@@ -155,7 +157,8 @@ def test_import_resolution():
 
 def test_graph_sees_function_level_imports():
     graph = import_graph()
-    assert "pram.geometry" in graph["pram.cli"] or any(t.startswith("pram.") for t in graph["pram.cli"])
+    # pram.cli imports the jobs inside its commands only
+    assert "pram.pipeline" in graph["pram.cli"] and "pram.work" in graph["pram.cli"]
     # pram.pipeline imports the landmark map's builder inside map_datasets only
     assert "pram.landmarks.build" in graph["pram.pipeline"]
     assert "pram.localization._radius_search" in graph["pram.localization.radius_search"]
