@@ -20,13 +20,15 @@ import datetime
 import json
 import math
 import os
-import platform
 import shutil
 import sys
 import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT / "benchmarks") not in sys.path:  # benchmarks/_common.py, also when the tests load this file
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+from _common import machine  # noqa: E402
 
 
 def _link_or_copy(src: Path, dst: Path) -> None:
@@ -84,7 +86,8 @@ def landmark_variant(base: Path, work: Path, cfg, max_minutes: float) -> float:
     work.mkdir(parents=True, exist_ok=True)
     for name in ("sfm", "features.h5", "matches.h5", "datasets.json"):
         _link_or_copy(base / name, work / name)
-    build_landmark_map(WorkDir(work).load_scene_models(), work / "features.h5", work, cfg.landmarks, cfg.features.name)
+    wd = WorkDir(work)
+    build_landmark_map(wd.load_scene_models(), wd.features, wd, cfg.landmarks, cfg.features.name)
     if load_map(work / "map.h5").recognizer_key == load_map(base / "map.h5").recognizer_key:
         for name in ("recognizer.pt", "recognizer_last.pt"):
             (work / name).unlink(missing_ok=True)
@@ -188,8 +191,7 @@ def main() -> None:
         cmd = "python benchmarks/ablation.py " + " ".join(sys.argv[1:])
         with open(args.out, "a") as f:
             f.write(f"\n### Ablation (paper Table 8) on {', '.join(d.name for d in datasets)}, "
-                    f"{datetime.date.today()}\n\nCommand: `{cmd}`  \nMachine: {platform.machine()}, "
-                    f"{os.cpu_count()} cores, no GPU\n\n{md}\n")
+                    f"{datetime.date.today()}\n\nCommand: `{cmd}`  \nMachine: {machine()}\n\n{md}\n")
 
 
 if __name__ == "__main__":

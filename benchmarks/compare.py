@@ -25,13 +25,14 @@ from __future__ import annotations
 
 import argparse
 import datetime
-import os
-import platform
 import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = ROOT.parent / "shared" / "data"
+if str(ROOT / "benchmarks") not in sys.path:  # benchmarks/_common.py, also when the tests load this file
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+from _common import machine  # noqa: E402
 
 
 def default_groups() -> list[list[Path]]:
@@ -49,23 +50,14 @@ def group_name(group: list[Path]) -> str:
     return "+".join(p.name for p in group) if len(group) < 3 else f"{group[0].name.split('-')[0]} ({len(group)} scenes)"
 
 
-def machine() -> str:
-    return f"{platform.machine()}, {os.cpu_count()} cores, {platform.python_version()}, no GPU" \
-        if not _cuda() else f"{platform.machine()}, {os.cpu_count()} cores, CUDA"
-
-
-def _cuda() -> bool:
-    import torch
-    return torch.cuda.is_available()
-
-
 def relocalize_pram(datasets, work: Path) -> dict:
     """PRAM's metrics as run_pram reports them, from WORK's finished map and recognizer (not rebuilt)."""
     import json
     from pram.pipeline import add_run_metrics, localize_and_evaluate
     from pram.work import WorkDir
-    cfg = WorkDir(work).config()
-    metrics, results, _ = localize_and_evaluate(work, datasets, cfg)
+    wd = WorkDir(work)
+    cfg = wd.config()
+    metrics, results, _ = localize_and_evaluate(wd, datasets, cfg)
     st = json.loads((work / "map_stats.json").read_text())
     train = json.loads((work / "training_summary.json").read_text())
     previous = json.loads((work / "compare.json").read_text())["pram"] if (work / "compare.json").is_file() else {}

@@ -22,8 +22,9 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from latency import machine  # noqa: E402
+if str(Path(__file__).resolve().parent) not in sys.path:  # benchmarks/_common.py, also when the tests load this file
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import machine  # noqa: E402
 
 
 def build_maps(work: Path, encodings: list[str], out_dir: Path) -> dict[str, dict]:
@@ -35,7 +36,7 @@ def build_maps(work: Path, encodings: list[str], out_dir: Path) -> dict[str, dic
     stats = {}
     for enc in encodings:
         lcfg = dataclasses.replace(cfg.landmarks, descriptor_encoding=enc)
-        stats[enc] = build_landmark_map(models, wd.features, out_dir / enc, lcfg, cfg.features.name)
+        stats[enc] = build_landmark_map(models, wd.features, WorkDir(out_dir / enc), lcfg, cfg.features.name)
     return stats
 
 
@@ -44,10 +45,11 @@ def localize_side_by_side(work: Path, dataset: Path, map_paths: dict[str, Path],
     """Every query extracted once, localized with every map under every RANSAC seed (None: WORK's).
     Recalls are means over the seeds (each seed's in `recall_per_seed`); errors and inliers are the
     first seed's."""
-    from pram.datasets.layout import Pose, load_datasets
-    from pram.evaluation import pose_errors, pose_metrics
+    from pram.datasets.layout import load_datasets
+    from pram.evaluation.metrics import pose_errors, pose_metrics
+    from pram.geometry import Pose
     from pram.io_utils import read_image
-    from pram.localization import Localizer
+    from pram.localization.localizer import Localizer
     from pram.mapfile import load_map
     maps = {k: load_map(p) for k, p in map_paths.items()}
     keys = {m.recognizer_key for m in maps.values()}

@@ -139,7 +139,8 @@ def start_server(work: Path, workers: int, queue: int, log: Path, torch_threads:
 
 def single_localize(loc, item) -> tuple[dict, float]:
     """What `pram localize` does for one query: read the image, localize it. (pose, ms)"""
-    from pram.datasets.layout import parse_camera, read_image
+    from pram.geometry import parse_camera
+    from pram.io_utils import read_image
     _, path, cam = item
     t0 = time.perf_counter()
     r = loc.localize(read_image(path), parse_camera(cam))
@@ -261,7 +262,7 @@ def main() -> None:
     if any(n < 1 for n in args.clients) or args.recovery_requests < 1 or args.paired < 1:
         ap.error("--clients, --recovery-requests and --paired must be >= 1")
 
-    from pram.localization import Localizer
+    from pram.localization.localizer import Localizer
     items = queries(args.dataset)
     if args.queries > 0:
         items = items[: args.queries]

@@ -24,7 +24,6 @@ within (25 cm, 2 deg) by the tracker too.
 from __future__ import annotations
 
 import argparse
-import platform
 import sys
 import time
 from dataclasses import dataclass, field
@@ -35,9 +34,12 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT / "src") not in sys.path:
     sys.path.insert(0, str(ROOT / "src"))
+if str(ROOT / "benchmarks") not in sys.path:  # benchmarks/_common.py, also when the tests load this file
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+from _common import machine  # noqa: E402
 
-from pram.datasets.layout import Pose  # noqa: E402
-from pram.evaluation import pose_errors, pose_metrics  # noqa: E402
+from pram.evaluation.metrics import pose_errors, pose_metrics  # noqa: E402
+from pram.geometry import Pose  # noqa: E402
 
 
 @dataclass
@@ -51,8 +53,8 @@ class Sequence:
 
 def run_sequence(loc, seq: Sequence, single_cache: dict, tracker_cfg=None) -> dict:
     """Localize every frame both ways; the single-image results of a frame seen before are reused."""
-    from pram.datasets.layout import read_image
-    from pram.localization import Tracker
+    from pram.io_utils import read_image
+    from pram.localization.tracker import Tracker
     tracker = Tracker(loc, tracker_cfg)
     single, tracked = {}, {}
     for name, source, camera in seq.frames:
@@ -107,7 +109,7 @@ def summarize(seq: Sequence, out: dict) -> dict:
 
 def sevenscenes_sequences(data: Path) -> list[Sequence]:
     from pram.datasets.layout import read_queries_with_intrinsics
-    from pram.evaluation import load_gt_poses
+    from pram.evaluation.metrics import load_gt_poses
     gt = load_gt_poses(data / "gt")
     cams = read_queries_with_intrinsics(data / "queries_with_intrinsics.txt")
     camera = next(iter(cams.values()))
@@ -260,11 +262,6 @@ def seed_means(summaries: list[tuple[str, dict]], seeds: list[int]) -> list[tupl
     return out
 
 
-def machine() -> str:
-    import os
-    return f"{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}"
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--work7", default=None, help="WORK of 7scenes-redkitchen-a (e.g. /work/fixtures/w7)")
@@ -282,7 +279,7 @@ def main() -> None:
     tracker_cfg = tracker_config(args.tracker)
     if not args.work7 and not args.demo:
         ap.error("give --work7 and/or --demo")
-    from pram.localization import Localizer
+    from pram.localization.localizer import Localizer
     summaries: list[tuple[str, dict]] = []
     jobs = []
     if args.work7:

@@ -11,15 +11,15 @@ import pycolmap
 import pytest
 
 from pram import PramError
-from pram.baseline import (HierarchicalLocalizer, RetrievalIndex, build_retrieval_index, lift_matches,
-                           load_or_build_index, reference_images, run_baseline, vlad)
-from pram.baseline.hierarchical import ReferenceImage
+from pram.baseline.hierarchical import HierarchicalLocalizer, ReferenceImage, lift_matches, reference_images
+from pram.baseline.run import run_baseline
 from pram.config import BaselineConfig
-from pram.datasets.layout import Camera, Pose, write_dataset
+from pram.datasets.layout import write_dataset
 from pram.features.base import Features
 from pram.features.io import write_features
 from pram.features.sift import NearestNeighborMatcher
-from pram.geometry import pose_error
+from pram.geometry import Camera, Pose, pose_error
+from pram.retrieval import RetrievalIndex, build_retrieval_index, load_or_build_index, vlad
 from pram.work import WorkDir, WorkInfo
 
 W, H, F = 640, 480, 500.0
@@ -196,8 +196,9 @@ def test_retrieval_real_7scenes_adjacent_frame(shared_data, tmp_path):
     """Real kitchen (XFeat): a video frame two frames after a mapping frame (not itself in the map)
     retrieves that mapping frame first among the mapping images."""
     from pram.config import FeatureConfig
-    from pram.datasets.layout import load_dataset, read_image
+    from pram.datasets.layout import load_dataset
     from pram.features import get_extractor
+    from pram.io_utils import read_image
     root = shared_data("7scenes-redkitchen-a")
     ds = load_dataset(root)
     frames = sorted(p.name for p in (root / "images").iterdir())
@@ -336,7 +337,7 @@ def test_run_baseline_end_to_end_synthetic(tmp_path, monkeypatch):
     work = tmp_path / "work"
     write_map(work, [s], datasets=[str(root.resolve())])
     import pram.features
-    import pram.mapping  # noqa: F401  (imported before the patch, so it keeps the real registry)
+    import pram.mapping.build  # noqa: F401  (imported before the patch, so it keeps the real registry)
     monkeypatch.setattr(pram.features, "get_extractor", lambda cfg, device=None: CodedImageExtractor(views))
     m = run_baseline([root], work)
     assert m["method"] == "hierarchical" and m["num_queries"] == 3 and m["num_localized"] == 3

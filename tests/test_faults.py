@@ -21,7 +21,8 @@ import torch
 
 from pram import PramError
 from pram.cli import main
-from pram.datasets.layout import Camera, load_dataset, read_colmap_text_model
+from pram.datasets.layout import load_dataset, read_colmap_text_model
+from pram.geometry import Camera
 from helpers import tiny_dataset
 
 PROGRESS = re.compile(r"\d+%\||\d+/\d+ \[|\?\w+/s\]")  # a tqdm bar
@@ -112,7 +113,7 @@ def test_bad_names_in_query_list_and_gt(tmp_path):
 
 
 def test_link_images_never_leaves_its_folder(tmp_path):
-    from pram.reconstruction import _link_images
+    from pram.mapping.reconstruction import _link_images
     with pytest.raises(PramError):
         _link_images(tmp_path / "t", {"../../../escape/images/x.png": tmp_path / "x.png"})
     assert not (tmp_path.parent / "escape").exists() and not (tmp_path / "escape").exists()
@@ -330,9 +331,10 @@ def test_features_reextracted_when_an_image_changes(tmp_path):
 
 
 def test_killed_map_resumes_extraction(scene, tmp_path, monkeypatch):
-    import pram.mapping as mapping
+    import pram.mapping.build as mapping
     from pram.config import PramConfig
     from pram.datasets.layout import load_datasets
+    from pram.work import WorkDir
     cfg = PramConfig().updated({"features": {"name": "sift"}})
     datasets = load_datasets([scene])
     calls = {"n": 0}
@@ -347,10 +349,10 @@ def test_killed_map_resumes_extraction(scene, tmp_path, monkeypatch):
     monkeypatch.setattr(mapping, "_read_mapping_image", dying)
     work = tmp_path / "W"
     with pytest.raises(KeyboardInterrupt):
-        mapping.build_reference_models(datasets, work, cfg)
+        mapping.build_reference_models(datasets, WorkDir(work), cfg)
     assert (work / "features.partial.h5").is_file() and not (work / "features.h5").exists()
     calls["n"] = 100
-    s = mapping.build_reference_models(datasets, work, cfg)
+    s = mapping.build_reference_models(datasets, WorkDir(work), cfg)
     assert s["features"]["skipped"] == 5 and s["features"]["extracted"] == 11
     assert (work / "features.h5").is_file() and not (work / "features.partial.h5").exists()
 
@@ -571,7 +573,7 @@ def test_set_on_train_and_map_saved_into_the_work(capsys, scene, work_copy, tmp_
 
 def test_served_maps_keep_the_set_values_on_reload(trained_work):
     from pram.config import PramConfig
-    from pram.localization import Localizer
+    from pram.localization.localizer import Localizer
     from pram.service.maps import MapRegistry
     cfg = PramConfig().updated({"localizer": {"num_candidates": 1}})
     registry = MapRegistry.load([trained_work], loader=lambda w: Localizer.from_work(w, cfg))

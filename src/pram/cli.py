@@ -256,17 +256,19 @@ def print_metrics(m: dict) -> None:
 
 
 def cmd_map(args) -> int:
-    from .own_place import checked_datasets, map_prepared
+    from .datasets.own import checked_datasets
+    from .pipeline import map_prepared
     from .work import WorkDir
-    datasets, made = checked_datasets(args.datasets, Path(args.out), force=args.force, sfm=args.sfm,
+    work = WorkDir(args.out)
+    datasets, made = checked_datasets(args.datasets, work, force=args.force, sfm=args.sfm,
                                       camera=args.camera, colmap=args.colmap, images=args.images)
     cfg = _config(args, datasets)
-    summary = map_prepared(datasets, made, Path(args.out), cfg, imported=args.colmap is not None,
+    summary = map_prepared(datasets, made, work, cfg, imported=args.colmap is not None,
                            metric=args.metric, known_distance=args.scale, force=args.force)
     print_map_summary(summary)
     if made is not None:
         print(f"dataset of the images: {made} (train / localize use it)")
-    print(f"map written to {WorkDir(args.out).map}")
+    print(f"map written to {work.map}")
     return 0
 
 
@@ -284,8 +286,10 @@ def cmd_train(args) -> int:
 
 def cmd_localize(args) -> int:
     from .pipeline import items_from_list, localize_work
-    from .validation import check_output_file, image_size_of, work_inputs
-    check_output_file(args.out, [*work_inputs(args.work), args.queries])
+    from .validation import check_output_file, image_size_of
+    from .work import WorkDir
+    work = WorkDir(args.work)
+    check_output_file(args.out, [*work.inputs(), args.queries])
     items = items_from_list(Path(args.queries), Path(args.images))
     present = [it for it in items if Path(it[1]).is_file()]
     if not present:
@@ -298,7 +302,7 @@ def cmd_localize(args) -> int:
         if size is not None and size != (int(cam.width), int(cam.height)):
             raise PramError(f"query {name}: intrinsics in {args.queries} are for {cam.width}x{cam.height}, "
                             f"the image is {size[0]}x{size[1]}")
-    run = localize_work(Path(args.work), items, Path(args.out), _work_config(args.work, _overrides(args)))
+    run = localize_work(work, items, Path(args.out), _work_config(work, _overrides(args)))
     unread = [n for n, r in run.results.items() if not r.success and r.reason and "image" in r.reason
               and ("not found" in r.reason or "cannot read" in r.reason)]
     if len(unread) == len(items):
@@ -320,7 +324,7 @@ def gt_record(gt: Path) -> dict:
 
 
 def cmd_evaluate(args) -> int:
-    from .evaluation import evaluate_pose_file
+    from .evaluation.metrics import evaluate_pose_file
     from .io_utils import write_json
     from .validation import check_output_file
     if args.json:
@@ -332,8 +336,9 @@ def cmd_evaluate(args) -> int:
     from .config import PramConfig
     ecfg = PramConfig().updated(_overrides(args)).evaluation  # the defaults and --set (no WORK's)
     if args.align:
-        from .evaluation_align import evaluate_pose_file_aligned
-        m = evaluate_pose_file_aligned(Path(args.poses), Path(args.gt), Path(args.queries), Path(args.align),
+        from .evaluation.align import evaluate_pose_file_aligned
+        from .work import WorkDir
+        m = evaluate_pose_file_aligned(Path(args.poses), Path(args.gt), Path(args.queries), WorkDir(args.align),
                                        thresholds=ecfg.thresholds, rotation_warn_deg=ecfg.align_rotation_warn_deg)
     else:
         m = evaluate_pose_file(Path(args.poses), Path(args.gt), Path(args.queries), thresholds=ecfg.thresholds)
@@ -357,12 +362,14 @@ def cmd_evaluate(args) -> int:
 def cmd_run(args) -> int:
     from .datasets.layout import load_datasets
     from .pipeline import run_pram
-    from .validation import check_map_target, check_output_file, work_inputs
-    check_map_target(args.out, args.force)
+    from .validation import check_map_target, check_output_file
+    from .work import WorkDir
+    work = WorkDir(args.out)
+    check_map_target(work, args.force)
     if args.json:
-        check_output_file(args.json, work_inputs(args.out), "--json")
+        check_output_file(args.json, work.inputs(), "--json")
     datasets = load_datasets(args.datasets)
-    m = run_pram(datasets, Path(args.out), _config(args, datasets), preset=args.preset,
+    m = run_pram(datasets, work, _config(args, datasets), preset=args.preset,
                  max_minutes=args.max_minutes, max_steps=args.max_steps, report=args.report, force=args.force,
                  model_overrides=_overrides(args).get("recognizer"))
     if args.json:
@@ -374,11 +381,13 @@ def cmd_run(args) -> int:
 
 def cmd_baseline(args) -> int:
     from .baseline.run import run_baseline
-    from .validation import check_output_dir, check_output_file, work_inputs
-    check_output_dir(args.out)
+    from .validation import check_output_dir, check_output_file
+    from .work import WorkDir
+    work = WorkDir(args.out)
+    check_output_dir(work.root)
     if args.json:
-        check_output_file(args.json, work_inputs(args.out), "--json")
-    m = run_baseline(args.datasets, Path(args.out), features=args.features, overrides=_overrides(args) or None)
+        check_output_file(args.json, work.inputs(), "--json")
+    m = run_baseline(args.datasets, work, features=args.features, overrides=_overrides(args) or None)
     if args.json:
         from .io_utils import write_json
         write_json(args.json, m)
@@ -389,21 +398,24 @@ def cmd_baseline(args) -> int:
 def cmd_demo(args) -> int:
     from .demo.run import demo_config, run_demo
     from .validation import check_map_target
-    check_map_target(args.out, args.force)
+    from .work import WorkDir
+    work = WorkDir(args.out)
+    check_map_target(work, args.force)
     over = _overrides(args)
     max_minutes = args.max_minutes
     if max_minutes is None and "max_minutes" not in over.get("train", {}):
         max_minutes = 8.0  # the demo's cap; --set train.max_minutes=M sets another
-    m = run_demo(Path(args.out), seed=args.seed, max_minutes=max_minutes, force=args.force,
+    m = run_demo(work, seed=args.seed, max_minutes=max_minutes, force=args.force,
                  cfg=demo_config().updated(over), model_overrides=over.get("recognizer"))
     print_metrics(m)
-    print(f"report: {Path(args.out) / 'report.html'}")
+    print(f"report: {work.report}")
     return 0
 
 
 def cmd_track(args) -> int:
     from .geometry import parse_camera
     from .localization.sequence import read_frame_list, track_to_files, video_frame_count, video_frames
+    from .work import WorkDir
     try:
         camera = parse_camera(args.camera) if args.camera else None
     except PramError as e:
@@ -428,7 +440,7 @@ def cmd_track(args) -> int:
     if "tracker" in over:
         from .config import TrackerConfig, updated_section
         tracker_cfg = updated_section(TrackerConfig(), over["tracker"], "tracker")
-    s = track_to_files(Path(args.work), frames, Path(args.out), args.json, total=total, cfg=tracker_cfg,
+    s = track_to_files(WorkDir(args.work), frames, Path(args.out), args.json, total=total, cfg=tracker_cfg,
                        config=_work_config(args.work, over))
     _print_table([("frames", str(s["num_frames"])),
                   ("tracked / relocalized / lost", f"{100 * s['tracked_share']:.0f} / "
@@ -451,7 +463,7 @@ def cmd_data_prepare(args) -> int:
 
 def cmd_serve(args) -> int:
     from .config import ServeConfig
-    from .service import serve
+    from .service.server import serve
     given = dict(host=args.host, port=args.port, workers=args.workers, queue_size=args.queue,
                  max_upload_mb=args.max_upload_mb, max_pixels=args.max_pixels, max_tracks=args.max_tracks,
                  torch_threads=args.torch_threads)
@@ -463,7 +475,7 @@ def cmd_serve(args) -> int:
     loader = None
     if _pram_overrides(over):
         def loader(work):  # each WORK's own configuration with --set on top, at load and at reload
-            from .localization import Localizer
+            from .localization.localizer import Localizer
             return Localizer.from_work(work, _work_config(work, over))
 
     def ready(url, names, threads=""):
@@ -476,7 +488,7 @@ def cmd_serve(args) -> int:
 
 def cmd_query(args) -> int:
     from .client import PramClient, pose_line
-    from .service import read_token
+    from .service.server import read_token
     client = PramClient(args.url, read_token(args.token_file))
     if args.track:
         answer = client.track(args.track, Path(args.image), args.camera, args.map)

@@ -1,13 +1,15 @@
 """Whole jobs, used by the CLI, the benchmarks and the Python API: map, localize, evaluate, run.
 
-The stages themselves live in their packages (reconstruction in pram.mapping, the landmark map in
-pram.landmarks, training in pram.recognition, localization in pram.localization); this module only
-chains them over a WORK folder (pram.work.WorkDir). Configuration arrives complete: command-line
-overrides are applied by the CLI (or the caller) before a job starts.
+The stages themselves live in their packages (the reference models in pram.mapping, the landmark map in
+pram.landmarks, training in pram.recognition, localization in pram.localization, metrics in
+pram.evaluation); this module only chains them over a WORK folder (pram.work.WorkDir), which the
+entry points open once (`WorkDir.of`: a path or an open WorkDir) and pass down. Configuration arrives
+complete: command-line overrides are applied by the CLI (or the caller) before a job starts.
 """
 from __future__ import annotations
 
 import logging
+import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -19,9 +21,9 @@ from . import PramError
 from .config import PramConfig, preset_config
 from .datasets.layout import PosedDataset, load_datasets, read_queries_with_intrinsics
 from .datasets.prepare import detect_preset
-from .evaluation import pose_errors, pose_metrics
+from .evaluation.metrics import pose_errors, pose_metrics
 from .geometry import Camera
-from .io_utils import write_json
+from .io_utils import read_json, write_json
 from .localization.base import LocalizationResult, median_timings
 from .posefile import write_poses
 from .work import WorkDir
@@ -45,16 +47,16 @@ def config_for(datasets: Sequence[PosedDataset], preset: str | None = None) -> P
 
 
 # map -----------------------------------------------------------------------------------------
-def map_datasets(datasets: Sequence[PosedDataset], work: Path | str, cfg: PramConfig) -> dict:
+def map_datasets(datasets: Sequence[PosedDataset], work: WorkDir | Path | str, cfg: PramConfig) -> dict:
     """`pram map`: reference models, then the landmark map. Returns the summary."""
     from .landmarks.build import build_landmark_map
-    from .mapping import build_reference_models
+    from .mapping.build import build_reference_models
 
-    work = WorkDir(work)
+    work = WorkDir.of(work)
     t0 = time.perf_counter()
-    summary = build_reference_models(datasets, work.root, cfg)
+    summary = build_reference_models(datasets, work, cfg)
     t1 = time.perf_counter()
-    stats = build_landmark_map(work.load_scene_models(), work.features, work.root, cfg.landmarks,
+    stats = build_landmark_map(work.load_scene_models(), work.features, work, cfg.landmarks,
                                cfg.features.name)
     summary["timings_s"]["landmarks"] = time.perf_counter() - t1
     summary["timings_s"]["total"] = time.perf_counter() - t0
@@ -63,6 +65,76 @@ def map_datasets(datasets: Sequence[PosedDataset], work: Path | str, cfg: PramCo
     summary["map_stats"] = stats
     write_json(work.map_summary, summary)
     return summary
+
+
+def _set_metric(work: WorkDir, metric: bool) -> None:
+    """Whether the map's unit is the metre, in map_stats.json and datasets.json."""
+    for path in (work.map_stats, work.datasets_json):
+        if path.is_file():
+            d = read_json(path)
+            d["metric"] = metric
+            write_json(path, d)
+
+
+def scale_to_known_distance(work: WorkDir | Path | str, cfg: PramConfig, a: str, b: str, metres: float) -> float:
+    """Scale WORK's SfM model so that the camera centres of images a and b are `metres` apart, then
+    rebuild the landmark map from it (the map becomes metric). Returns the scale factor."""
+    from .landmarks.build import build_landmark_map
+    from .mapping.scale import scale_reference_model
+    work = WorkDir.of(work)
+    factor = scale_reference_model(work, a, b, metres)
+    build_landmark_map(work.load_scene_models(), work.features, work, cfg.landmarks, cfg.features.name)
+    return factor
+
+
+def map_prepared(datasets: Sequence[PosedDataset], made: Path | None, work: WorkDir, cfg: PramConfig, *,
+                 imported: bool = False, metric: bool = False, known_distance: str | None = None,
+                 force: bool = False) -> dict:
+    """`pram map` on datasets from datasets.own.checked_datasets (own place or posed datasets); the
+    dataset folder made in WORK is removed again if the map fails (nothing half-made is left looking
+    finished). force: the finished map WORK holds is kept as map.h5.prev. known_distance: --scale."""
+    from .mapping.scale import parse_known_distance
+    from .validation import keep_previous
+    known = parse_known_distance(known_distance) if known_distance else None
+    if force:
+        keep_previous(work.map)
+    try:
+        summary = map_datasets(datasets, work, cfg)
+        if known:
+            factor = scale_to_known_distance(work, cfg, *known)
+            summary["map_stats"] = read_json(work.map_stats)
+            for s in summary["scenes"].values():
+                s["metric"], s["scale_factor"] = True, factor
+            _set_metric(work, True)
+            summary["map_stats"]["metric"] = True
+    except BaseException:
+        if made is not None:
+            shutil.rmtree(made, ignore_errors=True)
+        raise
+    if imported:
+        for s in summary["scenes"].values():
+            s["method"] = "triangulation (poses of the imported COLMAP model)"
+            s["metric"] = metric
+        if not metric and not known:
+            _set_metric(work, False)
+            summary["map_stats"]["metric"] = False
+    summary["dataset"] = str(made) if made else None
+    write_json(work.map_summary, summary)
+    return summary
+
+
+def map_own_place(inputs: Sequence[str | Path], work: WorkDir | Path | str, cfg: PramConfig | None = None, *,
+                  sfm: bool = False, camera: str | None = None, colmap: str | Path | None = None,
+                  images: str | Path | None = None, metric: bool = False,
+                  known_distance: str | None = None, force: bool = False) -> dict:
+    """`pram map` for every kind of input (the Python API of the command), with its checks: a WORK
+    holding a finished map is only rebuilt with force, and bad inputs fail before any work."""
+    from .datasets.own import checked_datasets
+    work = WorkDir.of(work)
+    datasets, made = checked_datasets(inputs, work, force=force, sfm=sfm, camera=camera, colmap=colmap,
+                                      images=images)
+    return map_prepared(datasets, made, work, cfg or config_for(datasets), imported=colmap is not None,
+                        metric=metric, known_distance=known_distance, force=force)
 
 
 # localize ------------------------------------------------------------------------------------
@@ -98,10 +170,10 @@ def localize_items(localizer, items: Sequence[QueryItem], out: Path | str) -> Lo
     return LocalizationRun(results, median_timings(results.values(), localizer.stages))
 
 
-def localize_work(work: Path | str, items: Sequence[QueryItem], out: Path | str,
+def localize_work(work: WorkDir | Path | str, items: Sequence[QueryItem], out: Path | str,
                   cfg: PramConfig | None = None) -> LocalizationRun:
     """`pram localize`: WORK's map and recognizer, queries -> pose file."""
-    from .localization import Localizer
+    from .localization.localizer import Localizer
     return localize_items(Localizer.from_work(work, cfg), items, out)
 
 
@@ -120,11 +192,12 @@ def evaluate_results(results: dict[str, LocalizationResult], datasets: Sequence[
 
 
 def recognition_precision_on_queries(loc, results: dict[str, LocalizationResult],
-                                     datasets: Sequence[PosedDataset], cfg: PramConfig, work: Path) -> float | None:
+                                     datasets: Sequence[PosedDataset], cfg: PramConfig, work: WorkDir) -> float | None:
     """Evaluation only: the keypoints the localizer extracted, labelled from the query's GT pose (never
     seen by the localizer) with every labelled 3D point of WORK (pruned ones too: they are still on their
     landmark's surface)."""
-    from .recognition.precision import labelled_points, recognition_precision
+    from .recognition.labels import labelled_points
+    from .recognition.precision import recognition_precision
     points = labelled_points(work)
     correct = total = 0
     for ds in datasets:
@@ -143,22 +216,22 @@ def recognition_precision_on_queries(loc, results: dict[str, LocalizationResult]
     return correct / total if total else None
 
 
-def localize_and_evaluate(work: Path | str, datasets: Sequence[PosedDataset], cfg: PramConfig,
+def localize_and_evaluate(work: WorkDir | Path | str, datasets: Sequence[PosedDataset], cfg: PramConfig,
                           precision: bool = True) -> tuple[dict, dict[str, LocalizationResult], Any]:
     """Localize every query of the datasets with WORK's map and recognizer (WORK/poses.txt), compare with
     GT. Returns (metrics with recall, errors, median timing_ms and recognition precision, the per-query
     results, the Localizer)."""
-    from .localization import Localizer
-    work = WorkDir(work)
+    from .localization.localizer import Localizer
+    work = WorkDir.of(work)
     items = query_items(datasets)
     if not items:
         raise PramError("the datasets list no queries to localize")
-    loc = Localizer.from_work(work.root, cfg)
+    loc = Localizer.from_work(work, cfg)
     run = localize_items(loc, items, work.poses)
     metrics = evaluate_results(run.results, datasets, cfg)
     metrics["timing_ms"] = run.timing_ms
     metrics["recognition_precision_at_1"] = (
-        recognition_precision_on_queries(loc, run.results, datasets, cfg, work.root) if precision else None)
+        recognition_precision_on_queries(loc, run.results, datasets, cfg, work) if precision else None)
     return metrics, run.results, loc
 
 
@@ -184,7 +257,8 @@ def add_run_metrics(metrics: dict, results: dict, map_stats: dict, train_summary
     return metrics
 
 
-def run_pram(datasets: Sequence[PosedDataset] | Sequence[str | Path], work: Path | str, cfg: PramConfig | None = None,
+def run_pram(datasets: Sequence[PosedDataset] | Sequence[str | Path], work: WorkDir | Path | str,
+             cfg: PramConfig | None = None,
              preset: str = "cpu", max_minutes: float | None = None, max_steps: int | None = None,
              report: bool = False, force: bool = False, model_overrides: dict[str, Any] | None = None) -> dict:
     """`pram run`: map + train + localize + evaluate; writes WORK/metrics.json (and WORK/report.html).
@@ -195,25 +269,25 @@ def run_pram(datasets: Sequence[PosedDataset] | Sequence[str | Path], work: Path
 
     if not datasets:
         raise PramError("no dataset given")
+    work = WorkDir.of(work)
     check_map_target(work, force)
     if not isinstance(datasets[0], PosedDataset):
         datasets = load_datasets(datasets)
     validate_datasets(datasets)
     cfg = cfg or config_for(datasets)
-    work = WorkDir(work)
     if force:
         keep_previous(work.map)
     t0 = time.perf_counter()
-    map_summary = map_datasets(datasets, work.root, cfg)
+    map_summary = map_datasets(datasets, work, cfg)
     t_map = time.perf_counter() - t0
     t0 = time.perf_counter()
     train_summary = train_recognizer(work, train_config(cfg.train, max_minutes, max_steps),
                                      TrainOptions(preset=preset, force=force, model_overrides=model_overrides))
     t_train = time.perf_counter() - t0
-    metrics, results, loc = localize_and_evaluate(work.root, datasets, cfg)
+    metrics, results, loc = localize_and_evaluate(work, datasets, cfg)
     add_run_metrics(metrics, results, map_summary["map_stats"], train_summary, cfg, t_map, t_train)
     write_json(work.metrics, metrics)
     if report:
         from .report import write_report
-        write_report(work.root, datasets, results, metrics, loc=loc)
+        write_report(work, datasets, results, metrics, loc=loc)
     return metrics

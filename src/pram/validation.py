@@ -15,6 +15,7 @@ from typing import Iterable, Sequence
 import numpy as np
 
 from . import PramError
+from .work import WorkDir
 
 PREVIOUS_SUFFIX = ".prev"  # a replaced finished artefact is kept under its name + this
 
@@ -39,24 +40,6 @@ def check_image_name(name: str, where: str = "") -> str:
 def check_image_names(names: Iterable[str], where: str = "") -> None:
     for n in names:
         check_image_name(n, where)
-
-
-def check_camera_values(model: str, width: int, height: int, params: Sequence[float], where: str = "") -> None:
-    """Sizes positive, parameters finite, focal lengths positive, a known model (see layout.SUPPORTED_MODELS)."""
-    from .geometry import SUPPORTED_MODELS
-    at = f"{where}: " if where else ""
-    if model not in SUPPORTED_MODELS:
-        raise PramError(f"{at}unsupported camera model {model!r} (supported: {', '.join(SUPPORTED_MODELS)})")
-    params = np.asarray(params, dtype=np.float64).ravel()
-    if len(params) != SUPPORTED_MODELS[model]:
-        raise PramError(f"{at}camera model {model} needs {SUPPORTED_MODELS[model]} parameters, got {len(params)}")
-    if int(width) <= 0 or int(height) <= 0:
-        raise PramError(f"{at}camera size {width}x{height} must be positive")
-    if not np.all(np.isfinite(params)):
-        raise PramError(f"{at}camera parameters must be finite numbers, got {params.tolist()}")
-    focal = params[:1] if model in ("SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL") else params[:2]
-    if np.any(focal <= 0):
-        raise PramError(f"{at}camera focal length must be positive, got {focal.tolist()}")
 
 
 def check_pose_values(qvec: Sequence[float], tvec: Sequence[float], where: str = "") -> None:
@@ -168,19 +151,12 @@ def check_output_dir(path: Path | str, what: str = "--out") -> Path:
     return path
 
 
-def work_inputs(work: Path | str) -> list[Path]:
-    """Every file of WORK a command may read."""
-    from .work import WorkDir
-    return WorkDir(work).inputs()
-
-
-def check_map_target(work: Path | str, force: bool) -> None:
+def check_map_target(work: WorkDir, force: bool) -> None:
     """`pram map/run --out WORK`: a WORK holding a finished map is only rebuilt with --force."""
-    from .work import WorkDir
-    check_output_dir(work)
-    finished = WorkDir(work).map
+    check_output_dir(work.root)
+    finished = work.map
     if finished.is_file() and not force:
-        raise PramError(f"{work} already holds a finished map ({finished.name}); give --force to rebuild it "
+        raise PramError(f"{work.root} already holds a finished map ({finished.name}); give --force to rebuild it "
                         f"(the old map is kept as {finished.name}{PREVIOUS_SUFFIX}) or choose another --out")
 
 

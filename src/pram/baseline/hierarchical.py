@@ -1,7 +1,7 @@
 """The hierarchical method (HM, the approach of hloc) on pram's reference map and features.
 
 Per query: extract local features; retrieve the top k reference images by global descriptor (VLAD,
-pram.baseline.retrieval) over every scene of the map; match the query against each retrieved image with
+pram.retrieval) over every scene of the map; match the query against each retrieved image with
 the same matcher PRAM uses; lift each match whose reference keypoint has a 3D point to a 2D-3D match;
 P3P LO-RANSAC (12 px) then non-linear refinement on the inliers (pycolmap's estimate_absolute_pose +
 refine_absolute_pose, i.e. estimate_and_refine_absolute_pose split in two so each half is timed).
@@ -34,7 +34,8 @@ from ..features.io import read_features_group
 from ..geometry import Camera
 from ..localization.base import BaseLocalizer, LocalizationResult, pose_confidence, zero_timings
 from ..localization.pose import PoseEstimate, _as_pycolmap_camera, ransac_options
-from .retrieval import RetrievalIndex, load_or_build_index
+from ..retrieval import RetrievalIndex, load_or_build_index
+from ..work import WorkDir
 
 logger = logging.getLogger("pram")
 
@@ -171,15 +172,14 @@ class HierarchicalLocalizer(BaseLocalizer):
                             f"(e.g. {missing[0]}); delete WORK/retrieval.h5 to rebuild it")
 
     @classmethod
-    def from_work(cls, work: Path | str, cfg: PramConfig | None = None, device=None,
+    def from_work(cls, work: WorkDir | Path | str, cfg: PramConfig | None = None, device=None,
                   index_path: Path | str | None = None) -> "HierarchicalLocalizer":
-        """WORK/features.h5 + WORK/sfm (pram.mapping) and WORK/retrieval.h5 (built here when missing or
+        """WORK/features.h5 + WORK/sfm (pram.mapping.build) and WORK/retrieval.h5 (built here when missing or
         out of date; index_path puts it elsewhere, e.g. for a read-only WORK). Queries are always
         extracted with the feature settings the WORK was built with; cfg gives the matcher and the
         BaselineConfig (None: the WORK's configuration and the default BaselineConfig)."""
         from ..features import get_extractor, get_matcher
-        from ..work import WorkDir
-        work = WorkDir(work)
+        work = WorkDir.of(work)
         info = work.info()
         work_cfg = PramConfig.from_dict(info.config or {})
         if cfg is None:  # the baseline section saved with a map is only the defaults of that day

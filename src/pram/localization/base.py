@@ -1,11 +1,11 @@
 """What every localizer shares: its result, its interface (one image, many images, timings).
 
-PRAM (pram.localization.Localizer) and the hierarchical method (pram.baseline.HierarchicalLocalizer)
-both implement `BaseLocalizer`: its `localize_features` holds the steps they share (the camera checked
-against the features, the result, an empty query, the time) and calls their own `localize_into`. The
-CLI, `pram run`, the report, the service and the benchmarks read a `LocalizationResult` and never
-recompute what it holds; a frame of a tracked sequence (pram.localization.Tracker) is one too, with its
-tracking fields set.
+PRAM (pram.localization.localizer.Localizer) and the hierarchical method
+(pram.baseline.hierarchical.HierarchicalLocalizer) both implement `BaseLocalizer`: its `localize_features`
+holds the steps they share (the camera checked against the features, the result, an empty query, the
+time) and calls their own `localize_into`. The CLI, `pram run`, the report, the service and the
+benchmarks read a `LocalizationResult` and never recompute what it holds; a frame of a tracked sequence
+(pram.localization.tracker.Tracker) is one too, with its tracking fields set.
 """
 from __future__ import annotations
 

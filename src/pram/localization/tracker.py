@@ -29,7 +29,7 @@ from ..config import TrackerConfig
 from ..features.base import Features
 from ..geometry import Camera, pose_error
 from ..io_utils import read_image
-from .base import LocalizationResult, add_feature_time, check_camera, extract_features, pose_confidence, zero_timings
+from .base import (LocalizationResult, add_feature_time, check_camera, extract_features, pose_confidence, zero_timings)
 from .localizer import Localizer
 from .pose import PoseEstimate
 

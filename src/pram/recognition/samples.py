@@ -26,6 +26,7 @@ from .. import PramError
 from ..features.base import Extractor, Features
 from ..features.io import read_features_group, write_features
 from ..work import WorkDir
+from .labels import labelled_points, nearest_labels, read_point_labels, scene_models
 
 logger = logging.getLogger("pram")
 
@@ -58,31 +59,6 @@ class TrainingData:
 # Reading the WORK folder
 
 
-def scene_models(work: Path) -> dict[str, Path]:
-    """scene name -> COLMAP model folder ('' for the model of a single-scene WORK)."""
-    dirs = WorkDir(work).scene_model_dirs()
-    return {"": next(iter(dirs.values()))} if len(dirs) == 1 else dirs
-
-
-def read_point_labels(path: Path, scenes: Sequence[str]) -> dict[str, dict[int, int]]:
-    """point_labels.h5 -> scene -> {point3D_id: label}. A single-scene WORK may use any group name."""
-    if not path.is_file():
-        raise PramError(f"missing {path}; run `pram map` first")
-    out: dict[str, dict[int, int]] = {}
-    with h5py.File(path, "r") as f:
-        groups = list(f.keys())
-        for scene in scenes:
-            if scene in f:
-                g = f[scene]
-            elif len(groups) == 1 and len(scenes) == 1:
-                g = f[groups[0]]
-            else:
-                raise PramError(f"{path} has no labels for scene {scene!r} (groups: {', '.join(groups)})")
-            ids, labels = g["point3D_ids"][()], g["labels"][()]
-            out[scene] = dict(zip(ids.astype(np.int64).tolist(), labels.astype(np.int64).tolist()))
-    return out
-
-
 def _observations(model_dir: Path) -> dict[str, tuple[np.ndarray, np.ndarray, Any, Any]]:
     """image name -> (point2D indices with a 3D point, their point3D ids, cam_from_world (3, 4), camera)."""
     import pycolmap
@@ -96,19 +72,6 @@ def _observations(model_dir: Path) -> dict[str, tuple[np.ndarray, np.ndarray, An
                 pid.append(p.point3D_id)
         out[img.name] = (np.asarray(idx, np.int64), np.asarray(pid, np.int64),
                          np.asarray(img.cam_from_world().matrix()), rec.cameras[img.camera_id])
-    return out
-
-
-def nearest_labels(points_xy: np.ndarray, point_labels: np.ndarray, keypoints: np.ndarray, radius_px: float,
-                   fill: int = 0) -> np.ndarray:
-    """Per keypoint, the label of the nearest of points_xy within radius_px, else `fill`."""
-    from scipy.spatial import cKDTree
-    out = np.full(len(keypoints), fill, np.int64)
-    if len(points_xy) == 0 or len(keypoints) == 0:
-        return out
-    dist, j = cKDTree(points_xy).query(keypoints, k=1)
-    ok = dist <= radius_px
-    out[ok] = point_labels[j[ok]]
     return out
 
 
@@ -129,22 +92,20 @@ def densified_labels(keypoints: np.ndarray, labels: np.ndarray, has_point: np.nd
     return out
 
 
-def load_reference_samples(work: Path | str, features_path: Path | str | None = None,
+def load_reference_samples(work: WorkDir, features_path: Path | str | None = None,
                            densify_px: float = 0.0) -> list[Sample]:
     """One sample per registered reference image of WORK/sfm, labelled from WORK/point_labels.h5.
     Sample names are the feature names (prefixed '<scene>/' in a multi-scene map). densify_px > 0:
     keypoints without a 3D point take the label of a point of the 10 nearest reference views projecting
     within that many pixels (densified_labels), else 0."""
-    work = Path(work)
-    features_path = Path(features_path or WorkDir(work).features)
+    features_path = Path(features_path or work.features)
     if not features_path.is_file():
         raise PramError(f"missing {features_path}; run `pram map` first")
     models = scene_models(work)
-    point_labels = read_point_labels(WorkDir(work).point_labels, list(models))
+    point_labels = read_point_labels(work.point_labels, list(models))
     samples = []
     points = None
     if densify_px > 0:
-        from .precision import labelled_points  # the map's labelled points and reference views
         points = labelled_points(work)
     with h5py.File(features_path, "r") as f:
         for scene_index, (scene, model_dir) in enumerate(models.items()):
@@ -169,7 +130,7 @@ def load_reference_samples(work: Path | str, features_path: Path | str | None = 
                 samples.append(Sample(fname, feats.keypoints, feats.descriptors, feats.image_size, labels,
                                       point_ids))
     if not samples:
-        raise PramError(f"no reference images in {WorkDir(work).sfm}")
+        raise PramError(f"no reference images in {work.sfm}")
     n_lab = sum(int((s.labels > 0).sum()) for s in samples)
     n_all = sum(len(s) for s in samples)
     logger.info("recognizer: %d reference images, %d keypoints, %.0f%% labelled",
@@ -255,29 +216,27 @@ def build_views(samples: Sequence[Sample], locate: Callable[[str], Path], extrac
     return views
 
 
-def training_data(work: Path | str, num_classes: int, num_augmented: int = 2, num_validation_views: int = 40,
+def training_data(work: WorkDir, num_classes: int, num_augmented: int = 2, num_validation_views: int = 40,
                   extractor: Extractor | None = None, seed: int = 0, densify_px: float = 0.0) -> TrainingData:
     """Reference samples + augmented views for training; held-out augmented views (of a spread of
     reference images, with their own warps) for model selection. Without images (no datasets.json or
     no extractor) training uses the reference samples only and validation re-uses them."""
-    work = Path(work)
     ref = load_reference_samples(work, densify_px=densify_px)
     top = max(int(s.labels.max()) for s in ref)
     if top >= num_classes:
         raise PramError(f"point labels go up to {top} but the map has {num_classes - 1} landmarks; "
                         "point_labels.h5 and map.h5 disagree, run `pram map` again")
-    locate = WorkDir(work).image_locator()
+    locate = work.image_locator()
     train, val = list(ref), []
     if locate is not None and extractor is None and (num_augmented > 0 or num_validation_views > 0):
         from ..features import get_extractor
-        work_dir = WorkDir(work)
-        extractor = get_extractor(dataclasses.replace(work_dir.config().features, name=work_dir.info().features))
+        extractor = get_extractor(dataclasses.replace(work.config().features, name=work.info().features))
     if locate is not None and extractor is not None:
         missing = [s.name for s in ref if not locate(s.name).is_file()]
         if missing:
             logger.warning("recognizer: images not found (e.g. %s); no augmented views", locate(missing[0]))
         else:
-            cache = WorkDir(work).recognizer_views
+            cache = work.recognizer_views
             train += build_views(ref, locate, extractor, num_augmented, cache, seed, tag="train")
             if num_validation_views > 0:
                 pick = np.linspace(0, len(ref) - 1, min(num_validation_views, len(ref))).round().astype(int)

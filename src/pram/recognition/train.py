@@ -129,7 +129,7 @@ def train_recognizer(work: Path | str | WorkDir, config: TrainConfig | None = No
                      options: TrainOptions | None = None) -> dict[str, Any]:
     """Train (or resume training) the recognizer of the map in WORK. Returns a summary dict that is also
     written to WORK/training_summary.json."""
-    work = work if isinstance(work, WorkDir) else WorkDir(work)
+    work = WorkDir.of(work)
     cfg = train_config(config)
     if cfg.max_steps is not None and cfg.max_steps < 0:
         raise PramError(f"--max-steps must be >= 0, got {cfg.max_steps}")
