@@ -177,21 +177,15 @@ def test_evaluate_set_thresholds_takes_effect(capsys, tmp_path):
     assert "recall 0.05m_5deg" in out and "0.01m_1deg" not in out
 
 
-def test_serve_set_reaches_the_service_config_and_the_map_loader(capsys, tmp_path, monkeypatch):
-    import pram.service
-    seen = {}
-
-    def fake_serve(works, cfg, token_file=None, log_level="warning", on_ready=None, loader=None):
-        seen.update(cfg=cfg, loader=loader)
-    monkeypatch.setattr(pram.service, "serve", fake_serve)
-    code, _, err = run_cli(capsys, "serve", str(tmp_path), "--port", "8123", "--set", "serve.graceful_timeout_s=5",
-                           "--set", "serve.port=8123")
-    assert code == 0, err
-    assert seen["cfg"].port == 8123 and seen["cfg"].graceful_timeout_s == 5.0 and seen["cfg"].queue_size == 8
-    assert seen["loader"] is None  # no localizer key set: each WORK is loaded with its own configuration
-    code, _, err = run_cli(capsys, "serve", str(tmp_path), "--set", "localizer.num_candidates=2")
-    assert code == 0, err
-    assert callable(seen["loader"])
+def test_serve_set_reaches_the_service_config_and_the_map_loader(capsys, tmp_path):
+    from pram.cli import build_parser, serve_settings
+    parse = build_parser().parse_args
+    cfg, loader = serve_settings(parse(["serve", str(tmp_path), "--port", "8123", "--set", "serve.graceful_timeout_s=5",
+                                        "--set", "serve.port=8123"]))
+    assert cfg.port == 8123 and cfg.graceful_timeout_s == 5.0 and cfg.queue_size == 8
+    assert loader is None  # no localizer key set: each WORK is loaded with its own configuration
+    _, loader = serve_settings(parse(["serve", str(tmp_path), "--set", "localizer.num_candidates=2"]))
+    assert callable(loader)
     code, _, err = run_cli(capsys, "serve", str(tmp_path), "--queue", "3", "--set", "serve.queue_size=4")
     _one_line(code, err, "--queue 3 and --set serve.queue_size=4 disagree")
     code, _, err = run_cli(capsys, "serve", str(tmp_path), "--set", "serve.port=http")

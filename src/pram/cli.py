@@ -461,9 +461,10 @@ def cmd_data_prepare(args) -> int:
     return 0
 
 
-def cmd_serve(args) -> int:
+def serve_settings(args):
+    """`pram serve`'s ServeConfig (its flags, then --set serve.*) and the map loader (None: each WORK
+    with its own configuration; with --set of a localization key, a loader that applies it)."""
     from .config import ServeConfig
-    from .service.server import serve
     given = dict(host=args.host, port=args.port, workers=args.workers, queue_size=args.queue,
                  max_upload_mb=args.max_upload_mb, max_pixels=args.max_pixels, max_tracks=args.max_tracks,
                  torch_threads=args.torch_threads)
@@ -477,6 +478,12 @@ def cmd_serve(args) -> int:
         def loader(work):  # each WORK's own configuration with --set on top, at load and at reload
             from .localization.localizer import Localizer
             return Localizer.from_work(work, _work_config(work, over))
+    return cfg, loader
+
+
+def cmd_serve(args) -> int:
+    from .service.server import serve
+    cfg, loader = serve_settings(args)
 
     def ready(url, names, threads=""):
         print(f"pram serve: {len(names)} map(s) ({', '.join(names)}) at {url}" + (f" ({threads})" if threads else ""),
