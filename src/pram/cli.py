@@ -145,7 +145,7 @@ def _work_config(work, over: dict[str, dict]):
     --set (the callee then reads the WORK's own)."""
     from .work import WorkDir
     over = _pram_overrides(over)
-    return WorkDir(work).config().updated(over) if over else None
+    return WorkDir.of(work).config().updated(over) if over else None
 
 
 def _config(args, datasets=None):

@@ -157,7 +157,7 @@ def prepare_data(work: WorkDir, cfg: TrainConfig, opts: TrainOptions) -> Prepare
     t0 = time.perf_counter()
     data = opts.data
     if data is None:
-        data = training_data(work.root, num_landmarks + 1, cfg.num_augmented, cfg.num_validation_views,
+        data = training_data(work, num_landmarks + 1, cfg.num_augmented, cfg.num_validation_views,
                              seed=cfg.seed, densify_px=cfg.densify_labels_px)
     seconds = time.perf_counter() - t0
     if data.num_classes != num_landmarks + 1:
