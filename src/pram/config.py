@@ -344,10 +344,11 @@ class EvalConfig:
     thresholds: tuple[tuple[float, float], ...] = ((0.01, 1.0), (0.02, 2.0), (0.05, 5.0), (0.25, 2.0),
                                                    (0.5, 5.0), (5.0, 10.0))
     # A query keypoint takes the label of a map point projecting this close. Not the keypoint noise
-    # alone: the query's GT pose and the map disagree too (7Scenes: matched keypoints lie a median
-    # 4.0 px from their points' projections, against 1.9 px in the reference images). Against labels
-    # made as the training labels are (the query matched to its 10 nearest reference images), the
-    # rule agrees on 61 % of keypoints at 3 px, 71 % at 5 px, 72 % at 6 px (docs/benchmarks.md).
+    # alone: the query's GT pose and the map disagree a little too (7Scenes, SfM pseudo GT: matched
+    # keypoints lie a median 2.3 px from their points' projections, against 1.5 px in the reference
+    # images). Against labels made as the training labels are (the query matched to its 10 nearest
+    # reference images), the rule agrees on 72 % of keypoints at 3 px, 82 % at 4 px, 85.0 % at 5 px,
+    # 85.8 % at 6 px (benchmarks/labelling.py --match-truth, docs/benchmarks.md, 2026-12-21).
     recognition_radius_px: float = 5.0
     # ... among the points seen by this many reference images nearest to the query (0: all points)
     recognition_visibility_neighbors: int = 10

@@ -6,8 +6,8 @@ camera, else 0. Only points the query can see take part: without depth, a point 
 one of the `visibility_neighbors` (EvalConfig, 10) reference images nearest to the query (viewing
 directions within 60 degrees) observes it; 0 uses every point, occluded ones included. The rule was
 checked against labels made as the training labels are (the query matched to its nearest reference
-images, `benchmarks/labelling.py --match-truth`): on 7Scenes it agrees with them on 61 % of keypoints
-at 3 px and 71 % at 5 px, because the query GT poses and the map disagree by a few pixels. The paper
+images, `benchmarks/labelling.py --match-truth`): on 7Scenes (SfM pseudo GT) it agrees with them on
+72 % of keypoints at 3 px and 85 % at 5 px (the query GT poses and the map disagree by a pixel or two). The paper
 reports #correct keypoints / #all keypoints, so `precision_at_1` counts every keypoint (label-0 ones
 included), with the recognizer's predicted label (`model.predicted_labels`); `precision_at_1_labelled`
 counts only keypoints with a GT landmark.
