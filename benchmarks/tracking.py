@@ -160,7 +160,8 @@ def demo_path(num_frames: int, start_deg: float, span_deg: float, shake_m: float
 
 
 def demo_sequences(demo_work: Path, num_frames: int) -> list[Sequence]:
-    from pram.demo.scene import build_scene, demo_camera, render_view
+    from pram.demo.common import demo_camera
+    from pram.demo.scene import build_scene, render_view
     from pram.io_utils import read_json
     info = read_json(demo_work / "scene" / "scene.json")
     scene = build_scene(int(info["seed"]))

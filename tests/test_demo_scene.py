@@ -10,7 +10,8 @@ import pytest
 from pram import PramError
 from pram.datasets.layout import load_dataset
 from pram.demo.render import Quad, opencv_K, render
-from pram.demo.scene import WORLD_UP, Scene, build_scene, camera_paths, demo_camera, generate_scene, render_view
+from pram.demo.common import WORLD_UP, demo_camera
+from pram.demo.scene import Scene, build_scene, camera_paths, generate_scene, render_view
 from pram.geometry import Pose, project_pinhole as project
 
 

@@ -1,15 +1,9 @@
 """The procedural demo scene: a textured room with boxes, seen along a mapping and a query path.
 
-Frames. The room is modelled in a "room frame" (metres, x in [0, 6], y in [0, 5], z in [0, 2.8],
-z up, floor at z = 0) and then moved into the world frame of the dataset by a fixed, deliberately
-non-trivial rigid transform (`ROOM_TO_WORLD_R`, `ROOM_TO_WORLD_T`), so that the world's up direction
-(`WORLD_UP`, gravity is -WORLD_UP) is not a coordinate axis: code that needs the up direction has to
-estimate it (e.g. from the cameras) rather than assume z or -y. All poses are world->camera
-(x_cam = R x_world + t) with OpenCV camera axes (x right, y down, z forward).
-
-Intrinsics. PINHOLE, f = 500 px for a 640 px wide image (scaled with the width), principal point
-at the image centre. The renderer works in OpenCV's pixel convention (top-left pixel centre at
-(0, 0): cx = (W - 1) / 2); the dataset stores COLMAP's (top-left centre at (0.5, 0.5): cx = W / 2).
+The room is modelled in the model frame of pram.demo.common (metres, x in [0, 6], y in [0, 5],
+z in [0, 2.8], z up, floor at z = 0) and moved into the world frame by its fixed rigid transform, so that
+the world's up direction (`WORLD_UP`) is not a coordinate axis: code that needs the up direction has to
+estimate it (e.g. from the cameras) rather than assume z or -y. Poses and intrinsics: pram.demo.common.
 """
 from __future__ import annotations
 
@@ -18,7 +12,6 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import cv2
 import numpy as np
 from tqdm import tqdm
 
@@ -26,32 +19,14 @@ from .. import PramError
 from ..datasets.layout import write_dataset
 from ..geometry import Camera, Pose
 from ..io_utils import atomic_dir, write_json
+from .common import (ROOM_TO_WORLD_R, ROOM_TO_WORLD_T, WORLD_UP, demo_camera, look_pose, model_to_world, sensor,
+                     textured_quad, write_png)
 from .render import Quad, RenderOutput, opencv_K, render
-from .texture import bake_lighting, make_texture
 
 logger = logging.getLogger("pram")
 
 ROOM_SIZE = (6.0, 5.0, 2.8)
 TEXELS_PER_METRE = 320.0  # 3.1 mm texels: about 1 px at 1.5 m for f = 500 px
-
-
-def _rot(axis: np.ndarray, angle_deg: float) -> np.ndarray:
-    r, _ = cv2.Rodrigues(np.asarray(axis, np.float64).reshape(3, 1) / np.linalg.norm(axis) * np.radians(angle_deg))
-    return r
-
-
-def _room_to_world_rotation() -> np.ndarray:
-    # up = a direction 52-60 deg away from every world axis; the room is also turned about it
-    up = np.array([0.5, -0.6, 0.62]) / np.linalg.norm([0.5, -0.6, 0.62])
-    ez = np.array([0.0, 0.0, 1.0])
-    tilt = _rot(np.cross(ez, up), np.degrees(np.arccos(up @ ez)))
-    return _rot(up, 30.0) @ tilt
-
-
-# room -> world: x_world = ROOM_TO_WORLD_R @ x_room + ROOM_TO_WORLD_T (fixed for every seed)
-ROOM_TO_WORLD_R = _room_to_world_rotation()
-ROOM_TO_WORLD_T = np.array([1.5, -2.0, 4.0])
-WORLD_UP = ROOM_TO_WORLD_R @ np.array([0.0, 0.0, 1.0])
 
 
 @dataclass
@@ -63,26 +38,7 @@ class Scene:
     up: np.ndarray = field(default_factory=lambda: WORLD_UP.copy())
 
     def room_to_world(self, x: np.ndarray) -> np.ndarray:
-        return np.asarray(x, np.float64) @ ROOM_TO_WORLD_R.T + ROOM_TO_WORLD_T
-
-
-def demo_camera(width: int = 640, height: int = 480, focal: float | None = None) -> Camera:
-    """PINHOLE camera in COLMAP's pixel convention (principal point at the image centre)."""
-    f = 500.0 * width / 640.0 if focal is None else float(focal)
-    return Camera("PINHOLE", int(width), int(height), np.array([f, f, width / 2.0, height / 2.0]))
-
-
-def _quad(centre, normal, down, w, h, tex_rng, texel_m, light, name, hue=None) -> Quad:
-    """A quad of w x h metres centred at `centre`, visible from `normal`'s side, `down` its texture rows."""
-    normal, down = np.asarray(normal, float), np.asarray(down, float)
-    u = np.cross(normal, down)
-    origin = np.asarray(centre, float) - u * w / 2 - down * h / 2
-    tw = max(8, int(round(w / texel_m / 8)) * 8)
-    th = max(8, int(round(h / texel_m / 8)) * 8)
-    tex = make_texture(tex_rng, tw, th, texel_m, hue=hue)
-    q = Quad(origin, u, down, (w, h), tex, name=name)
-    q.texture = bake_lighting(tex, q.texel_to_world, normal, light)
-    return q
+        return model_to_world(x)
 
 
 def build_scene(seed: int = 0, num_boxes: int = 6, texels_per_metre: float = TEXELS_PER_METRE) -> Scene:
@@ -95,21 +51,21 @@ def build_scene(seed: int = 0, num_boxes: int = 6, texels_per_metre: float = TEX
     hue0 = rng.uniform(0, 1)
     hues = [hue0 + 0.618034 * k for k in range(6 + num_boxes)]  # well-spread tints, one per surface/box
     quads = [
-        _quad([L / 2, W / 2, 0.0], z, -y, L, W, rng, texel_m, light, "floor", hues[0]),
-        _quad([L / 2, W / 2, H], -z, y, L, W, rng, texel_m, light, "ceiling", hues[1]),
-        _quad([L / 2, 0.0, H / 2], y, -z, L, H, rng, texel_m, light, "wall_y0", hues[2]),
-        _quad([L / 2, W, H / 2], -y, -z, L, H, rng, texel_m, light, "wall_y1", hues[3]),
-        _quad([0.0, W / 2, H / 2], x, -z, W, H, rng, texel_m, light, "wall_x0", hues[4]),
-        _quad([L, W / 2, H / 2], -x, -z, W, H, rng, texel_m, light, "wall_x1", hues[5]),
+        textured_quad([L / 2, W / 2, 0.0], z, -y, L, W, rng, texel_m, light, "floor", hues[0]),
+        textured_quad([L / 2, W / 2, H], -z, y, L, W, rng, texel_m, light, "ceiling", hues[1]),
+        textured_quad([L / 2, 0.0, H / 2], y, -z, L, H, rng, texel_m, light, "wall_y0", hues[2]),
+        textured_quad([L / 2, W, H / 2], -y, -z, L, H, rng, texel_m, light, "wall_y1", hues[3]),
+        textured_quad([0.0, W / 2, H / 2], x, -z, W, H, rng, texel_m, light, "wall_x0", hues[4]),
+        textured_quad([L, W / 2, H / 2], -x, -z, W, H, rng, texel_m, light, "wall_x1", hues[5]),
     ]
     boxes = _place_boxes(rng, num_boxes)
     for bi, box in enumerate(boxes):
         c, (sx, sy, sz), yaw = np.array([*box["centre_xy"], 0.0]), box["size"], np.radians(box["yaw_deg"])
         e1 = np.array([np.cos(yaw), np.sin(yaw), 0.0])
         e2 = np.array([-np.sin(yaw), np.cos(yaw), 0.0])
-        quads.append(_quad(c + [0, 0, sz], z, -e2, sx, sy, rng, texel_m, light, f"box{bi}_top", hues[6 + bi]))
+        quads.append(textured_quad(c + [0, 0, sz], z, -e2, sx, sy, rng, texel_m, light, f"box{bi}_top", hues[6 + bi]))
         for n, half, width in ((e1, sx / 2, sy), (-e1, sx / 2, sy), (e2, sy / 2, sx), (-e2, sy / 2, sx)):
-            quads.append(_quad(c + n * half + [0, 0, sz / 2], n, -z, width, sz, rng, texel_m, light,
+            quads.append(textured_quad(c + n * half + [0, 0, sz / 2], n, -z, width, sz, rng, texel_m, light,
                                f"box{bi}_side", hues[6 + bi]))
     for q in quads:  # room frame -> world frame
         q.origin = q.origin @ ROOM_TO_WORLD_R.T + ROOM_TO_WORLD_T
@@ -139,20 +95,6 @@ def _place_boxes(rng: np.random.Generator, n: int) -> list[dict]:
     return boxes
 
 
-def _look(centre_room: np.ndarray, yaw_deg: float, pitch_deg: float, roll_deg: float) -> Pose:
-    """World->camera pose of a camera at centre_room (room frame) with the given heading (0: +x),
-    pitch (positive: up) and roll."""
-    yaw, pitch = np.radians(yaw_deg), np.radians(pitch_deg)
-    fwd = np.array([np.cos(yaw) * np.cos(pitch), np.sin(yaw) * np.cos(pitch), np.sin(pitch)])
-    right = np.cross(fwd, [0.0, 0.0, 1.0])
-    right /= np.linalg.norm(right)
-    down = np.cross(fwd, right)
-    cam_to_room = np.column_stack([right, down, fwd]) @ _rot([0, 0, 1], roll_deg)
-    R = cam_to_room.T @ ROOM_TO_WORLD_R.T
-    C = ROOM_TO_WORLD_R @ centre_room + ROOM_TO_WORLD_T
-    return Pose(R, -R @ C)
-
-
 def camera_paths(seed: int = 0, num_mapping: int = 30, num_queries: int = 15) -> tuple[list[Pose], list[Pose]]:
     """Mapping path: a loop of radius ~0.9 m around the room centre looking outwards, with smooth
     height, heading, pitch and roll variation. Query path: positions and orientations in between
@@ -166,7 +108,7 @@ def camera_paths(seed: int = 0, num_mapping: int = 30, num_queries: int = 15) ->
         th = 2 * np.pi * i / num_mapping
         r = 0.9 + 0.1 * np.sin(3 * th + ph[0])
         pos = np.array([*(c + r * np.array([np.cos(th), np.sin(th)])), 1.5 + 0.15 * np.sin(4 * th + ph[1])])
-        mapping.append(_look(pos, np.degrees(th) + 10 * np.sin(3 * th + ph[2]),
+        mapping.append(look_pose(pos, np.degrees(th) + 10 * np.sin(3 * th + ph[2]),
                              -20 + 5 * np.sin(2 * th + ph[3]), 2 * np.sin(5 * th + ph[4])))
     queries = []
     for k in range(num_queries):
@@ -174,7 +116,7 @@ def camera_paths(seed: int = 0, num_mapping: int = 30, num_queries: int = 15) ->
         th = 2 * np.pi * (k + 0.5 * num_queries / num_mapping + rng.uniform(-0.15, 0.15)) / num_queries
         r = rng.uniform(0.7, 1.1)
         pos = np.array([*(c + r * np.array([np.cos(th), np.sin(th)])), rng.uniform(1.3, 1.7)])
-        queries.append(_look(pos, np.degrees(th) + rng.uniform(-12, 12), rng.uniform(-26, -14),
+        queries.append(look_pose(pos, np.degrees(th) + rng.uniform(-12, 12), rng.uniform(-26, -14),
                              rng.uniform(-4, 4)))
     return mapping, queries
 
@@ -184,13 +126,6 @@ def render_view(scene: Scene, camera: Camera, pose: Pose, supersample: int = 2,
     """Noise-free rendering of the scene by a dataset camera (COLMAP-convention K)."""
     return render(scene.quads, opencv_K(camera.K), pose.R, pose.t, camera.width, camera.height,
                   supersample=supersample, with_depth=with_depth)
-
-
-def _sensor(image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """Per-image brightness/contrast change and a little Gaussian sensor noise (deterministic)."""
-    gain, offset = rng.uniform(0.85, 1.15), rng.uniform(-10, 10)
-    noisy = image.astype(np.float32) * gain + offset + rng.normal(0, 1.5, image.shape).astype(np.float32)
-    return np.clip(noisy + 0.5, 0, 255).astype(np.uint8)
 
 
 _README = """# pram demo scene (procedural, seed {seed})
@@ -236,11 +171,7 @@ def generate_scene(out: Path, seed: int = 0, num_mapping: int = 30, num_queries:
         (tmp / "images").mkdir()
         for i, name in enumerate(tqdm(mapping + queries, desc="rendering demo scene", unit="img")):
             img = render_view(scene, camera, poses[name]).image
-            img = _sensor(img, np.random.default_rng([seed, 3, i]))
-            ok, buf = cv2.imencode(".png", cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
-            if not ok:
-                raise PramError(f"cannot encode {name}")
-            (tmp / "images" / name).write_bytes(buf.tobytes())
+            write_png(tmp / "images" / name, sensor(img, np.random.default_rng([seed, 3, i])))
         floor_point = scene.room_to_world(np.zeros(3))
         L, W, H = ROOM_SIZE
         readme = _README.format(seed=seed, L=L, W=W, H=H, nb=len(scene.boxes), nm=num_mapping, nq=num_queries,
