@@ -10,6 +10,11 @@ plane-induced homography gives the texel it sees and, in its third row, the exac
 of the ray-plane intersection; pixels outside the quad or behind the camera are dropped and a z-buffer
 on 1/z resolves occlusions between quads. Anti-aliasing: the image is rendered `supersample` times
 larger (with K scaled so that geometry stays exact) and box-filtered down.
+
+Clip rectangles (optional, one per quad, output pixels): a quad is only drawn inside its rectangle. A
+caller that knows a quad can only be seen through an opening (a door: pram.demo.building's portals)
+passes the opening's projected bounding box, which saves the work without changing the image as long as
+the rectangle holds every pixel where the quad is visible.
 """
 from __future__ import annotations
 
@@ -93,7 +98,7 @@ def supersampled_K(K: np.ndarray, s: int) -> np.ndarray:
     return Ks
 
 
-def _clip_near(points: np.ndarray, near: float) -> np.ndarray:
+def clip_near(points: np.ndarray, near: float) -> np.ndarray:
     """Clip a convex polygon (camera frame, (N, 3)) to z >= near (Sutherland-Hodgman, one plane)."""
     out = []
     n = len(points)
@@ -108,31 +113,48 @@ def _clip_near(points: np.ndarray, near: float) -> np.ndarray:
     return np.array(out).reshape(-1, 3)
 
 
+Rect = tuple[float, float, float, float]  # x0, y0, x1, y1 (pixel centres, OpenCV convention)
+
+
+def _scaled_clips(clips: list[Rect] | None, s: int) -> list[tuple[int, int, int, int]] | None:
+    """Clip rectangles in the pixels of an s times larger image, widened by a pixel (conservative)."""
+    if clips is None:
+        return None
+    out = []
+    for x0, y0, x1, y1 in clips:
+        out.append((int(np.floor(s * (x0 + 0.5) - 0.5)) - 1, int(np.floor(s * (y0 + 0.5) - 0.5)) - 1,
+                    int(np.ceil(s * (x1 + 0.5) - 0.5)) + 1, int(np.ceil(s * (y1 + 0.5) - 0.5)) + 1))
+    return out
+
+
 def render(quads: list[Quad], K: np.ndarray, R: np.ndarray, t: np.ndarray, width: int, height: int,
            supersample: int = 2, near: float = 0.05, background: tuple[int, int, int] = (0, 0, 0),
-           with_depth: bool = False) -> RenderOutput:
+           with_depth: bool = False, clips: list[Rect] | None = None) -> RenderOutput:
     """Render quads seen by the camera x_cam = R x_world + t with intrinsics K (OpenCV convention).
 
     Returns the anti-aliased RGB image; with_depth also gives the depth and the index of the quad seen
-    at every pixel centre, computed at the output resolution (exact, not filtered)."""
+    at every pixel centre, computed at the output resolution (exact, not filtered). clips: one rectangle
+    per quad (output pixels) outside which it is not drawn."""
     R = np.asarray(R, np.float64)
     t = np.asarray(t, np.float64)
     s = max(1, int(supersample))
+    if clips is not None and len(clips) != len(quads):
+        raise ValueError(f"{len(clips)} clip rectangles for {len(quads)} quads")
     img, _, _ = _rasterize(quads, supersampled_K(K, s), R, t, width * s, height * s, near, background,
-                           need_index=False)
+                           need_index=False, clips=_scaled_clips(clips, s))
     if s > 1:  # box filter: a large pixel is the mean of its s x s small pixels (exact geometry)
         img = cv2.resize(img, (width, height), interpolation=cv2.INTER_AREA)
     out = RenderOutput(np.clip(img + 0.5, 0, 255).astype(np.uint8))
     if with_depth:
         _, invz, idx = _rasterize(quads, np.asarray(K, np.float64), R, t, width, height, near, background,
-                                  need_index=True, need_image=False)
+                                  need_index=True, need_image=False, clips=_scaled_clips(clips, 1))
         with np.errstate(divide="ignore"):
             out.depth = np.where(invz > 0, 1.0 / invz, np.inf).astype(np.float32)
         out.quad_index = idx
     return out
 
 
-def _rasterize(quads, K, R, t, width, height, near, background, need_index, need_image=True):
+def _rasterize(quads, K, R, t, width, height, near, background, need_index, need_image=True, clips=None):
     img = np.empty((height, width, 3), np.float32) if need_image else None
     if need_image:
         img[:] = background
@@ -142,7 +164,7 @@ def _rasterize(quads, K, R, t, width, height, near, background, need_index, need
     for qi, quad in enumerate(quads):
         if not quad.double_sided and np.dot(C - quad.origin, quad.normal) <= 1e-9:
             continue  # back face
-        poly = _clip_near(quad.corners() @ R.T + t, near)
+        poly = clip_near(quad.corners() @ R.T + t, near)
         if len(poly) < 3:
             continue
         proj = poly @ K.T
@@ -151,6 +173,9 @@ def _rasterize(quads, K, R, t, width, height, near, background, need_index, need
         x1, y1 = np.ceil(uv.max(axis=0)).astype(int)
         x0, y0 = max(x0, 0), max(y0, 0)
         x1, y1 = min(x1, width - 1), min(y1, height - 1)
+        if clips is not None:
+            cx0, cy0, cx1, cy1 = clips[qi]
+            x0, y0, x1, y1 = max(x0, cx0), max(y0, cy0), min(x1, cx1), min(y1, cy1)
         if x0 > x1 or y0 > y1:
             continue
         G = np.linalg.inv(quad.texture_homography(K, R, t)).astype(np.float32)
