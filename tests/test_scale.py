@@ -1,0 +1,182 @@
+"""The synthetic building (pram.demo.floorplan / walk / building / building_dataset) and
+benchmarks/scale.py end to end on a tiny building."""
+from __future__ import annotations
+
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pram import PramError
+from pram.datasets.layout import load_dataset
+from pram.datasets.prepare import detect_preset
+from pram.demo.building import Building
+from pram.demo.building_dataset import building_views, generate_building
+from pram.demo.common import WORLD_UP, demo_camera
+from pram.demo.floorplan import make_plan
+from pram.demo.render import opencv_K
+from pram.demo.walk import MIN_QUERY_DISTANCE
+from pram.geometry import project_pinhole
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _local(room, xy) -> np.ndarray:
+    return (np.asarray(xy) - room.translation[:2]) @ room.rotation[:2, :2]
+
+
+def _same(q1, q2) -> bool:
+    return q1.texture.shape == q2.texture.shape and np.array_equal(q1.texture, q2.texture)
+
+
+def test_plan_and_walks_are_a_function_of_the_seed():
+    a, b, c = building_views(3, 300), building_views(3, 300), building_views(4, 300)
+    assert a.mapping == b.mapping and a.queries == b.queries
+    assert [r.layout for r in a.plan.rooms] == [r.layout for r in b.plan.rooms]
+    assert [r.layout.width for r in a.plan.rooms] != [r.layout.width for r in c.plan.rooms]
+    assert a.mapping[10] != c.mapping[10]
+    # a bigger mapping set is a bigger building, about the same number of images per room
+    rooms = [len(building_views(3, n).plan.rooms) for n in (140, 700, 2100)]
+    assert rooms == [2, 10, 30]
+
+
+@pytest.mark.parametrize("seed", range(6))
+@pytest.mark.parametrize("num_mapping", [150, 700])
+def test_every_seed_makes_a_joined_building_walked_through_every_room(seed, num_mapping):
+    v = building_views(seed, num_mapping)
+    plan = v.plan
+    assert len(v.mapping) == num_mapping and len(v.queries) >= 20
+    if len(plan.rooms) >= 3:
+        assert plan.num_identical >= 2
+    # the cells form one connected building
+    reached, todo = {0}, [0]
+    while todo:
+        for pi in plan.cells[todo.pop()].portals:
+            for c in (plan.portals[pi].a, plan.portals[pi].b):
+                if c not in reached:
+                    reached.add(c)
+                    todo.append(c)
+    assert reached == set(range(len(plan.cells)))
+    centres = np.array([m.centre for m in v.mapping])
+    step = np.linalg.norm(np.diff(centres, axis=0), axis=1)
+    assert step.max() < 0.6 and 0.2 < np.median(step) < 0.45
+    turn = np.abs((np.diff([m.yaw_deg for m in v.mapping]) + 180) % 360 - 180)
+    assert turn.max() < 60
+    cells = [plan.cell_at(x, y) for x, y, _ in centres]
+    assert min(cells) >= 0 and set(range(len(plan.rooms))) <= set(cells)  # inside, and in every room
+    for (x, y, z), c in zip(centres, cells):
+        assert 1.2 < z < 1.8
+        if c < len(plan.rooms):  # clear of the furniture
+            room = plan.rooms[c]
+            for f in room.layout.furniture:
+                assert np.hypot(*(_local(room, (x, y)) - f.centre)) > f.radius + 0.5
+    # queries: in free space, off the walk
+    for q in v.queries:
+        assert plan.is_free(q.centre[0], q.centre[1], 0.3)
+        assert np.linalg.norm(centres - q.centre, axis=1).min() >= MIN_QUERY_DISTANCE
+    m_poses, q_poses = v.poses()
+    for p in m_poses + q_poses:  # upright cameras: the image's y axis roughly along gravity
+        assert -(p.R[1] @ WORLD_UP) > np.cos(np.radians(35))
+
+
+def test_identical_offices_share_their_textures_and_differ_by_their_posters():
+    plan = make_plan(5, 4)
+    copies = [r for r in plan.rooms if r.template is not None]
+    assert len(copies) >= 2 and len({r.template for r in copies}) == 1
+    unique = next(r for r in plan.rooms if r.template is None)
+    b = Building(plan, texels_per_metre=30)
+    a, c = b.quads(copies[0].index), b.quads(copies[1].index)
+    shared = [i for i, s in enumerate(b.surfaces[copies[0].index]) if not s.name.startswith("poster")]
+    assert len(shared) >= 8
+    for i in shared:
+        assert a[i].name == c[i].name and np.array_equal(a[i].texture, c[i].texture)
+        assert np.linalg.norm(a[i].origin - c[i].origin) > 1.0  # the same surface in another place
+    poster_a = [q for q in a if q.name.startswith("poster")]
+    poster_c = [q for q in c if q.name.startswith("poster")]
+    assert poster_a and poster_c and not _same(poster_a[0], poster_c[0])
+    assert not _same(b.quads(unique.index)[0], a[0])  # another room's floor is its own
+
+
+def test_rendering_through_portals_is_the_full_rendering():
+    v = building_views(2, 420)
+    b = Building(v.plan, texels_per_metre=30)
+    m, q = v.poses()
+    cam = demo_camera(96, 72)
+    for pose in m[::23] + q[::4]:
+        culled = b.render(cam, pose, with_depth=True)
+        full = b.render(cam, pose, with_depth=True, cull=False)
+        assert np.array_equal(culled.image, full.image) and np.array_equal(culled.depth, full.depth)
+        assert np.isfinite(full.depth).all()  # a closed building: every ray hits a surface
+        assert culled.image.std() > 10
+
+
+@pytest.fixture(scope="module")
+def tiny_building(tmp_path_factory):
+    return generate_building(tmp_path_factory.mktemp("building") / "b", seed=1, num_mapping=40, num_queries=3,
+                             width=96, height=72, texels_per_metre=40)
+
+
+def test_generate_is_deterministic_and_refuses_other_folders(tiny_building, tmp_path):
+    again = generate_building(tmp_path / "again", seed=1, num_mapping=40, num_queries=3, width=96, height=72,
+                              texels_per_metre=40)
+    files = sorted(p.relative_to(tiny_building) for p in tiny_building.rglob("*") if p.is_file())
+    assert files == sorted(p.relative_to(again) for p in again.rglob("*") if p.is_file())
+    for f in files:
+        assert (tiny_building / f).read_bytes() == (again / f).read_bytes(), f
+    other = generate_building(tmp_path / "again", seed=2, num_mapping=40, num_queries=3, width=96, height=72,
+                              texels_per_metre=40)  # over a previous building: replaced
+    assert (other / "images" / "map_00005.png").read_bytes() != (tiny_building / "images" / "map_00005.png").read_bytes()
+    (tmp_path / "keep").mkdir()
+    (tmp_path / "keep" / "x.txt").write_text("keep me")
+    with pytest.raises(PramError, match="refusing to overwrite"):
+        generate_building(tmp_path / "keep", num_mapping=40, num_queries=1, width=32, height=24)
+    (tmp_path / "file").write_text("")
+    with pytest.raises(PramError, match="not a folder"):
+        generate_building(tmp_path / "file", num_mapping=40, num_queries=1, width=32, height=24)
+    with pytest.raises(PramError, match="at least 40 mapping images"):
+        generate_building(tmp_path / "small", num_mapping=10)
+    assert (tmp_path / "keep" / "x.txt").read_text() == "keep me" and not (tmp_path / "small").exists()
+
+
+def test_dataset_loads_and_its_gt_poses_agree_with_its_images(tiny_building):
+    ds = load_dataset(tiny_building)
+    assert len(ds.mapping) == 40 and len(ds.queries) == 3 and detect_preset(tiny_building) == "indoor"
+    views = building_views(1, 40, 3)
+    m, q = views.poses()
+    for name, pose in zip(ds.mapping + ds.queries, m + q):
+        np.testing.assert_allclose(ds.poses[name].R, pose.R, atol=1e-9)
+        np.testing.assert_allclose(ds.poses[name].t, pose.t, atol=1e-9)
+    # a point rendered in one image, moved into its neighbour by the GT poses, lands where the neighbour
+    # shows the same surface point: the colours agree there (and not a few pixels off)
+    b = Building(views.plan, texels_per_metre=40)
+    cam = ds.cameras[ds.mapping[0]]
+    K = opencv_K(cam.K)
+    checked = 0
+    for i in range(39):
+        na, nb = ds.mapping[i], ds.mapping[i + 1]
+        pa, pb = ds.poses[na], ds.poses[nb]
+        da = b.render(cam, pa, with_depth=True).depth.astype(np.float64)
+        db = b.render(cam, pb, with_depth=True).depth.astype(np.float64)
+        ia, ib = ds.read_image(na).mean(2), ds.read_image(nb).mean(2)
+        ys, xs = np.mgrid[4:68:2, 4:92:2]
+        d = np.where(np.isfinite(da[ys, xs]), da[ys, xs], 1.0)
+        Xc = np.stack([(xs - K[0, 2]) / K[0, 0] * d, (ys - K[1, 2]) / K[1, 1] * d, d], -1).reshape(-1, 3)
+        uv, z = project_pinhole((Xc - pa.t) @ pa.R, pb.R, pb.t, K)
+        uv = np.nan_to_num(uv, nan=-1.0, posinf=-1.0, neginf=-1.0)
+        ui, vi = np.round(uv[:, 0]).astype(int), np.round(uv[:, 1]).astype(int)
+        ok = (z > 0.05) & (ui >= 3) & (ui < 93) & (vi >= 3) & (vi < 69)
+        ok[ok] &= np.abs(db[vi[ok], ui[ok]] - z[ok]) < 0.01 * z[ok]  # not hidden in b
+        if ok.sum() < 100:
+            continue
+        a_val = ia[ys, xs].ravel()[ok]
+        good = np.corrcoef(a_val, ib[vi[ok], ui[ok]])[0, 1]
+        off = np.corrcoef(a_val, ib[vi[ok], np.clip(ui[ok] + 3, 0, 95)])[0, 1]
+        assert good > 0.8 and good > off + 0.2, (na, nb, good, off)
+        checked += 1
+    assert checked >= 8
+    meta = json.loads((tiny_building / "building.json").read_text())
+    np.testing.assert_allclose(meta["up"], WORLD_UP)
+    assert meta["settings"]["seed"] == 1 and len(meta["rooms"]) == len(views.plan.rooms)
