@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import importlib.util
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -128,7 +127,8 @@ def test_generate_is_deterministic_and_refuses_other_folders(tiny_building, tmp_
         assert (tiny_building / f).read_bytes() == (again / f).read_bytes(), f
     other = generate_building(tmp_path / "again", seed=2, num_mapping=40, num_queries=3, width=96, height=72,
                               texels_per_metre=40)  # over a previous building: replaced
-    assert (other / "images" / "map_00005.png").read_bytes() != (tiny_building / "images" / "map_00005.png").read_bytes()
+    name = "images/map_00005.png"
+    assert (other / name).read_bytes() != (tiny_building / name).read_bytes()
     (tmp_path / "keep").mkdir()
     (tmp_path / "keep" / "x.txt").write_text("keep me")
     with pytest.raises(PramError, match="refusing to overwrite"):
@@ -180,3 +180,66 @@ def test_dataset_loads_and_its_gt_poses_agree_with_its_images(tiny_building):
     meta = json.loads((tiny_building / "building.json").read_text())
     np.testing.assert_allclose(meta["up"], WORLD_UP)
     assert meta["settings"]["seed"] == 1 and len(meta["rooms"]) == len(views.plan.rooms)
+
+
+# benchmarks/scale.py ---------------------------------------------------------------------------
+def _scale_script():
+    spec = importlib.util.spec_from_file_location("bench_scale", ROOT / "benchmarks" / "scale.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+ROW_KEYS = {"mapping_images", "query_images", "landmarks", "map_seconds", "seconds_per_mapping_image", "train_steps",
+            "recognition_precision_at_1", "recall", "ms_per_query", "hm_ms_per_query", "map_bytes",
+            "hierarchical_map_bytes", "peak_rss_mb"}
+
+
+def test_scale_benchmark_end_to_end_and_resumed(tmp_path, capsys):
+    scale = _scale_script()
+    out, js = tmp_path / "runs", tmp_path / "res" / "scale.json"
+    argv = ["--sizes", "40", "--out", str(out), "--json", str(js), "--seed", "2", "--max-steps", "3",
+            "--features", "sift", "--queries", "3", "--width", "160", "--height", "120", "--texels-per-metre", "80"]
+    scale.main(argv)
+    record = json.loads(js.read_text())
+    assert record["seed"] == 2 and "cores" in record["machine"] and len(record["sizes"]) == 1
+    row = record["sizes"][0]
+    assert ROW_KEYS <= set(row)
+    assert row["mapping_images"] == 40 and row["query_images"] == 3 and row["train_steps"] == 3
+    assert {"0.05m_5deg", "0.25m_2deg"} <= set(row["recall"]) and row["landmarks"] >= 1
+    assert set(row["peak_rss_mb"]) >= {"map", "train", "localize"} and min(row["peak_rss_mb"].values()) > 50
+    assert row["seconds_per_mapping_image"] == pytest.approx(row["map_seconds"] / 40)
+    assert set(row["map_seconds_per_stage"]) == {"features", "matching", "reconstruction", "landmarks"}
+    assert sum(row["map_seconds_per_stage"].values()) <= row["map_seconds"] + 1e-6
+    assert 0 < row["map_bytes"] < row["hierarchical_map_bytes"] and row["ms_per_query"] > 0 < row["hm_ms_per_query"]
+    stats = json.loads((out / "40" / "work" / "map_stats.json").read_text())
+    assert row["map_bytes"] == stats["map_bytes"] and row["landmarks"] == stats["landmarks"]
+    printed = capsys.readouterr().out
+    assert "| mapping images |" in printed and "\n| 40 | 3 |" in printed
+    assert (js.with_suffix(".png")).stat().st_size > 5000 and "| 40 | 3 |" in js.with_suffix(".md").read_text()
+    # again: nothing is measured again (the dataset is only checked)
+    kept = {p: p.stat().st_mtime_ns for p in [*(out / "40" / "phases").glob("*.json"), out / "40" / "work" / "map.h5"]
+            if p.name != "dataset.json"}
+    scale.main(argv)
+    assert {p: p.stat().st_mtime_ns for p in kept} == kept
+    assert json.loads(js.read_text())["sizes"][0]["map_bytes"] == row["map_bytes"]
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--sizes", "100,20"], "size 20: a building needs at least 40 mapping images"),
+    (["--sizes", "1x"], "--sizes takes comma-separated numbers"),
+    (["--sizes", "100", "--max-steps", "-1"], "--max-steps must be >= 0"),
+    (["--sizes", "100", "--seed", "-3"], "the seed must be >= 0"),
+    (["--sizes", "100", "OUT=FILE"], "is a file"),
+    (["--sizes", "100", "JSON=DIR"], "is a folder"),
+])
+def test_scale_benchmark_bad_input_is_one_line(tmp_path, argv, message):
+    scale = _scale_script()
+    (tmp_path / "file").write_text("")
+    out = tmp_path / ("file" if "OUT=FILE" in argv else "runs")
+    js = tmp_path if "JSON=DIR" in argv else tmp_path / "r.json"
+    argv = [a for a in argv if "=" not in a] + ["--out", str(out), "--json", str(js)]
+    with pytest.raises(SystemExit) as e:
+        scale.main(argv)
+    assert str(e.value.code).startswith("scale.py: error: ") and message in str(e.value.code)
+    assert "\n" not in str(e.value.code) and not (tmp_path / "runs").exists()

@@ -21,13 +21,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..geometry import Camera, Pose, camera_center
-from .common import ROOM_TO_WORLD_R, ROOM_TO_WORLD_T, model_to_world, moved_quad, textured_quad
+from .common import ROOM_TO_WORLD_R, ROOM_TO_WORLD_T, TEXELS_PER_METRE, model_to_world, moved_quad, textured_quad
 from .floorplan import DOOR_HEIGHT, DOOR_WIDTH, PARTITION_HEIGHT, PARTITION_OPENING, FloorPlan, Room
 from .render import Quad, Rect, RenderOutput, clip_near, opencv_K, render
 
 logger = logging.getLogger("pram")
 
-TEXELS_PER_METRE = 320.0
 _FAMILY = {"template": 0, "room": 1, "corridor": 2, "poster": 3}
 
 

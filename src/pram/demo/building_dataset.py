@@ -19,8 +19,9 @@ from .. import PramError
 from ..datasets.layout import write_dataset
 from ..geometry import Pose
 from ..io_utils import atomic_dir, read_json, write_json
-from .building import TEXELS_PER_METRE, Building
-from .common import ROOM_TO_WORLD_R, ROOM_TO_WORLD_T, WORLD_UP, demo_camera, look_pose, sensor, write_png
+from .building import Building
+from .common import (ROOM_TO_WORLD_R, ROOM_TO_WORLD_T, TEXELS_PER_METRE, WORLD_UP, demo_camera, look_pose, sensor,
+                     write_png)
 from .floorplan import FloorPlan, make_plan, num_rooms_for
 from .walk import View, mapping_walk, query_views
 

@@ -23,6 +23,9 @@ from .render import Quad
 from .texture import bake_lighting, make_texture
 
 
+TEXELS_PER_METRE = 320.0  # 3.1 mm texels: about 1 px at 1.5 m for f = 500 px
+
+
 def rotation(axis, angle_deg: float) -> np.ndarray:
     """The rotation matrix of angle_deg about axis (right-handed)."""
     r, _ = cv2.Rodrigues(np.asarray(axis, np.float64).reshape(3, 1) / np.linalg.norm(axis) * np.radians(angle_deg))

@@ -19,14 +19,13 @@ from .. import PramError
 from ..datasets.layout import write_dataset
 from ..geometry import Camera, Pose
 from ..io_utils import atomic_dir, write_json
-from .common import (ROOM_TO_WORLD_R, ROOM_TO_WORLD_T, WORLD_UP, demo_camera, look_pose, model_to_world, sensor,
-                     textured_quad, write_png)
+from .common import (ROOM_TO_WORLD_R, ROOM_TO_WORLD_T, TEXELS_PER_METRE, WORLD_UP, demo_camera, look_pose,
+                     model_to_world, sensor, textured_quad, write_png)
 from .render import Quad, RenderOutput, opencv_K, render
 
 logger = logging.getLogger("pram")
 
 ROOM_SIZE = (6.0, 5.0, 2.8)
-TEXELS_PER_METRE = 320.0  # 3.1 mm texels: about 1 px at 1.5 m for f = 500 px
 
 
 @dataclass
