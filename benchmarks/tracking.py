@@ -125,26 +125,13 @@ def sevenscenes_sequences(data: Path) -> list[Sequence]:
             Sequence("7scenes cut (150-199 -> 350-399, every 2nd)", frames(a + b), gt, cut=len(a))]
 
 
-def _look(scene_mod, centre_room, yaw_deg, pitch_deg, roll_deg) -> Pose:
-    """World->camera pose at centre_room (room frame) with heading (0: +x), pitch (up > 0) and roll."""
-    import cv2
-    yaw, pitch = np.radians(yaw_deg), np.radians(pitch_deg)
-    fwd = np.array([np.cos(yaw) * np.cos(pitch), np.sin(yaw) * np.cos(pitch), np.sin(pitch)])
-    right = np.cross(fwd, [0.0, 0.0, 1.0])
-    right /= np.linalg.norm(right)
-    down = np.cross(fwd, right)
-    roll, _ = cv2.Rodrigues(np.array([0.0, 0.0, np.radians(roll_deg)]))
-    R = (np.column_stack([right, down, fwd]) @ roll).T @ scene_mod.ROOM_TO_WORLD_R.T
-    C = scene_mod.ROOM_TO_WORLD_R @ centre_room + scene_mod.ROOM_TO_WORLD_T
-    return Pose(R, -R @ C)
-
-
 def demo_path(num_frames: int, start_deg: float, span_deg: float, shake_m: float = 0.0, shake_deg: float = 0.0,
               seed: int = 0) -> list[Pose]:
     """A smooth path between the mapping loop (radius ~0.9 m, looking outwards) and the room centre,
     with a slowly varying height, heading, pitch and roll; shake_m / shake_deg: a hand-held camera's
     jitter, independent Gaussian offsets of every frame's position (m, per axis) and angles (deg)."""
     from pram.demo import scene as scene_mod
+    from pram.demo.common import look_pose
     c = np.array([scene_mod.ROOM_SIZE[0] / 2, scene_mod.ROOM_SIZE[1] / 2])
     poses = []
     rng = np.random.default_rng(seed)
@@ -154,8 +141,8 @@ def demo_path(num_frames: int, start_deg: float, span_deg: float, shake_m: float
         r = 0.75 + 0.08 * np.sin(2 * np.pi * s)
         pos = np.array([*(c + r * np.array([np.cos(th), np.sin(th)])), 1.5 + 0.08 * np.sin(3 * np.pi * s)])
         dp, da = rng.normal(0.0, shake_m, 3), rng.normal(0.0, shake_deg, 3)
-        poses.append(_look(scene_mod, pos + dp, np.degrees(th) + 8 * np.sin(2 * np.pi * s) + da[0],
-                           -20 + 4 * np.sin(np.pi * s) + da[1], 1.5 * np.sin(4 * np.pi * s) + da[2]))
+        poses.append(look_pose(pos + dp, np.degrees(th) + 8 * np.sin(2 * np.pi * s) + da[0],
+                               -20 + 4 * np.sin(np.pi * s) + da[1], 1.5 * np.sin(4 * np.pi * s) + da[2]))
     return poses
 
 
