@@ -341,6 +341,8 @@ def main(argv: list[str] | None = None) -> None:
         rows = [run_size(n, args, settings[n]) for n in sizes]
     except BenchError as e:
         sys.exit(f"scale.py: error: {e}")
+    except KeyboardInterrupt:
+        sys.exit("scale.py: interrupted (finished phases are kept: the same command resumes)")
     md = table(rows)
     print(md)
     out = Path(args.json)

@@ -100,11 +100,15 @@ def test_identical_offices_share_their_textures_and_differ_by_their_posters():
 
 
 def test_rendering_through_portals_is_the_full_rendering():
-    v = building_views(2, 420)
+    v = building_views(0, 840)  # 12 rooms, a partition wall across the corridor
+    assert len(v.plan.partitions) == 1
     b = Building(v.plan, texels_per_metre=30)
     m, q = v.poses()
+    x = v.plan.partitions[0]
+    near = [i for i, view in enumerate(v.mapping) if abs(view.centre[0] - x) < 2.0 and abs(view.centre[1]) < 1.1]
+    assert len(near) >= 20  # walking through its opening, both ways
     cam = demo_camera(96, 72)
-    for pose in m[::23] + q[::4]:
+    for pose in [m[i] for i in near[::4]] + m[::60] + q[::6]:
         culled = b.render(cam, pose, with_depth=True)
         full = b.render(cam, pose, with_depth=True, cull=False)
         assert np.array_equal(culled.image, full.image) and np.array_equal(culled.depth, full.depth)
