@@ -16,7 +16,7 @@ from pram.demo.building import Building
 from pram.demo.building_dataset import building_views, generate_building
 from pram.demo.common import WORLD_UP, demo_camera
 from pram.demo.floorplan import make_plan
-from pram.demo.render import opencv_K
+from pram.demo.render import Quad, opencv_K, render
 from pram.demo.walk import MIN_QUERY_DISTANCE
 from pram.geometry import project_pinhole
 
@@ -97,6 +97,21 @@ def test_identical_offices_share_their_textures_and_differ_by_their_posters():
     poster_c = [q for q in c if q.name.startswith("poster")]
     assert poster_a and poster_c and not _same(poster_a[0], poster_c[0])
     assert not _same(b.quads(unique.index)[0], a[0])  # another room's floor is its own
+
+
+def test_a_clip_rectangle_bounds_what_a_quad_draws():
+    tex = np.full((10, 10, 3), 200, np.uint8)
+    wall = Quad(origin=[-2, -2, 3], axis_u=[1, 0, 0], axis_v=[0, 1, 0], size=(4, 4), texture=tex)
+    K = np.array([[100.0, 0, 49.5], [0, 100.0, 39.5], [0, 0, 1]])
+    for s in (1, 2, 3):
+        out = render([wall], K, np.eye(3), np.zeros(3), 100, 80, supersample=s, with_depth=True,
+                     clips=[(20.0, 10.0, 59.0, 49.0)])
+        drawn = np.isfinite(out.depth)  # the rectangle, widened by at most a pixel (conservative)
+        assert drawn[10:50, 20:60].all() and drawn.sum() <= 42 * 42 and not drawn[:, 61:].any()
+        assert (out.image[12:48, 22:58] == 200).all() and (out.image[:, 62:] == 0).all()
+        assert not out.image[:8].any() and not out.image[52:].any() and not out.image[:, :18].any()
+    with pytest.raises(ValueError):
+        render([wall], K, np.eye(3), np.zeros(3), 100, 80, clips=[])
 
 
 def test_rendering_through_portals_is_the_full_rendering():

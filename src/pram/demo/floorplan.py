@@ -5,8 +5,8 @@ z = 0, ceiling at HEIGHT. The corridor runs along +x from x = 0 to x = length, b
 y = +w/2 (w = CORRIDOR_WIDTH). Rooms of different sizes line it on both sides, side by side from
 x = ROOM_X0: north rooms (side +1) at y > w/2, south rooms (side -1) at y < -w/2. Every room has one
 door (an opening of DOOR_WIDTH x DOOR_HEIGHT) in the wall it shares with the corridor; long corridors
-are cut by partition walls (fire doors) with an opening in the middle, about every PARTITION_EVERY
-metres, so that no view runs down the whole building.
+are cut by partition walls (fire doors) with an opening in the middle, at room boundaries clear of the
+doors and at least PARTITION_EVERY metres apart, so that no view runs down the whole building.
 
 Room frame (a room's own): door wall at y = 0, interior y in [0, depth], x in [0, width], z up. A north
 room's frame is the model frame moved by (x0, w/2); a south room's is turned by 180 degrees about z, so
