@@ -112,6 +112,25 @@ def test_checkpoint_resumes(tmp_path):
     assert summary["steps"] == 5
 
 
+def test_resume_required_goes_on_or_says_why_not(tmp_path):
+    """`pram train --resume`: it goes on from the checkpoint of this map and configuration, and is a
+    clear error where there is none to go on from (no checkpoint, or one of another map)."""
+    torch.set_num_threads(1)
+    data = synthetic_data()
+    cfg = fast_config(max_steps=8)
+    opts = TrainOptions(model_overrides=TINY, data=data, landmark_map=tiny_map(), progress=False,
+                        require_resume=True)
+    with pytest.raises(PramError, match="--resume: no training to resume"):
+        train_recognizer(tmp_path, cfg, opts)
+    assert not (tmp_path / "recognizer.pt").exists()
+    train_recognizer(tmp_path, cfg, dataclasses.replace(opts, require_resume=False))
+    summary = train_recognizer(tmp_path, dataclasses.replace(cfg, max_steps=12), opts)
+    assert summary["steps"] == 12
+    assert torch.load(tmp_path / "recognizer_last.pt", weights_only=False)["optimizer"]["state"][0]["step"] == 12
+    with pytest.raises(PramError, match="--resume: .* another map"):
+        train_recognizer(tmp_path, cfg, dataclasses.replace(opts, landmark_map=tiny_map("map-b")))
+
+
 def test_checkpoint_of_another_training_config_is_not_resumed(tmp_path):
     """A checkpoint resumes only under the training configuration it was made with (caps such as
     max_steps / max_minutes may change): otherwise a clear error, and with force a fresh start."""

@@ -279,7 +279,8 @@ def cmd_train(args) -> int:
     work.info()  # a WORK folder, before any work
     over = _overrides(args)
     s = train_recognizer(work, train_config(work.config().updated(over).train, args.max_minutes, args.max_steps),
-                         TrainOptions(preset=args.preset, force=args.force, model_overrides=over.get("recognizer")))
+                         TrainOptions(preset=args.preset, force=args.force, model_overrides=over.get("recognizer"),
+                                      require_resume=args.resume))
     _print_table([(k, str(v)) for k, v in s.items() if not isinstance(v, (dict, list))], title="training:")
     return 0
 
@@ -579,6 +580,11 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--force", action="store_true",
                     help="start afresh from a checkpoint of another preset and replace recognizer.pt even by "
                          "a worse model (the old ones are kept as *.prev)")
+    sp.add_argument("--resume", action="store_true",
+                    help="go on from the last checkpoint (WORK/recognizer_last.pt, written every minute and at the "
+                         "end) of this map and training configuration, e.g. after a --max-minutes cap or a kill; "
+                         "an error when there is none (without --resume a matching checkpoint is resumed too, and "
+                         "a missing one starts afresh)")
     set_option(sp, "train")
     sp.set_defaults(func=cmd_train)
 

@@ -101,6 +101,9 @@ class TrainOptions:
     # recognizer.pt by this run's best even if it is worse
     force: bool = False
     resume: bool = True  # from WORK/recognizer_last.pt when it was made for the same map and configuration
+    # `pram train --resume`: a checkpoint of this map, model and training configuration must be there
+    # to go on from (else a PramError); without it a missing or other checkpoint starts afresh
+    require_resume: bool = False
     model_overrides: dict[str, Any] | None = None  # RecognizerConfig fields over the preset's (tests, experiments)
     data: TrainingData | None = None  # the training data, instead of making it from WORK (tests)
     landmark_map: Any = None  # the map (or a stand-in with map_id, num_landmarks) instead of WORK/map.h5
@@ -247,6 +250,9 @@ class TrainingRun:
         from ..validation import keep_previous
         last_path = self.last_path
         if not last_path.is_file():
+            if self.opts.require_resume:
+                raise PramError(f"--resume: no training to resume in {self.work.root} (no {last_path.name}); "
+                                "run `pram train` without --resume to start one")
             return
         try:  # our own file (optimizer and generator state): a full unpickle
             ck = torch.load(last_path, map_location="cpu", weights_only=False)
@@ -255,6 +261,11 @@ class TrainingRun:
         same_map = isinstance(ck, dict) and ck.get("map_id") == self.map_id
         same_model = same_map and ck.get("config") == dataclasses.asdict(self.mcfg)
         changed = _changed_training_fields(ck.get("train_config"), self.cfg) if same_map else []
+        if self.opts.require_resume and not (same_model and not changed):
+            what = ("another map" if not same_map else "another model configuration" if not same_model else
+                    f"another training configuration ({', '.join(changed)})")
+            raise PramError(f"--resume: {last_path} belongs to {what}; run `pram train` without --resume "
+                            "(with --force to start afresh)")
         if same_model and not changed:
             self.model.load_state_dict(ck["state_dict"])
             self.opt.load_state_dict(ck["optimizer"])
