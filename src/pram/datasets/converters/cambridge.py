@@ -24,7 +24,7 @@ import numpy as np
 
 from ... import PramError
 from ...geometry import Camera, Pose, qvec_to_rotmat
-from .common import image_size, pose_from_center, select_scenes, stride, write_group_marker, write_prepared
+from .common import convert_scenes, image_size, pose_from_center, select_scenes, stride, write_prepared
 from .nvm import NvmModel, colmap_camera_from_nvm, read_nvm
 
 logger = logging.getLogger("pram")
@@ -133,7 +133,8 @@ def scene_cameras(model: NvmModel, names: Sequence[str], scene_dir: Path,
 
 
 def convert_scene(scene_dir: Path, out: Path, *, link_images: bool = True, mapping_stride: int = 1,
-                  query_stride: int = 1) -> Path:
+                  query_stride: int = 1, name: str | None = None) -> Path:
+    """One scene -> a dataset at OUT (`name`: its folder name in a group, default the scene folder's)."""
     scene_dir = Path(scene_dir)
     train = read_pose_list(scene_dir / "dataset_train.txt")
     test = read_pose_list(scene_dir / "dataset_test.txt")
@@ -170,7 +171,5 @@ def convert(src: Path, out: Path, *, scenes: Sequence[str] | None = None, link_i
     if not scenes and len(found) > 1 and "Street" in found:
         logger.info("Cambridge Landmarks: skipping Street (not among the paper's five scenes; name it to convert it)")
         del found["Street"]
-    done = [convert_scene(d, out / name, link_images=link_images, mapping_stride=mapping_stride,
-                          query_stride=query_stride) for name, d in found.items()]
-    write_group_marker(out, PRESET, src, done)
-    return done
+    return convert_scenes(found, out, src, PRESET, convert_scene, link_images=link_images,
+                          mapping_stride=mapping_stride, query_stride=query_stride)

@@ -5,7 +5,7 @@ import logging
 import os
 import shutil
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 from tqdm import tqdm
@@ -123,6 +123,15 @@ def write_group_marker(out: Path, preset: str, source: Path, datasets: Sequence[
     """OUT/pram.json for a folder of per-scene datasets (one multi-scene map)."""
     write_json(Path(out) / MARKER, {"preset": preset, "source": str(Path(source).resolve()),
                                     "datasets": [Path(d).name for d in datasets]})
+
+
+def convert_scenes(found: Mapping[str, Path], out: Path, src: Path, preset: str,
+                   convert_scene: Callable[..., Path], **options: Any) -> list[Path]:
+    """Each scene found -> OUT/<name>/ (`convert_scene(dir, OUT/name, name=name, **options)`), then
+    OUT/pram.json: OUT is one multi-scene map."""
+    done = [convert_scene(d, Path(out) / name, name=name, **options) for name, d in found.items()]
+    write_group_marker(out, preset, src, done)
+    return done
 
 
 def select_scenes(found: dict[str, Path], wanted: Sequence[str] | None, kind: str) -> dict[str, Path]:

@@ -23,7 +23,7 @@ import numpy as np
 
 from ... import PramError
 from ...geometry import Camera, Pose
-from .common import pose_from_cam_to_world, read_matrix4, select_scenes, stride, write_group_marker, write_prepared
+from .common import convert_scenes, pose_from_cam_to_world, read_matrix4, select_scenes, stride, write_prepared
 from .pgt import PseudoGT, truth_record
 
 logger = logging.getLogger("pram")
@@ -93,13 +93,14 @@ def read_sequence(seq_dir: Path, pgt: PseudoGT | None = None) -> tuple[list[str]
 
 
 def convert_scene(scene_dir: Path, out: Path, *, link_images: bool = True, mapping_stride: int = 1,
-                  query_stride: int = 1, pgt: Path | None = None) -> Path:
+                  query_stride: int = 1, pgt: Path | None = None, name: str | None = None) -> Path:
     scene_dir = Path(scene_dir)
+    name = name or scene_dir.name
     train = read_split(scene_dir / "TrainSplit.txt")
     test = read_split(scene_dir / "TestSplit.txt")
     if set(train) & set(test):
         raise PramError(f"{scene_dir}: sequences {sorted(set(train) & set(test))} are in both splits")
-    truth = PseudoGT(pgt, scene_dir.name) if pgt is not None else None
+    truth = PseudoGT(pgt, name) if pgt is not None else None
     poses: dict[str, Pose] = {}
     cameras: dict[str, Camera] = {}
     mapping: list[str] = []
@@ -118,14 +119,14 @@ def convert_scene(scene_dir: Path, out: Path, *, link_images: bool = True, mappi
     else:
         truth_text = ("Camera: PINHOLE 640x480 f=525 c=(320, 240). Poses: world->camera, from the camera->world "
                       "matrices of the dataset (KinectFusion).")
-    readme = (f"# 7-Scenes {scene_dir.name}\n\nConverted by `pram data prepare 7scenes` from {scene_dir.resolve()}.\n"
+    readme = (f"# 7-Scenes {name}\n\nConverted by `pram data prepare 7scenes` from {scene_dir.resolve()}.\n"
               f"Mapping: sequences {train} (TrainSplit.txt), queries: sequences {test} (TestSplit.txt)"
               f"{f', every {mapping_stride}th mapping frame' if mapping_stride > 1 else ''}"
               f"{f', every {query_stride}th query frame' if query_stride > 1 else ''}.\n"
               f"{truth_text} Units: metres. Metrics: recall at (5 cm, 5 deg), (2 cm, 2 deg), (1 cm, 1 deg).\n")
     return write_prepared(out, cameras=cameras, poses=poses, mapping=mapping, queries=queries,
                           sources=sources, link=link_images, preset=PRESET, source=scene_dir, readme=readme,
-                          extra={"benchmark": "7scenes", "scene": scene_dir.name,
+                          extra={"benchmark": "7scenes", "scene": name,
                                  "mapping_stride": mapping_stride, "query_stride": query_stride,
                                  **truth_record(truth, "kinectfusion")})
 
@@ -134,8 +135,5 @@ def convert(src: Path, out: Path, *, scenes: Sequence[str] | None = None, link_i
             mapping_stride: int = 1, query_stride: int = 1, pgt: Path | None = None) -> list[Path]:
     """Every scene (or those named) of a 7-Scenes folder -> OUT/<scene>/; OUT is then one multi-scene map."""
     src, out = Path(src), Path(out)
-    found = select_scenes(find_scenes(src), scenes, "7-Scenes")
-    done = [convert_scene(d, out / name, link_images=link_images, mapping_stride=mapping_stride,
-                          query_stride=query_stride, pgt=pgt) for name, d in found.items()]
-    write_group_marker(out, PRESET, src, done)
-    return done
+    return convert_scenes(select_scenes(find_scenes(src), scenes, "7-Scenes"), out, src, PRESET, convert_scene,
+                          link_images=link_images, mapping_stride=mapping_stride, query_stride=query_stride, pgt=pgt)

@@ -30,7 +30,7 @@ import numpy as np
 from ... import PramError
 from ...geometry import Camera, Pose
 from .pgt import PseudoGT, truth_record
-from .common import (image_size, pose_from_cam_to_world, read_matrix4, select_scenes, stride, write_group_marker,
+from .common import (convert_scenes, image_size, pose_from_cam_to_world, read_matrix4, select_scenes, stride,
                      write_prepared)
 
 logger = logging.getLogger("pram")
@@ -180,8 +180,5 @@ def convert_scene(scene_dir: Path, out: Path, *, link_images: bool = True, mappi
 def convert(src: Path, out: Path, *, scenes: Sequence[str] | None = None, link_images: bool = True,
             mapping_stride: int = 1, query_stride: int = 1, pgt: Path | None = None) -> list[Path]:
     src, out = Path(src), Path(out)
-    found = select_scenes(find_scenes(src), scenes, "12-Scenes")
-    done = [convert_scene(d, out / name, link_images=link_images, mapping_stride=mapping_stride,
-                          query_stride=query_stride, name=name, pgt=pgt) for name, d in found.items()]
-    write_group_marker(out, PRESET, src, done)
-    return done
+    return convert_scenes(select_scenes(find_scenes(src), scenes, "12-Scenes"), out, src, PRESET, convert_scene,
+                          link_images=link_images, mapping_stride=mapping_stride, query_stride=query_stride, pgt=pgt)
