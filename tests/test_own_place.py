@@ -149,7 +149,7 @@ def test_from_video_keeps_sharp_distinct_frames(shared_data, tmp_path):
         if i == 10:
             seq.append(cv2.GaussianBlur(f, (0, 0), 6))  # a blurred one
     video = _write_video(tmp_path / "walk.avi", seq)
-    cam = "PINHOLE 640 480 525 525 320 240"
+    cam = "PINHOLE 640 480 525.505 525.505 320 240"  # the SfM pseudo GT's RGB focal length
     r = _cli("data", "from-video", video, "--out", tmp_path / "DS", "--fps", 0, "--camera", cam)
     assert r.returncode == 0, r.stderr
     ds = tmp_path / "DS"
@@ -294,7 +294,7 @@ def test_colmap_import_of_the_gt_model_gives_the_posed_map(shared_data, tmp_path
 def test_video_to_map_to_localize(shared_data, tmp_path):
     """A video of 20 real frames -> from-video -> map (SfM, no poses) -> train -> localize."""
     video = _write_video(tmp_path / "walk.avi", _kitchen_frames(shared_data, 20, stride=2))
-    cam = "PINHOLE 640 480 525 525 320 240"
+    cam = "PINHOLE 640 480 525.505 525.505 320 240"  # the SfM pseudo GT's RGB focal length
     ds = tmp_path / "DS"
     assert _cli("data", "from-video", video, "--out", ds, "--fps", 0, "--camera", cam).returncode == 0
     r = _cli("map", ds, "--out", tmp_path / "W", "--landmarks", 4)

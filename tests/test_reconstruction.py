@@ -49,7 +49,8 @@ def test_7scenes_reference_model(shared_data, tmp_path):
     rec = pycolmap.Reconstruction(str(tmp_path / "W" / "sfm"))
     check_gt_poses_kept(rec, ds[0])
     scene = s["scenes"]["7scenes-redkitchen-a"]
-    assert scene["points3d"] >= 15000 and scene["mean_reprojection_error_px"] < 2.0
+    # SfM pseudo GT poses (2026-12-21: 18,399 points, 1.57 px; 20.3k at 1.70 px under the KinectFusion poses)
+    assert scene["points3d"] >= 17000 and scene["mean_reprojection_error_px"] < 1.8
 
 
 @pytest.mark.slow
