@@ -3,7 +3,8 @@ mapping set (pram.demo.building_dataset: rooms of different sizes along a corrid
 walks with exact poses; about 70 mapping images a room).
 
     python benchmarks/scale.py --sizes 100,400[,...] --out DIR --json OUT.json [--seed S] [--max-steps N]
-        [--features xfeat|aliked|sift] [--queries Q] [--width W --height H] [--rerun]
+        [--features xfeat|aliked|sift] [--queries Q] [--width W --height H] [--set SECTION.KEY=VALUE ...]
+        [--rerun]
 
 Per size N (N mapping images), each phase in a child process of its own, whose peak RSS (VmHWM) it
 reports:
@@ -128,7 +129,8 @@ def run_child(kind: str, args: list[str], result: Path, log: Path) -> dict:
 def phase_args(phase: str, ds: Path, work: Path, args: argparse.Namespace) -> tuple[str, list[str]]:
     if phase == "map":
         feats = ["--features", args.features] if args.features else []
-        return "cli", ["-v", "map", str(ds), "--out", str(work), "--landmarks", "auto", *feats]
+        sets = [a for kv in args.set for a in ("--set", kv)]
+        return "cli", ["-v", "map", str(ds), "--out", str(work), "--landmarks", "auto", *feats, *sets]
     if phase == "train":
         steps = ["--max-steps", str(args.max_steps)] if args.max_steps is not None else []
         return "cli", ["-v", "train", str(work), *steps]
@@ -156,7 +158,7 @@ def run_size(n: int, args: argparse.Namespace, settings: dict) -> dict:
     """Every phase of one size that is not in DIR/N/phases yet (or all with --rerun); the size's row."""
     d = Path(args.out) / str(n)
     ds, work, phases, logs = d / "dataset", d / "work", d / "phases", d / "logs"
-    key = {**settings, "features": args.features, "max_steps": args.max_steps}
+    key = {**settings, "features": args.features, "max_steps": args.max_steps, "set": sorted(args.set)}
     print(f"== {n} mapping images: dataset", flush=True)
     r = run_child("dataset", [str(ds), json.dumps(settings)], phases / "dataset.result.json", logs / "dataset.log")
     saved = _load(phases / "dataset.json")
@@ -298,6 +300,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     ap.add_argument("--width", type=int, default=640)
     ap.add_argument("--height", type=int, default=480)
     ap.add_argument("--texels-per-metre", type=float, default=None, help="texture density (default 320; tests: less)")
+    ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                    help="a configuration value for `pram map` (repeatable; kept in WORK, so training and "
+                         "localization use it too), e.g. pairs.num_neighbors=5")
     ap.add_argument("--rerun", action="store_true", help="measure sizes again whose results are in DIR")
     return ap.parse_args(argv)
 
@@ -313,6 +318,11 @@ def check(args: argparse.Namespace) -> tuple[list[int], dict[int, dict]]:
         raise BenchError(f"--sizes takes comma-separated numbers of mapping images, not {args.sizes!r}") from None
     if not sizes:
         raise BenchError("--sizes names no size")
+    from pram.config import parse_overrides
+    try:
+        parse_overrides(args.set)
+    except PramError as e:
+        raise BenchError(str(e)) from None
     if args.max_steps is not None and args.max_steps < 0:
         raise BenchError(f"--max-steps must be >= 0, not {args.max_steps}")
     for flag, p in (("--out", Path(args.out)), ("--json", Path(args.json))):

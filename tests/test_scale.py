@@ -251,13 +251,14 @@ def test_scale_benchmark_end_to_end_and_resumed(tmp_path, capsys):
     (["--sizes", "100", "--seed", "-3"], "the seed must be >= 0"),
     (["--sizes", "100", "OUT=FILE"], "is a file"),
     (["--sizes", "100", "JSON=DIR"], "is a folder"),
+    (["--sizes", "100", "--set", "matcher.min_scor=0.2"], "closest keys: matcher.min_score"),
 ])
 def test_scale_benchmark_bad_input_is_one_line(tmp_path, argv, message):
     scale = _scale_script()
     (tmp_path / "file").write_text("")
     out = tmp_path / ("file" if "OUT=FILE" in argv else "runs")
     js = tmp_path if "JSON=DIR" in argv else tmp_path / "r.json"
-    argv = [a for a in argv if "=" not in a] + ["--out", str(out), "--json", str(js)]
+    argv = [a for a in argv if a not in ("OUT=FILE", "JSON=DIR")] + ["--out", str(out), "--json", str(js)]
     with pytest.raises(SystemExit) as e:
         scale.main(argv)
     assert str(e.value.code).startswith("scale.py: error: ") and message in str(e.value.code)
