@@ -251,7 +251,7 @@ def test_scale_benchmark_end_to_end_and_resumed(tmp_path, capsys):
     (["--sizes", "100", "--seed", "-3"], "the seed must be >= 0"),
     (["--sizes", "100", "OUT=FILE"], "is a file"),
     (["--sizes", "100", "JSON=DIR"], "is a folder"),
-    (["--sizes", "100", "--set", "matcher.min_scor=0.2"], "closest keys: matcher.min_score"),
+    (["--sizes", "100", "--set", "matcher.min_scor=0.2"], "(closest: matcher.min_score"),
 ])
 def test_scale_benchmark_bad_input_is_one_line(tmp_path, argv, message):
     scale = _scale_script()
