@@ -111,11 +111,11 @@ def run_query_blocks(group: list[Path], work: Path, block: int, hm: bool = True)
     keep = {p: p.with_suffix(".listed.txt") for p in (wd.poses, wd.poses_hierarchical) if p.is_file()}
     for p, k in keep.items():
         shutil.copy2(p, k)
-    pram, _, _ = localize_and_evaluate(work, datasets, wd.config())
+    pram, _, _ = localize_and_evaluate(wd, datasets, wd.config())
     shutil.move(wd.poses, work / "poses_query_blocks.txt")
     if hm:
-        loc_cfg, _ = ensure_reference_map(datasets, work)
-        hm = evaluate_hierarchical(HierarchicalLocalizer.from_work(work, loc_cfg), datasets, work)
+        loc_cfg, _ = ensure_reference_map(datasets, wd)
+        hm = evaluate_hierarchical(HierarchicalLocalizer.from_work(wd, loc_cfg), datasets, wd)
         shutil.move(wd.poses_hierarchical, work / "poses_query_blocks_hierarchical.txt")
     else:
         hm = None

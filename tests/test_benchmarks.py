@@ -53,6 +53,14 @@ def test_compare_runs_both_methods_and_writes_the_table(tiny_scene, tmp_path, mo
     assert again["pram"]["reused_map_and_recognizer"] and again["pram"]["map_bytes"] == pair["pram"]["map_bytes"]
     assert again["pram"]["num_queries"] == again["hierarchical"]["num_queries"] == 3
     assert again["pram"]["training"]["steps"] == pair["pram"]["training"]["steps"]
+    # --query-blocks: both methods over every frame of the query blocks, on the same map
+    monkeypatch.setattr(sys, "argv", ["compare.py", str(tiny_scene), "--work", str(tmp_path / "w"),
+                                      "--features", "sift", "--reuse", "--query-blocks", "10"])
+    compare.main()
+    qb = json.loads((work / "compare.json").read_text())["query_blocks"]
+    assert qb["num_frames"] == qb["pram"]["num_queries"] == qb["hierarchical"]["num_queries"] == 3
+    assert (work / "poses_query_blocks_hierarchical.txt").is_file()
+    assert {f: (work / f).stat().st_mtime_ns for f in built} == built
 
 
 def test_ablation_rows_reuse_or_retrain_as_their_switch_needs(tiny_scene, tmp_path, monkeypatch):
