@@ -177,6 +177,20 @@ def test_retrieval_finds_the_image_with_its_own_clusters(tmp_path):
         idx.query(np.zeros((5, dim + 1), np.float32), 1)
 
 
+def test_top_k_pairs_in_chunks_match_the_full_similarity_matrix():
+    rng = np.random.default_rng(2)
+    g = rng.normal(size=(37, 24)).astype(np.float32)
+    g[5] = g[9]  # equal similarities: ties broken by index
+    g /= np.linalg.norm(g, axis=1, keepdims=True)
+    idx = RetrievalIndex([f"i{j}" for j in range(37)], np.zeros((1, 24), np.float32), g)
+    sim = g @ g.T
+    np.fill_diagonal(sim, -np.inf)
+    for k in (1, 4, 36, 50):
+        dense = [(i, int(j)) for i in range(37) for j in np.argsort(-sim[i], kind="stable")[:min(k, 36)]]
+        assert idx.top_k_pairs(k, rows_per_chunk=5) == dense
+        assert idx.top_k_pairs(k) == dense
+
+
 def test_retrieval_of_a_map_image_returns_itself_synthetic_scene(tmp_path):
     s = Scene(np.random.default_rng(2))
     write_map(tmp_path, [s])

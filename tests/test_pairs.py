@@ -31,6 +31,38 @@ def test_pairs_from_poses_k_nearest_and_angle():
         assert ang <= 60 + 1e-6
 
 
+def _pairs_from_poses_dense(names, poses, num_neighbors, max_view_angle_deg):
+    """The N x N rule pairs_from_poses replaced: the reference it must agree with."""
+    centers = np.stack([poses[n].center for n in names])
+    axes = np.stack([poses[n].R[2] for n in names])
+    dist = np.linalg.norm(centers[:, None] - centers[None], axis=-1)
+    dist[np.clip(axes @ axes.T, -1, 1) < np.cos(np.radians(max_view_angle_deg))] = np.inf
+    np.fill_diagonal(dist, np.inf)
+    pairs = set()
+    for i in range(len(names)):
+        for j in np.argsort(dist[i], kind="stable")[:num_neighbors]:
+            if np.isfinite(dist[i, j]):
+                pairs.add((min(i, j), max(i, j)))
+    return [(names[i], names[j]) for i, j in sorted(pairs)]
+
+
+def test_pairs_from_poses_agrees_with_the_dense_rule():
+    from pram.geometry import Pose
+    from scipy.spatial.transform import Rotation
+    rng = np.random.default_rng(3)
+    # a random walk with random headings (many neighbours fail the angle test), and a grid of equal
+    # spacings (ties in distance, broken by name order)
+    walk = {f"w{i:03d}": Pose(Rotation.from_euler("z", rng.uniform(0, 360), degrees=True).as_matrix()
+                              @ Rotation.from_euler("x", 90, degrees=True).as_matrix(), rng.normal(size=3) * 2)
+            for i in range(150)}
+    grid = {f"g{i:03d}": look_at(np.array([i % 8, i // 8, 0.0]), np.array([i % 8, i // 8 + 5.0, 0.3]))
+            for i in range(64)}
+    for poses in (walk, grid, ring_poses(30)):
+        names = sorted(poses)
+        for k, angle in ((1, 60.0), (5, 30.0), (10, 60.0), (40, 90.0)):
+            assert pairs_from_poses(names, poses, k, angle) == _pairs_from_poses_dense(names, poses, k, angle)
+
+
 def test_pairs_exhaustive():
     p = pairs_exhaustive(["a", "b", "c", "d"])
     assert len(p) == 6 and len(set(p)) == 6

@@ -108,6 +108,26 @@ class RetrievalIndex:
         top = top[np.lexsort((top, -sim[top]))]
         return [(self.names[i], float(sim[i])) for i in top]
 
+    def top_k_pairs(self, k: int, rows_per_chunk: int = 1024) -> list[tuple[int, int]]:
+        """(i, j): each reference image i with its top k others j by similarity, best first, ties by
+        index. Row chunks of (chunk, N) similarities: memory O(N), never the N x N matrix."""
+        n = len(self.names)
+        k = min(int(k), n - 1)
+        out: list[tuple[int, int]] = []
+        if k <= 0:
+            return out
+        for r0 in range(0, n, rows_per_chunk):
+            rows = np.arange(r0, min(n, r0 + rows_per_chunk))
+            sim = self.descriptors[rows] @ self.descriptors.T
+            sim[np.arange(len(rows)), rows] = -np.inf
+            for r, i in enumerate(rows):
+                s = sim[r]
+                cut = -np.partition(-s, k - 1)[k - 1]  # the k-th largest similarity
+                cand = np.nonzero(s >= cut)[0]  # ties at the cut included, then broken by index
+                top = cand[np.lexsort((cand, -s[cand]))][:k]
+                out.extend((int(i), int(j)) for j in top)
+        return out
+
     def stored_bytes(self) -> dict[str, int]:
         """Bytes of the vocabulary (float32) and the global descriptors (float16), as stored."""
         return {"vocabulary": int(self.centers.size * 4), "global_descriptors": int(self.descriptors.size * 2)}
@@ -164,22 +184,27 @@ def build_retrieval_index(features_path: Path | str, names: Sequence[str], cfg: 
     if not names:
         raise PramError("no reference images to build the retrieval index from")
     rng = np.random.default_rng(cfg.seed)
-    descs = []
+    # two passes over features.h5, one image in memory at a time: a sample for the vocabulary, then VLAD
     with h5py.File(features_path, "r") as f:
         feature_name = str(f.attrs.get("features", ""))
         for n in names:
             if n not in f:
                 raise PramError(f"no features for reference image {n} in {features_path}")
-            descs.append(f[n]["descriptors"][()].T.astype(np.float32))
-    counts = np.array([len(d) for d in descs])
-    total = int(counts.sum())
-    if total == 0:
-        raise PramError("the reference images have no keypoints: cannot build the retrieval vocabulary")
-    # the same share of every image, so large images do not dominate the vocabulary
-    share = min(1.0, cfg.vocabulary_samples / total)
-    sample = np.concatenate([d[rng.random(len(d)) < share] if share < 1 else d for d in descs])
-    centers = fit_vocabulary(sample, cfg.vocabulary_size, cfg.seed)
-    glob = np.stack([vlad(d, centers, cfg.power_norm) for d in tqdm(descs, desc="vlad", unit="img", leave=False)])
+        total = sum(int(f[n]["descriptors"].shape[1]) for n in names)
+        if total == 0:
+            raise PramError("the reference images have no keypoints: cannot build the retrieval vocabulary")
+        # the same share of every image, so large images do not dominate the vocabulary
+        share = min(1.0, cfg.vocabulary_samples / total)
+        parts = []
+        for n in names:
+            d = f[n]["descriptors"][()].T.astype(np.float32)
+            parts.append(d[rng.random(len(d)) < share] if share < 1 else d)
+        sample = np.concatenate(parts)
+        del parts
+        centers = fit_vocabulary(sample, cfg.vocabulary_size, cfg.seed)
+        glob = np.empty((len(names), centers.size), np.float32)
+        for i, n in enumerate(tqdm(names, desc="vlad", unit="img", leave=False)):
+            glob[i] = vlad(f[n]["descriptors"][()].T, centers, cfg.power_norm)
     glob = glob.astype(np.float16).astype(np.float32)  # as stored: a built and a loaded index agree
     logger.info("retrieval: %d reference images, vocabulary of %d words from %d descriptors",
                 len(names), len(centers), len(sample))

@@ -31,6 +31,14 @@ def read_features_group(g: h5py.Group) -> Features:
                     g["descriptors"][()].T.astype(np.float32), tuple(int(v) for v in g["image_size"][()]))
 
 
+def read_keypoints_group(g: h5py.Group) -> Features:
+    """Keypoints, scores and image size without the descriptors (a (N, 0) array): what triangulation
+    and SfM need of every image at once, a few percent of the features' size."""
+    kp = g["keypoints"][()].astype(np.float32)
+    return Features(kp, g["scores"][()].astype(np.float32), np.zeros((len(kp), 0), np.float32),
+                    tuple(int(v) for v in g["image_size"][()]))
+
+
 def read_features(path: Path | str, name: str) -> Features:
     with h5py.File(path, "r") as f:
         if name not in f:

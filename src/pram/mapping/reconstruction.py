@@ -5,23 +5,27 @@ from __future__ import annotations
 import logging
 import tempfile
 import time
+from collections import OrderedDict
 from pathlib import Path
-from typing import Sequence
+from typing import Protocol, Sequence
 
 import h5py
 import numpy as np
 import pycolmap
+from scipy.spatial import cKDTree
 from tqdm import tqdm
 
 from .. import PramError
 from ..config import ReconstructionConfig
 from ..datasets.layout import write_colmap_text_model
-from ..features.base import Features, Matcher
+from ..features.base import Features, Matcher, Matches
 from ..features.io import read_features_group
 from ..geometry import Camera, Pose
 
 logger = logging.getLogger("pram")
 pycolmap.logging.minloglevel = 2  # COLMAP's INFO/WARNING chatter goes nowhere; errors still show
+FEATURE_CACHE_IMAGES = 256  # images whose features match_pairs keeps (~0.5 MB each at 2048 x 64-d)
+FLUSH_EVERY_S = 5.0  # matches.h5 reaches the disk at least this often while matching
 
 
 def _link_images(tmp: Path, image_paths: dict[str, Path]) -> Path:
@@ -43,22 +47,35 @@ def _link_images(tmp: Path, image_paths: dict[str, Path]) -> Path:
 def pairs_from_poses(names: Sequence[str], poses: dict[str, Pose], num_neighbors: int = 10,
                      max_view_angle_deg: float = 60.0) -> list[tuple[str, str]]:
     """Each image with its k nearest mapping images by camera centre, among those whose viewing
-    direction is within max_view_angle_deg (a cheap co-visibility proxy)."""
+    direction is within max_view_angle_deg (a cheap co-visibility proxy); ties by name order. A k-d tree
+    over the centres: O(N k) memory, never an N x N matrix."""
     names = list(names)
-    if len(names) < 2:
+    n = len(names)
+    if n < 2 or num_neighbors <= 0:
         return []
-    centers = np.stack([poses[n].center for n in names])
-    axes = np.stack([poses[n].R[2] for n in names])  # optical axis in world frame
-    dist = np.linalg.norm(centers[:, None] - centers[None], axis=-1)
-    cos = np.clip(axes @ axes.T, -1, 1)
-    dist[cos < np.cos(np.radians(max_view_angle_deg))] = np.inf
-    np.fill_diagonal(dist, np.inf)
-    pairs = set()
-    for i in range(len(names)):
-        order = np.argsort(dist[i], kind="stable")[:num_neighbors]
-        for j in order:
-            if np.isfinite(dist[i, j]):
-                pairs.add((min(i, j), max(i, j)))
+    centers = np.stack([poses[m].center for m in names])
+    axes = np.stack([poses[m].R[2] for m in names])  # optical axis in world frame
+    cos_min = np.cos(np.radians(max_view_angle_deg))
+    tree = cKDTree(centers)
+    pairs: set[tuple[int, int]] = set()
+    todo = np.arange(n)
+    k = min(n, 4 * num_neighbors + 1)
+    while len(todo):
+        dist, idx = tree.query(centers[todo], k=k)
+        dist, idx = dist.reshape(len(todo), -1), idx.reshape(len(todo), -1)
+        again = []
+        for i, d, j in zip(todo, dist, idx):
+            ok = (j != i) & (axes[j] @ axes[i] >= cos_min)
+            order = np.lexsort((j[ok], d[ok]))[:num_neighbors]
+            chosen, chosen_d = j[ok][order], d[ok][order]
+            # the k-th accepted neighbour must be nearer than the farthest retrieved, or a tie or a
+            # nearer acceptable camera may lie beyond: ask for more
+            if k < n and (len(chosen) < num_neighbors or chosen_d[-1] >= d[-1]):
+                again.append(i)
+                continue
+            pairs.update((min(i, int(m)), max(i, int(m))) for m in chosen)
+        todo = np.asarray(again, dtype=np.int64)
+        k = min(n, 2 * k)
     return [(names[i], names[j]) for i, j in sorted(pairs)]
 
 
@@ -84,33 +101,62 @@ def _open_matches(path: Path) -> h5py.File:
         return h5py.File(path, "a")
 
 
-def match_pairs(matcher: Matcher, features_path: Path, pairs: Sequence[tuple[str, str]], matches_path: Path,
-                desc: str = "matching") -> dict:
-    """Match every pair into matches_path (group per pair: matches (M,2) int32, scores (M,) float16).
-    Pairs already in the file are skipped, so an interrupted run resumes."""
-    cache: dict[str, Features] = {}
+class PairMatcher(Protocol):
+    """A matcher that sees the images' names, so it can use what is known about them (their poses:
+    pram.mapping.guided.GuidedPairMatcher)."""
+    name: str
+
+    def match_pair(self, a: str, b: str, fa: Features, fb: Features) -> Matches: ...
+
+
+class FeatureCache:
+    """The features of the images matched lately, read from features.h5 on demand: pairs come grouped by
+    their first image, so a few hundred images in memory serve any N (never every image's features)."""
+
+    def __init__(self, ff: h5py.File, capacity: int = FEATURE_CACHE_IMAGES):
+        self.ff, self.capacity = ff, capacity
+        self.items: OrderedDict[str, Features] = OrderedDict()
+        self.reads = 0
+
+    def get(self, name: str) -> Features:
+        if name in self.items:
+            self.items.move_to_end(name)
+            return self.items[name]
+        if name not in self.ff:
+            raise PramError(f"no features for {name} in {self.ff.filename}")
+        feats = self.items[name] = read_features_group(self.ff[name])
+        self.reads += 1
+        if len(self.items) > self.capacity:
+            self.items.popitem(last=False)
+        return feats
+
+
+def match_pairs(matcher: Matcher | PairMatcher, features_path: Path, pairs: Sequence[tuple[str, str]],
+                matches_path: Path, desc: str = "matching") -> dict:
+    """Match every pair into matches_path (group per pair: matches (M,2) int32, scores (M,) float16),
+    each written as it is matched and flushed every few seconds. Pairs already in the file are skipped,
+    so an interrupted run resumes."""
+    match = matcher.match_pair if hasattr(matcher, "match_pair") else (lambda a, b, fa, fb: matcher.match(fa, fb))
     t0 = time.perf_counter()
     done = 0
     with h5py.File(features_path, "r") as ff, _open_matches(Path(matches_path)) as fm:
         todo = [(a, b) for a, b in pairs if pair_key(a, b) not in fm]
-
-        def get(n: str) -> Features:
-            if n not in cache:
-                if n not in ff:
-                    raise PramError(f"no features for {n} in {features_path}")
-                cache[n] = read_features_group(ff[n])
-            return cache[n]
-
+        cache = FeatureCache(ff)
+        last_flush = time.perf_counter()
         for a, b in tqdm(todo, desc=desc, unit="pair", disable=not todo):
-            m = matcher.match(get(a), get(b))
+            m = match(a, b, cache.get(a), cache.get(b))
             g = fm.create_group(pair_key(a, b))
             g.attrs["name0"], g.attrs["name1"] = a, b
             g.create_dataset("matches", data=m.indices.astype(np.int32))
             g.create_dataset("scores", data=m.scores.astype(np.float16))
             done += 1
+            if time.perf_counter() - last_flush > FLUSH_EVERY_S:
+                fm.flush()
+                last_flush = time.perf_counter()
     dt = time.perf_counter() - t0
     return {"matched": done, "skipped": len(pairs) - done, "seconds": dt,
-            "seconds_per_pair": dt / done if done else 0.0}
+            "seconds_per_pair": dt / done if done else 0.0, "matcher": getattr(matcher, "name", ""),
+            "feature_reads": cache.reads if todo else 0}
 
 
 def _skew(v: np.ndarray) -> np.ndarray:
@@ -135,7 +181,7 @@ def sampson_distance(F: np.ndarray, x0: np.ndarray, x1: np.ndarray) -> np.ndarra
     return np.sqrt(num / np.maximum(den, 1e-12))
 
 
-def _undistorted_pixels(cam: Camera, kpts: np.ndarray) -> np.ndarray:
+def undistorted_pixels(cam: Camera, kpts: np.ndarray) -> np.ndarray:
     """COLMAP-convention pixels of an equivalent pinhole camera (identity for pinhole models)."""
     xy = kpts + 0.5
     if cam.model in ("PINHOLE", "SIMPLE_PINHOLE"):
@@ -186,8 +232,8 @@ def verify_with_poses(rec: pycolmap.Reconstruction, features: dict[str, Features
             if len(m) < cfg.min_matches:
                 continue
             F = fundamental_from_poses(cameras[a], poses[a], cameras[b], poses[b])
-            x0 = _undistorted_pixels(cameras[a], features[a].keypoints[m[:, 0]])
-            x1 = _undistorted_pixels(cameras[b], features[b].keypoints[m[:, 1]])
+            x0 = undistorted_pixels(cameras[a], features[a].keypoints[m[:, 0]])
+            x1 = undistorted_pixels(cameras[b], features[b].keypoints[m[:, 1]])
             ok = sampson_distance(F, x0, x1) <= cfg.epipolar_threshold_px
             if ok.sum() >= cfg.min_matches:
                 verified[(a, b)] = m[ok]

@@ -38,18 +38,13 @@ def pairs_sequential(names: Sequence[str], window: int) -> list[tuple[str, str]]
 
 
 def pairs_from_retrieval(names: Sequence[str], features_path: Path, k: int, cfg: PramConfig) -> list[tuple[str, str]]:
-    """Each image with its top-k others by VLAD similarity over the images' own local descriptors."""
+    """Each image with its top-k others by VLAD similarity over the images' own local descriptors (in row
+    chunks: never an N x N similarity matrix)."""
     from ..retrieval import build_retrieval_index
     if k <= 0 or len(names) < 2:
         return []
     index = build_retrieval_index(features_path, names, cfg.baseline)
-    sim = index.descriptors @ index.descriptors.T
-    np.fill_diagonal(sim, -np.inf)
-    out = []
-    for i in range(len(index.names)):
-        for j in np.argsort(-sim[i], kind="stable")[:k]:
-            out.append((index.names[i], index.names[int(j)]))
-    return out
+    return [(index.names[i], index.names[j]) for i, j in index.top_k_pairs(k)]
 
 
 def sfm_pairs(names: Sequence[str], features_path: Path, cfg: PramConfig) -> list[tuple[str, str]]:
