@@ -43,12 +43,33 @@ class MatcherConfig:
     min_score: float = 0.1  # LightGlue filter threshold
     ratio_test: float = 0.8  # nearest-neighbour matcher only
     mutual: bool = True
+    # How `pram map` matches the pairs of a scene with known poses: "learned" (the matcher above) or
+    # "guided" (pram.mapping.guided: mutual nearest descriptors among the keypoints within
+    # guided_epipolar_px of their epipolar lines under the known poses; no network, a fraction of the
+    # learned matcher's time a pair). Whether it keeps the map's points and recall is measured by
+    # benchmarks/mapping_options.py (docs/architecture.md "Mapping cost"); until then "learned" stays the
+    # default. Scenes without poses (SfM) always use the learned matcher, and so does localization.
+    mapping: str = "learned"  # learned | guided
+    guided_epipolar_px: float = 4.0  # Sampson distance, as ReconstructionConfig.epipolar_threshold_px
+    guided_ratio: float = 0.9  # best / second-best descriptor distance among a keypoint's candidates
+    guided_min_similarity: float = 0.5  # cosine similarity of the unit descriptors
 
 
 @dataclass
 class PairsConfig:
-    num_neighbors: int = 10  # co-visible mapping images matched per image
+    """Which mapping images of a scene with known poses are matched (unposed scenes: SfmConfig)."""
+    # "nearest": each image with its num_neighbors nearest cameras whose viewing directions are within
+    # max_view_angle_deg. "overlap" (pram.mapping.overlap): the seed_neighbors nearest, matched first
+    # for sparse depths, then each image with its max_pairs_per_image best by view overlap (the share
+    # of one view's samples the other sees, >= min_overlap), the pair graph connected. Fewer pairs an
+    # image than "nearest"; measured by benchmarks/mapping_options.py before it may become the default.
+    rule: str = "nearest"  # nearest | overlap
+    num_neighbors: int = 10  # co-visible mapping images matched per image ("nearest")
     max_view_angle_deg: float = 60.0  # viewing directions further apart are not paired
+    seed_neighbors: int = 3  # "overlap": nearest cameras matched first (they stay pairs)
+    max_pairs_per_image: int = 4  # "overlap": best-overlapping images each image adds
+    min_overlap: float = 0.3  # "overlap": smaller share of the two views' samples the other sees
+    good_angle_deg: float = 3.0  # "overlap": pairs are ranked by overlap x min(1, angle / this); 0: overlap
 
 
 @dataclass

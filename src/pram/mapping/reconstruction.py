@@ -181,6 +181,29 @@ def sampson_distance(F: np.ndarray, x0: np.ndarray, x1: np.ndarray) -> np.ndarra
     return np.sqrt(num / np.maximum(den, 1e-12))
 
 
+def pixel_rays(cam: Camera, pose: Pose, x: np.ndarray) -> np.ndarray:
+    """World directions (M, 3) of pinhole pixels x (M, 2) in COLMAP convention (undistorted_pixels), scaled
+    to a camera-frame z of 1: a point at depth z along a ray is centre + z * ray."""
+    h = np.concatenate([np.asarray(x, np.float64), np.ones((len(x), 1))], 1) @ np.linalg.inv(cam.K).T
+    return h @ pose.R  # R^T applied row-wise: camera -> world
+
+
+def midpoint_depths(x0: np.ndarray, x1: np.ndarray, cam0: Camera, pose0: Pose, cam1: Camera, pose1: Pose
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Midpoint triangulation of matched pinhole pixels (COLMAP convention): the depth of each match in
+    camera 0 and in camera 1 (NaN where the rays are parallel) and the cosine of the angle between them."""
+    d0, d1 = pixel_rays(cam0, pose0, x0), pixel_rays(cam1, pose1, x1)
+    b = pose1.center - pose0.center
+    a00, a01, a11 = np.sum(d0 * d0, 1), np.sum(d0 * d1, 1), np.sum(d1 * d1, 1)
+    r0, r1 = d0 @ b, d1 @ b
+    det = a00 * a11 - a01 ** 2
+    parallel = det <= 1e-12 * a00 * a11
+    det = np.where(parallel, 1.0, det)
+    s = np.where(parallel, np.nan, (r0 * a11 - r1 * a01) / det)
+    u = np.where(parallel, np.nan, (r0 * a01 - r1 * a00) / det)
+    return s, u, a01 / np.sqrt(a00 * a11)
+
+
 def undistorted_pixels(cam: Camera, kpts: np.ndarray) -> np.ndarray:
     """COLMAP-convention pixels of an equivalent pinhole camera (identity for pinhole models)."""
     xy = kpts + 0.5
