@@ -15,9 +15,12 @@ from .. import PramError
 from ..config import PramConfig
 from ..datasets.layout import PosedDataset
 from ..features import get_extractor, get_matcher, matcher_name
-from ..features.io import extract_images, read_features_group
+from ..features.base import Matcher
+from ..features.io import extract_images, read_keypoints_group
 from ..io_utils import atomic_dir
 from ..work import WorkDir, WorkInfo
+from .guided import GuidedPairMatcher
+from .overlap import overlap_pairs, seed_depths
 from .reconstruction import (
     match_pairs, model_summary, pairs_from_poses, triangulate_known_poses,
 )
@@ -32,6 +35,51 @@ def _signature_of(path: Path) -> str | None:
             return f.attrs.get("signature")
     except OSError:
         return None
+
+
+# MatcherConfig keys of the posed-mapping matcher, added after WORKs were first built: in the signature
+# only for guided matching, so that features.h5 / matches.h5 of a WORK built before them still resume
+_MAPPING_MATCHER_KEYS = ("mapping", "guided_epipolar_px", "guided_ratio", "guided_min_similarity")
+MAPPING_MATCHERS = ("learned", "guided")
+PAIR_RULES = ("nearest", "overlap")
+
+
+def feature_signature(cfg: PramConfig) -> str:
+    """The settings features.h5 and matches.h5 were made with (another signature starts them anew)."""
+    items = sorted(cfg.matcher.__dict__.items())
+    matcher = [(k, v) for k, v in items if k not in _MAPPING_MATCHER_KEYS or cfg.matcher.mapping != "learned"]
+    return repr((sorted(cfg.features.__dict__.items()), matcher))
+
+
+def mapping_matcher(cfg: PramConfig, ds: PosedDataset, learned: Matcher) -> Matcher | GuidedPairMatcher:
+    """The matcher of a scene's pairs: MatcherConfig.mapping "guided" for a scene with known poses
+    (pram.mapping.guided), else the learned one."""
+    check_mapping_options(cfg)
+    if cfg.matcher.mapping == "guided" and ds.has_mapping_poses:
+        return GuidedPairMatcher({ds.prefix + n: ds.cameras[n] for n in ds.mapping},
+                                 {ds.prefix + n: ds.poses[n] for n in ds.mapping}, cfg.matcher)
+    return learned
+
+
+def check_mapping_options(cfg: PramConfig) -> None:
+    """The posed-mapping options (MatcherConfig.mapping and guided_*, PairsConfig.rule and its overlap
+    keys) are possible values: checked before any work, a one-line PramError otherwise."""
+    m, p = cfg.matcher, cfg.pairs
+    if m.mapping not in MAPPING_MATCHERS:
+        raise PramError(f"matcher.mapping must be one of {', '.join(MAPPING_MATCHERS)}, not {m.mapping!r}")
+    if p.rule not in PAIR_RULES:
+        raise PramError(f"pairs.rule must be one of {', '.join(PAIR_RULES)}, not {p.rule!r}")
+    checks = [("matcher.guided_epipolar_px", m.guided_epipolar_px, m.guided_epipolar_px > 0, "> 0"),
+              ("matcher.guided_ratio", m.guided_ratio, 0 < m.guided_ratio <= 1, "in (0, 1]"),
+              ("matcher.guided_min_similarity", m.guided_min_similarity, -1 <= m.guided_min_similarity <= 1,
+               "in [-1, 1]"),
+              ("pairs.seed_neighbors", p.seed_neighbors, p.seed_neighbors >= 1, ">= 1"),
+              ("pairs.max_pairs_per_image", p.max_pairs_per_image, p.max_pairs_per_image >= 0, ">= 0"),
+              ("pairs.min_overlap", p.min_overlap, 0 <= p.min_overlap <= 1, "in [0, 1]"),
+              ("pairs.good_angle_deg", p.good_angle_deg, p.good_angle_deg >= 0, ">= 0")]
+    for key, value, ok, rule in checks:
+        if not ok:
+            raise PramError(f"{key} must be {rule}, not {value}")
 
 
 def _feature_files(work: WorkDir, signature: str) -> tuple[Path, Path]:
@@ -86,17 +134,47 @@ def _read_mapping_image(ds: PosedDataset, name: str):
     return img
 
 
+def _pairs_of_scene(ds: PosedDataset, cfg: PramConfig, matcher: Matcher | GuidedPairMatcher, features_path: Path,
+                    matches_path: Path, desc: str, msums: list[dict]) -> tuple[list[tuple[str, str]], dict]:
+    """The pairs of one scene (PairsConfig.rule under known poses, SfM pairs otherwise) and a summary of
+    how they were chosen. The overlap rule matches its seed pairs here (their summary into msums)."""
+    names = [ds.prefix + n for n in ds.mapping]
+    if not ds.has_mapping_poses:
+        return sfm_pairs(names, features_path, cfg), {}
+    poses = {ds.prefix + n: ds.poses[n] for n in ds.mapping}
+    pc = cfg.pairs
+    if pc.rule == "nearest":
+        return pairs_from_poses(names, poses, pc.num_neighbors, pc.max_view_angle_deg), {}
+    cams = {ds.prefix + n: ds.cameras[n] for n in ds.mapping}
+    seeds = pairs_from_poses(names, poses, pc.seed_neighbors, pc.max_view_angle_deg)
+    msums.append(match_pairs(matcher, features_path, seeds, matches_path, desc=desc + " (seeds)"))
+    with h5py.File(features_path, "r") as ff:
+        kps = {n: ff[n]["keypoints"][()] for n in names}  # (N, 2) float32 each: O(keypoints) memory
+    depths = seed_depths(names, cams, poses, kps, matches_path, seeds, cfg.reconstruction.epipolar_threshold_px)
+    return overlap_pairs(names, cams, poses, depths, pc, seeds)
+
+
+def _merged_match_summaries(parts: list[dict]) -> dict:
+    matched = sum(p["matched"] for p in parts)
+    seconds = sum(p["seconds"] for p in parts)
+    return {"matched": matched, "skipped": sum(p["skipped"] for p in parts), "seconds": seconds,
+            "seconds_per_pair": seconds / matched if matched else 0.0,
+            "matcher": "+".join(sorted({p["matcher"] for p in parts if p["matched"]})),
+            "feature_reads": sum(p["feature_reads"] for p in parts)}
+
+
 def images_without_points(rec: pycolmap.Reconstruction) -> list[str]:
     return sorted(im.name for im in rec.images.values() if im.num_points3D == 0)
 
 
 def build_reference_models(datasets: Sequence[PosedDataset], work: WorkDir, cfg: PramConfig) -> dict:
     """Extract features, match and reconstruct every scene. WORK/sfm is replaced only on success."""
+    check_mapping_options(cfg)
     work.root.mkdir(parents=True, exist_ok=True)
     timings: dict[str, float] = {}
     extractor = get_extractor(cfg.features)
     matcher = get_matcher(cfg.features.name, cfg.matcher)
-    signature = repr((sorted(cfg.features.__dict__.items()), sorted(cfg.matcher.__dict__.items())))
+    signature = feature_signature(cfg)
     features_path, matches_path = _feature_files(work, signature)
     sources = {ds.prefix + n: ds.image_path(n) for ds in datasets for n in ds.mapping}
     if features_path == work.features and _has_stale(features_path, sources):
@@ -114,26 +192,30 @@ def build_reference_models(datasets: Sequence[PosedDataset], work: WorkDir, cfg:
         _drop_matches_of(matches_path, set(fsum["reextracted"]))
     timings["features"] = time.perf_counter() - t0
 
-    scene_pairs = {}
-    for ds in datasets:
-        names = [ds.prefix + n for n in ds.mapping]
-        if ds.has_mapping_poses:
-            poses = {ds.prefix + n: ds.poses[n] for n in ds.mapping}
-            scene_pairs[ds.name] = pairs_from_poses(names, poses, cfg.pairs.num_neighbors,
-                                                    cfg.pairs.max_view_angle_deg)
-        else:
-            scene_pairs[ds.name] = sfm_pairs(names, features_path, cfg)
+    scene_pairs: dict[str, list[tuple[str, str]]] = {}
+    pair_stats: dict[str, dict] = {}
+    matcher_names: dict[str, str] = {}
+    msums: list[dict] = []
     t0 = time.perf_counter()
-    all_pairs = [p for ps in scene_pairs.values() for p in ps]
-    msum = match_pairs(matcher, features_path, all_pairs, matches_path)
-    timings["matching"] = time.perf_counter() - t0
+    for ds in datasets:
+        scene_matcher = mapping_matcher(cfg, ds, matcher)
+        matcher_names[ds.name] = getattr(scene_matcher, "name", "")
+        desc = f"matching {ds.name}" if len(datasets) > 1 else "matching"
+        scene_pairs[ds.name], stats = _pairs_of_scene(ds, cfg, scene_matcher, features_path, matches_path, desc,
+                                                      msums)
+        if stats:
+            pair_stats[ds.name] = stats
+        msums.append(match_pairs(scene_matcher, features_path, scene_pairs[ds.name], matches_path, desc=desc))
+    msum = _merged_match_summaries(msums)
+    timings["pairs"] = time.perf_counter() - t0 - msum["seconds"]  # choosing them (retrieval, overlap)
+    timings["matching"] = msum["seconds"]
 
     t0 = time.perf_counter()
     summaries = {}
     with atomic_dir(work.sfm) as sfm_tmp, h5py.File(features_path, "r") as ff:
         for ds in datasets:
             names = [ds.prefix + n for n in ds.mapping]
-            feats = {n: read_features_group(ff[n]) for n in names}
+            feats = {n: read_keypoints_group(ff[n]) for n in names}  # no descriptors: O(keypoints) memory
             cams = {ds.prefix + n: c for n, c in ds.cameras.items()}
             out_dir = sfm_tmp / work.model_dir(ds.name, len(datasets)).relative_to(work.sfm)
             paths = {ds.prefix + n: ds.image_path(n) for n in ds.mapping}
@@ -163,6 +245,11 @@ def build_reference_models(datasets: Sequence[PosedDataset], work: WorkDir, cfg:
             s["images_without_points"] = empty
             s["images"] = len(names)
             s["pairs"] = len(scene_pairs[ds.name])
+            s["pairs_per_image"] = len(scene_pairs[ds.name]) / max(1, len(names))
+            s["pair_rule"] = (cfg.pairs.rule if ds.has_mapping_poses else "sfm")
+            if ds.name in pair_stats:
+                s["overlap_pairs"] = pair_stats[ds.name]
+            s["matcher"] = matcher_names[ds.name]
             s["method"] = "triangulation (known poses)" if ds.has_mapping_poses else "incremental SfM"
             summaries[ds.name] = s
     timings["reconstruction"] = time.perf_counter() - t0
