@@ -194,6 +194,8 @@ def print_map_summary(summary: dict) -> None:
             ("3D points reconstructed", str(s["points3d"])),
             ("mean track length", f"{s['mean_track_length']:.2f}"),
             ("mean reprojection error", f"{s['mean_reprojection_error_px']:.2f} px"),
+            *([("matches verified", f"{s['matches_verified']:,} of {s['matches']:,} (epipolar, known poses)")]
+              if "matches_verified" in s else []),
         ], title=f"reference model {scene}:")
         if "intrinsics" in s:
             rows = [("intrinsics", s["intrinsics"]), ("verified pairs", str(s["pairs_verified"])),

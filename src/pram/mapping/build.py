@@ -224,9 +224,9 @@ def build_reference_models(datasets: Sequence[PosedDataset], work: WorkDir, cfg:
             try:
                 if ds.has_mapping_poses:
                     poses = {ds.prefix + n: ds.poses[n] for n in ds.mapping}
-                    rec = triangulate_known_poses(names, cams, poses, feats, matches_path, scene_pairs[ds.name],
-                                                  out_dir, cfg.reconstruction, paths)
-                    extra = {"metric": True}
+                    rec, extra = triangulate_known_poses(names, cams, poses, feats, matches_path,
+                                                         scene_pairs[ds.name], out_dir, cfg.reconstruction, paths)
+                    extra["metric"] = True
                 else:
                     rec, extra = reconstruct_unposed(names, cams, feats, matches_path, scene_pairs[ds.name],
                                                      out_dir, cfg, paths)

@@ -7,7 +7,7 @@ import tempfile
 import time
 from collections import OrderedDict
 from pathlib import Path
-from typing import Protocol, Sequence
+from typing import Iterator, Protocol, Sequence
 
 import h5py
 import numpy as np
@@ -245,22 +245,26 @@ def empty_model_from_poses(names: Sequence[str], cameras: dict[str, Camera], pos
     return pycolmap.Reconstruction(str(tmp))
 
 
-def verify_with_poses(rec: pycolmap.Reconstruction, features: dict[str, Features], matches_path: Path,
-                      pairs: Sequence[tuple[str, str]], cameras: dict[str, Camera], poses: dict[str, Pose],
-                      cfg: ReconstructionConfig) -> dict[tuple[str, str], np.ndarray]:
-    verified = {}
+def verified_pairs(features: dict[str, Features], matches_path: Path, pairs: Sequence[tuple[str, str]],
+                   cameras: dict[str, Camera], poses: dict[str, Pose], cfg: ReconstructionConfig
+                   ) -> Iterator[tuple[str, str, int, np.ndarray | None]]:
+    """(a, b, matches in matches.h5, the (M, 2) ones within cfg.epipolar_threshold_px under the known
+    poses or None where fewer than cfg.min_matches are), read and verified one pair at a time: the
+    caller writes each pair on, so the matches of all pairs are never in memory together."""
     with h5py.File(matches_path, "r") as fm:
         for a, b in pairs:
-            m = fm[pair_key(a, b)]["matches"][()].astype(np.int64)
+            key = pair_key(a, b)
+            if key not in fm:
+                raise PramError(f"no matches of the pair {a}, {b} in {matches_path}")
+            m = fm[key]["matches"][()].astype(np.int64)
             if len(m) < cfg.min_matches:
+                yield a, b, len(m), None
                 continue
             F = fundamental_from_poses(cameras[a], poses[a], cameras[b], poses[b])
             x0 = undistorted_pixels(cameras[a], features[a].keypoints[m[:, 0]])
             x1 = undistorted_pixels(cameras[b], features[b].keypoints[m[:, 1]])
             ok = sampson_distance(F, x0, x1) <= cfg.epipolar_threshold_px
-            if ok.sum() >= cfg.min_matches:
-                verified[(a, b)] = m[ok]
-    return verified
+            yield a, b, len(m), (m[ok] if ok.sum() >= cfg.min_matches else None)
 
 
 def _triangulation_options(cfg: ReconstructionConfig) -> pycolmap.IncrementalPipelineOptions:
@@ -275,26 +279,32 @@ def _triangulation_options(cfg: ReconstructionConfig) -> pycolmap.IncrementalPip
 def triangulate_known_poses(names: Sequence[str], cameras: dict[str, Camera], poses: dict[str, Pose],
                             features: dict[str, Features], matches_path: Path, pairs: Sequence[tuple[str, str]],
                             out_dir: Path, cfg: ReconstructionConfig,
-                            image_paths: dict[str, Path] | None = None) -> pycolmap.Reconstruction:
-    """Verify matches under the known poses, then triangulate and refine points with the poses fixed."""
+                            image_paths: dict[str, Path] | None = None) -> tuple[pycolmap.Reconstruction, dict]:
+    """Verify matches under the known poses, then triangulate and refine points with the poses fixed.
+    Returns the model and a summary: pairs_verified, matches (in matches.h5), matches_verified."""
+    stats = {"pairs_verified": 0, "matches": 0, "matches_verified": 0}
     with tempfile.TemporaryDirectory(prefix="pram-tri-") as tmp:
         tmp = Path(tmp)
         rec = empty_model_from_poses(names, cameras, poses, tmp / "empty")
         ids, db = _write_database(tmp / "database.db", rec, features)
-        verified = verify_with_poses(rec, features, matches_path, pairs, cameras, poses, cfg)
-        for (a, b), m in verified.items():
+        for a, b, num, m in verified_pairs(features, matches_path, pairs, cameras, poses, cfg):
+            stats["matches"] += num
+            if m is None:
+                continue
+            stats["pairs_verified"] += 1
+            stats["matches_verified"] += len(m)
             db.write_matches(ids[a], ids[b], m.astype(np.uint32))
             tvg = pycolmap.TwoViewGeometry(config=pycolmap.TwoViewGeometryConfiguration.CALIBRATED,
                                            inlier_matches=m.astype(np.uint32))
             db.write_two_view_geometry(ids[a], ids[b], tvg)
         db.close()
-        if not verified:
+        if not stats["pairs_verified"]:
             raise PramError("no image pair kept enough geometrically verified matches to triangulate")
         out_dir.mkdir(parents=True, exist_ok=True)
         image_root = _link_images(tmp, image_paths or {})
         result = pycolmap.triangulate_points(rec, str(tmp / "database.db"), str(image_root), str(out_dir),
                                              options=_triangulation_options(cfg))
-    return result
+    return result, stats
 
 
 def model_summary(rec: pycolmap.Reconstruction) -> dict:
