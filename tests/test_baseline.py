@@ -191,6 +191,28 @@ def test_top_k_pairs_in_chunks_match_the_full_similarity_matrix():
         assert idx.top_k_pairs(k) == dense
 
 
+def test_top_k_pairs_holds_a_bounded_block_of_similarities_whatever_n():
+    import tracemalloc
+
+    import pram.retrieval as retrieval
+    n, dim = 4000, 8
+    rng = np.random.default_rng(5)
+    g = rng.normal(size=(n, dim)).astype(np.float32)
+    idx = RetrievalIndex([f"i{j}" for j in range(n)], np.zeros((1, dim), np.float32), g)
+    bound = retrieval.TOP_K_CHUNK_ENTRIES * 4
+    tracemalloc.start()
+    try:
+        pairs = idx.top_k_pairs(2)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    # the (chunk, N) float32 block and the output list: far below one N x N matrix (64 MB) or 1024 rows
+    assert len(pairs) == 2 * n and peak < bound + 3 * 2**20 < 4 * n * n // 2
+    sim = g[:50] @ g.T
+    sim[np.arange(50), np.arange(50)] = -np.inf
+    assert [j for i, j in pairs[:100]] == [int(j) for row in np.argsort(-sim, kind="stable")[:, :2] for j in row]
+
+
 def test_retrieval_of_a_map_image_returns_itself_synthetic_scene(tmp_path):
     s = Scene(np.random.default_rng(2))
     write_map(tmp_path, [s])

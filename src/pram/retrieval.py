@@ -32,6 +32,7 @@ from .io_utils import atomic_path
 logger = logging.getLogger("pram")
 
 INDEX_FORMAT = "pram-vlad-index"
+TOP_K_CHUNK_ENTRIES = 1 << 21  # similarities top_k_pairs holds at once (8 MB of float32)
 
 
 def fit_vocabulary(descriptors: np.ndarray, num_words: int, seed: int = 0) -> np.ndarray:
@@ -108,14 +109,17 @@ class RetrievalIndex:
         top = top[np.lexsort((top, -sim[top]))]
         return [(self.names[i], float(sim[i])) for i in top]
 
-    def top_k_pairs(self, k: int, rows_per_chunk: int = 1024) -> list[tuple[int, int]]:
+    def top_k_pairs(self, k: int, rows_per_chunk: int | None = None) -> list[tuple[int, int]]:
         """(i, j): each reference image i with its top k others j by similarity, best first, ties by
-        index. Row chunks of (chunk, N) similarities: memory O(N), never the N x N matrix."""
+        index. Row chunks of (chunk, N) similarities, at most TOP_K_CHUNK_ENTRIES of them (default
+        rows_per_chunk): memory O(N), never the N x N matrix."""
         n = len(self.names)
         k = min(int(k), n - 1)
         out: list[tuple[int, int]] = []
         if k <= 0:
             return out
+        if rows_per_chunk is None:
+            rows_per_chunk = max(1, TOP_K_CHUNK_ENTRIES // n)
         for r0 in range(0, n, rows_per_chunk):
             rows = np.arange(r0, min(n, r0 + rows_per_chunk))
             sim = self.descriptors[rows] @ self.descriptors.T
@@ -126,6 +130,7 @@ class RetrievalIndex:
                 cand = np.nonzero(s >= cut)[0]  # ties at the cut included, then broken by index
                 top = cand[np.lexsort((cand, -s[cand]))][:k]
                 out.extend((int(i), int(j)) for j in top)
+            del sim, s  # (s is a view of it) before the next block is made, or two are held at once
         return out
 
     def stored_bytes(self) -> dict[str, int]:
