@@ -42,7 +42,7 @@ if str(ROOT / "benchmarks") not in sys.path:  # benchmarks/_common.py, also when
 from _common import machine  # noqa: E402
 
 PHASES = ("dataset", "map", "train", "localize", "hm")
-STAGES = ("features", "matching", "reconstruction", "landmarks")
+STAGES = ("features", "pairs", "matching", "reconstruction", "landmarks")
 TRAIN_FILES = ("recognizer.pt", "recognizer_last.pt", "recognizer_views.h5", "training_summary.json",
                "training_curves.png", "recognizer.pt.prev", "recognizer_last.pt.prev")
 
@@ -229,7 +229,7 @@ def size_row(n: int, d: Path, done: dict[str, dict]) -> dict:
 
 def table(rows: list[dict]) -> str:
     head = ("| mapping images | queries | rooms (identical) | landmarks | map s | s / mapping image "
-            "| features / matching / reconstruction / landmarks s per image | train steps | train min | precision@1 "
+            "| features / pairs / matching / reconstruction / landmarks s per image | train steps | train min | precision@1 "
             "| recall 5 cm, 5° | 25 cm, 2° | PRAM ms / query | HM ms / query | map MB | HM map MB | map / HM "
             "| peak RSS MB map / train / localize |")
     lines = [head, "|" + "---|" * (head.count("|") - 1)]

@@ -228,7 +228,7 @@ def test_scale_benchmark_end_to_end_and_resumed(tmp_path, capsys):
     assert {"0.05m_5deg", "0.25m_2deg"} <= set(row["recall"]) and row["landmarks"] >= 1
     assert set(row["peak_rss_mb"]) >= {"map", "train", "localize"} and min(row["peak_rss_mb"].values()) > 50
     assert row["seconds_per_mapping_image"] == pytest.approx(row["map_seconds"] / 40)
-    assert set(row["map_seconds_per_stage"]) == {"features", "matching", "reconstruction", "landmarks"}
+    assert set(row["map_seconds_per_stage"]) == {"features", "pairs", "matching", "reconstruction", "landmarks"}
     assert sum(row["map_seconds_per_stage"].values()) <= row["map_seconds"] + 1e-6
     assert 0 < row["map_bytes"] < row["hierarchical_map_bytes"] and row["ms_per_query"] > 0 < row["hm_ms_per_query"]
     stats = json.loads((out / "40" / "work" / "map_stats.json").read_text())
