@@ -106,3 +106,43 @@ def test_match_pairs_restarts_a_damaged_matches_file(tmp_path):
     match_pairs(Identity(), feats, [("a", "b"), ("b", "c")], matches)
     with h5py.File(matches, "r") as f:
         assert len(f.keys()) == 2
+
+
+def test_match_pairs_keeps_a_bounded_number_of_images_in_memory(tmp_path, monkeypatch):
+    import h5py
+
+    import pram.mapping.reconstruction as rec
+    from pram.features.base import Features, Matcher, Matches
+    from pram.features.io import write_features
+
+    names = [f"im{i:02d}" for i in range(30)]
+    feats = tmp_path / "features.h5"
+    with h5py.File(feats, "w") as f:
+        for i, n in enumerate(names):
+            write_features(f, n, Features(np.full((6, 2), i, np.float32), np.ones(6, np.float32),
+                                          np.full((6, 4), i, np.float32), (64, 48)))
+    held = []
+
+    class Recording(Matcher):
+        name = "recording"
+
+        def match(self, f0, f1):
+            return Matches(np.stack([np.arange(6)] * 2, 1), np.ones(6, np.float32))
+
+    real_get = rec.FeatureCache.get
+
+    def get(self, name):
+        out = real_get(self, name)
+        held.append(len(self.items))
+        assert int(out.keypoints[0, 0]) == names.index(name)  # the features of that image
+        return out
+
+    monkeypatch.setattr(rec, "FEATURE_CACHE_IMAGES", 4)
+    monkeypatch.setattr(rec.FeatureCache, "get", get)
+    # each image with its next 3 (pairs grouped by their first image, as the pair rules give them)
+    pairs = [(names[i], names[j]) for i in range(30) for j in range(i + 1, min(30, i + 4))]
+    s = rec.match_pairs(Recording(), feats, pairs, tmp_path / "matches.h5")
+    assert s["matched"] == len(pairs) and max(held) == 4
+    assert s["feature_reads"] == 30  # the window of 4 images holds every image a pair needs next
+    with h5py.File(tmp_path / "matches.h5", "r") as f:
+        assert len(f) == len(pairs)

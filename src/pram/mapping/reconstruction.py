@@ -113,8 +113,8 @@ class FeatureCache:
     """The features of the images matched lately, read from features.h5 on demand: pairs come grouped by
     their first image, so a few hundred images in memory serve any N (never every image's features)."""
 
-    def __init__(self, ff: h5py.File, capacity: int = FEATURE_CACHE_IMAGES):
-        self.ff, self.capacity = ff, capacity
+    def __init__(self, ff: h5py.File, capacity: int | None = None):
+        self.ff, self.capacity = ff, FEATURE_CACHE_IMAGES if capacity is None else capacity
         self.items: OrderedDict[str, Features] = OrderedDict()
         self.reads = 0
 
