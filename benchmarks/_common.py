@@ -1,12 +1,27 @@
-"""What the benchmarks share: the machine line of their results.
+"""What the benchmarks share: the machine line of their results, and phases run in child processes
+(each with its own peak RSS and log).
 
 Imported as `from _common import machine` (a benchmark puts its own folder on sys.path first, so that
 this works when it is run as a script and when the tests load it from its file).
+
+A benchmark that runs phases in children calls `run_child(__file__, KIND, ARGS, RESULT, LOG)`; its
+`main` hands `SCRIPT _child KIND RESULT ARGS...` to `child_main(argv, kinds)`. Kind "cli" is `pram
+ARGS...`, "localize" is `localize_child(WORK, DATASET)`; a benchmark adds its own kinds.
 """
 from __future__ import annotations
 
+import json
 import os
 import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Callable
+
+
+class BenchError(Exception):
+    """Bad input or a failed phase: one line for the user."""
 
 
 def machine() -> str:
@@ -17,3 +32,65 @@ def machine() -> str:
     except ImportError:
         gpu = "no GPU"
     return f"{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}, {gpu}"
+
+
+def peak_rss_mb() -> float:
+    """This process's peak resident set (VmHWM; ru_maxrss where /proc is absent), MiB."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    import resource
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def localize_child(work: str, dataset: str) -> dict:
+    """PRAM on the dataset's queries with the WORK's configuration: METRICS.json without the failures."""
+    from pram.datasets.layout import load_datasets
+    from pram.pipeline import localize_and_evaluate
+    from pram.work import WorkDir
+    wd = WorkDir(work)
+    metrics, _, _ = localize_and_evaluate(wd, load_datasets([dataset]), wd.config())
+    return {"metrics": {k: v for k, v in metrics.items() if k != "failures"}}
+
+
+def child_main(argv: list[str], kinds: dict[str, Callable[..., dict]] | None = None) -> int:
+    """`SCRIPT _child KIND RESULT.json ARGS...`: one phase; RESULT.json gets its outcome and peak RSS."""
+    kind, result, rest = argv[0], Path(argv[1]), argv[2:]
+    out: dict = {}
+    if kind == "cli":
+        from pram.cli import main as pram_main
+        code = pram_main(rest)
+    else:
+        import logging
+        logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+        out = {"localize": localize_child, **(kinds or {})}[kind](*rest)
+        code = 0
+    if code == 0:
+        from pram.io_utils import write_json
+        write_json(result, {**out, "peak_rss_mb": peak_rss_mb()})
+    return code
+
+
+def run_child(script: str | Path, kind: str, args: list[str], result: Path, log: Path) -> dict:
+    """Run one phase (`script _child kind result args...`) in a child process, its output to log; its
+    result dict with wall_seconds and rusage_maxrss_mb. BenchError naming the log's last line if it fails."""
+    result.unlink(missing_ok=True)
+    for folder in (result.parent, log.parent):
+        folder.mkdir(parents=True, exist_ok=True)
+    cmd = [sys.executable, str(Path(script).resolve()), "_child", kind, str(result), *args]
+    t0 = time.perf_counter()
+    with open(log, "w") as f:
+        p = subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT)
+        _, status, usage = os.wait4(p.pid, 0)
+        p.returncode = os.waitstatus_to_exitcode(status)
+    if p.returncode != 0 or not result.is_file():
+        lines = [ln for ln in log.read_text(errors="replace").splitlines() if ln.strip()]
+        raise BenchError(f"{log.stem} failed (exit {p.returncode}): {lines[-1] if lines else 'no output'} "
+                         f"(log: {log})")
+    r = json.loads(result.read_text())
+    r["wall_seconds"] = time.perf_counter() - t0
+    r["rusage_maxrss_mb"] = usage.ru_maxrss / 1024
+    return r

@@ -29,9 +29,7 @@ from __future__ import annotations
 import argparse
 import datetime
 import json
-import os
 import shutil
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -39,7 +37,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT / "benchmarks") not in sys.path:  # benchmarks/_common.py, also when the tests load this file
     sys.path.insert(0, str(ROOT / "benchmarks"))
-from _common import machine  # noqa: E402
+from _common import BenchError, child_main, machine, run_child  # noqa: E402
 
 PHASES = ("dataset", "map", "train", "localize", "hm")
 STAGES = ("features", "pairs", "matching", "reconstruction", "landmarks")
@@ -47,23 +45,7 @@ TRAIN_FILES = ("recognizer.pt", "recognizer_last.pt", "recognizer_views.h5", "tr
                "training_curves.png", "recognizer.pt.prev", "recognizer_last.pt.prev")
 
 
-class BenchError(Exception):
-    """Bad input or a failed phase: one line for the user."""
-
-
 # the child side ------------------------------------------------------------------------------
-def peak_rss_mb() -> float:
-    """This process's peak resident set (VmHWM; ru_maxrss where /proc is absent), MiB."""
-    try:
-        for line in Path("/proc/self/status").read_text().splitlines():
-            if line.startswith("VmHWM:"):
-                return int(line.split()[1]) / 1024
-    except OSError:
-        pass
-    import resource
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-
-
 def _child_dataset(path: str, settings_json: str) -> dict:
     from pram.demo.building_dataset import generate_building, is_building
     s = json.loads(settings_json)
@@ -77,55 +59,7 @@ def _child_dataset(path: str, settings_json: str) -> dict:
     return {"reused": False, "generation_seconds": dt, "images_per_second": (s["num_mapping"] + s["num_queries"]) / dt}
 
 
-def _child_localize(work: str, dataset: str) -> dict:
-    from pram.datasets.layout import load_datasets
-    from pram.pipeline import localize_and_evaluate
-    from pram.work import WorkDir
-    wd = WorkDir(work)
-    metrics, _, _ = localize_and_evaluate(wd, load_datasets([dataset]), wd.config())
-    return {"metrics": {k: v for k, v in metrics.items() if k != "failures"}}
-
-
-def child_main(argv: list[str]) -> int:
-    """`scale.py _child KIND RESULT.json ARGS...`: one phase; RESULT.json gets its outcome and peak RSS."""
-    kind, result, rest = argv[0], Path(argv[1]), argv[2:]
-    out: dict = {}
-    if kind == "cli":
-        from pram.cli import main as pram_main
-        code = pram_main(rest)
-    else:
-        import logging
-        logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-        out = (_child_dataset if kind == "dataset" else _child_localize)(*rest)
-        code = 0
-    if code == 0:
-        from pram.io_utils import write_json
-        write_json(result, {**out, "peak_rss_mb": peak_rss_mb()})
-    return code
-
-
 # the parent side -----------------------------------------------------------------------------
-def run_child(kind: str, args: list[str], result: Path, log: Path) -> dict:
-    """Run one phase in a child process (its output to log); its result dict with wall_seconds."""
-    result.unlink(missing_ok=True)
-    for folder in (result.parent, log.parent):
-        folder.mkdir(parents=True, exist_ok=True)
-    cmd = [sys.executable, str(Path(__file__).resolve()), "_child", kind, str(result), *args]
-    t0 = time.perf_counter()
-    with open(log, "w") as f:
-        p = subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT)
-        _, status, usage = os.wait4(p.pid, 0)
-        p.returncode = os.waitstatus_to_exitcode(status)
-    if p.returncode != 0 or not result.is_file():
-        lines = [ln for ln in log.read_text(errors="replace").splitlines() if ln.strip()]
-        raise BenchError(f"{log.stem} failed (exit {p.returncode}): {lines[-1] if lines else 'no output'} "
-                         f"(log: {log})")
-    r = json.loads(result.read_text())
-    r["wall_seconds"] = time.perf_counter() - t0
-    r["rusage_maxrss_mb"] = usage.ru_maxrss / 1024
-    return r
-
-
 def phase_args(phase: str, ds: Path, work: Path, args: argparse.Namespace) -> tuple[str, list[str]]:
     if phase == "map":
         feats = ["--features", args.features] if args.features else []
@@ -160,7 +94,8 @@ def run_size(n: int, args: argparse.Namespace, settings: dict) -> dict:
     ds, work, phases, logs = d / "dataset", d / "work", d / "phases", d / "logs"
     key = {**settings, "features": args.features, "max_steps": args.max_steps, "set": sorted(args.set)}
     print(f"== {n} mapping images: dataset", flush=True)
-    r = run_child("dataset", [str(ds), json.dumps(settings)], phases / "dataset.result.json", logs / "dataset.log")
+    r = run_child(__file__, "dataset", [str(ds), json.dumps(settings)], phases / "dataset.result.json",
+                  logs / "dataset.log")
     saved = _load(phases / "dataset.json")
     if r["reused"] and saved and saved.get("key") == settings:
         r = {**saved, "reused": True}
@@ -177,7 +112,7 @@ def run_size(n: int, args: argparse.Namespace, settings: dict) -> dict:
         print(f"== {n} mapping images: {phase}", flush=True)
         clean_before(phase, work)
         kind, cmd = phase_args(phase, ds, work, args)
-        r = run_child(kind, cmd, phases / f"{phase}.result.json", logs / f"{phase}.log")
+        r = run_child(__file__, kind, cmd, phases / f"{phase}.result.json", logs / f"{phase}.log")
         r["key"] = key
         (phases / f"{phase}.json").write_text(json.dumps(r, indent=1))
         done[phase] = r
@@ -343,7 +278,7 @@ def check(args: argparse.Namespace) -> tuple[list[int], dict[int, dict]]:
 def main(argv: list[str] | None = None) -> None:
     argv = sys.argv[1:] if argv is None else argv
     if argv[:1] == ["_child"]:
-        sys.exit(child_main(argv[1:]))
+        sys.exit(child_main(argv[1:], {"dataset": _child_dataset}))
     args = parse_args(argv)
     try:
         sizes, settings = check(args)

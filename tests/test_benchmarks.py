@@ -1,5 +1,5 @@
-"""benchmarks/compare.py, ablation.py, labelling.py, misses.py, latency.py and descriptors.py end to end on a
-tiny generated scene."""
+"""benchmarks/compare.py, ablation.py, labelling.py, misses.py, latency.py, descriptors.py and
+mapping_options.py end to end on a tiny generated scene."""
 from __future__ import annotations
 
 import importlib.util
@@ -239,3 +239,72 @@ def test_gt_consistency_keeps_an_exact_gt_and_flags_inflated_rotations(tiny_scen
         pycolmap.Reconstruction(str(gt_consistency.model_dir(tiny_work))),
         gt_consistency.load_gt_poses(bad / "gt"), min_angle=1.0)
     assert stats["angle_ratio"] < 0.9
+
+
+def test_mapping_options_maps_each_variant_from_an_empty_work_and_resumes(tiny_scene, tmp_path, capsys):
+    opts = _script("mapping_options")
+    out, js = tmp_path / "runs", tmp_path / "res" / "options.json"
+    argv = [str(tiny_scene), "--out", str(out), "--json", str(js), "--set", "features.name=sift",
+            "--mapping-images", "12", "--queries", "2", "--variant", "matcher.mapping=guided pairs.rule=overlap"]
+    opts.main(argv)
+    record = json.loads(js.read_text())
+    assert record["mapping_images"] == 12 and "cores" in record["machine"]
+    default, both = record["variants"]
+    assert default["variant"] == "default" and both["overrides"] == ["matcher.mapping=guided", "pairs.rule=overlap"]
+    assert (default["matcher"], default["pair_rule"]) == ("nn", "nearest")
+    assert (both["matcher"], both["pair_rule"]) == ("guided", "overlap")
+    for r in (default, both):
+        assert r["images"] == 12 and r["pairs"] > 0 and r["points3d_reconstructed"] >= r["points3d_kept"] > 0
+        assert 0 < r["matches_verified"] <= r["matches"] and r["mean_track_length"] >= 2
+        assert set(r["map_seconds_per_stage"]) == {"features", "pairs", "matching", "reconstruction", "landmarks"}
+        assert sum(r["map_seconds_per_stage"].values()) <= r["map_seconds"] + 1e-6
+        assert r["seconds_per_mapping_image"] == pytest.approx(r["map_seconds"] / 12) and r["peak_rss_mb"]["map"] > 50
+        assert "recall" not in r
+        summary = json.loads((out / opts.folder_name(r["overrides"]) / "work" / "map_summary.json").read_text())
+        assert summary["map_stats"]["points3d_kept"] == r["points3d_kept"]
+    subset = out / "dataset" / tiny_scene.name
+    assert len((subset / "mapping.txt").read_text().split()) == 12 and (subset / "images").is_dir()
+    printed = capsys.readouterr().out
+    assert "| variant |" in printed and "\n| default | " in printed and "| matcher.mapping=guided pairs.rule=overlap |" in printed
+    assert "| default |" in js.with_suffix(".md").read_text()
+    # again: the rows are kept, nothing is mapped again
+    rows = {p: p.stat().st_mtime_ns for p in out.glob("*/row.json")}
+    assert len(rows) == 2
+    opts.main(argv)
+    assert {p: p.stat().st_mtime_ns for p in out.glob("*/row.json")} == rows
+    assert json.loads(js.read_text())["variants"] == record["variants"]
+
+    # the recall columns, from a work of this run with a training summary and METRICS beside it
+    work = out / "default" / "work"
+    (work / "training_summary.json").write_text(json.dumps({"steps": 7, "train_minutes": 0.1}))
+    metrics = {"recall": {"0.05m_5deg": 0.5, "0.25m_2deg": 1.0}, "num_queries": 2, "median_translation_m": 0.01,
+               "median_rotation_deg": 0.2, "timing_ms": {"total": 90.0}, "recognition_precision_at_1": 0.8}
+    done = {"map": {"peak_rss_mb": 500.0}, "train": {"peak_rss_mb": 600.0},
+            "localize": {"metrics": metrics, "peak_rss_mb": 400.0}}
+    row = opts.variant_row([], work, done)
+    assert row["train_steps"] == 7 and row["recall"] == metrics["recall"] and row["ms_per_query"] == 90.0
+    assert row["peak_rss_mb"] == {"map": 500.0, "train": 600.0, "localize": 400.0}
+    md = opts.table([row, both])
+    assert "| 7 | 0.80 | 0.50 | 1.00 | 90 |" in md and md.splitlines()[-1].endswith(" - | - | - | - | - |")
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--variant", "matcher.maping=guided"], "unknown configuration key 'matcher.maping'"),
+    (["--set", "pairs.rule=all"], "default: pairs.rule must be one of nearest, overlap, not 'all'"),
+    (["--variant", "matcher.mapping=guided matcher.guided_ratio=2"], "matcher.guided_ratio must be in (0, 1]"),
+    (["--variant", "pairs.rule=overlap", "--variant", "pairs.rule=overlap"], "a variant is given twice"),
+    (["--variant", ""], "--variant names no override"),
+    (["--recall-steps", "0"], "--recall-steps must be >= 1"),
+    (["--queries", "3"], "--queries goes with --mapping-images"),
+    (["OUT=FILE"], "is a file"),
+])
+def test_mapping_options_bad_input_is_one_line_before_any_work(tiny_scene, tmp_path, argv, message):
+    opts = _script("mapping_options")
+    (tmp_path / "file").write_text("")
+    out = tmp_path / ("file" if "OUT=FILE" in argv else "runs")
+    argv = [str(tiny_scene), *[a for a in argv if a != "OUT=FILE"], "--out", str(out), "--json", str(tmp_path / "r.json")]
+    with pytest.raises(SystemExit) as e:
+        opts.main(argv)
+    text = str(e.value.code)
+    assert text.startswith("mapping_options.py: error: ") and message in text and "\n" not in text
+    assert not (tmp_path / "runs").exists()
