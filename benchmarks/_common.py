@@ -10,18 +10,32 @@ ARGS...`, "localize" is `localize_child(WORK, DATASET)`; a benchmark adds its ow
 """
 from __future__ import annotations
 
+import contextlib
+import datetime
 import json
 import os
 import platform
+import shlex
 import subprocess
 import sys
 import time
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Iterator
 
 
 class BenchError(Exception):
     """Bad input or a failed phase: one line for the user."""
+
+
+@contextlib.contextmanager
+def one_line_errors(script: str, interrupted: str) -> Iterator[None]:
+    """A BenchError inside: exit with `SCRIPT: error: MESSAGE`; Ctrl-C: `SCRIPT: interrupted (INTERRUPTED)`."""
+    try:
+        yield
+    except BenchError as e:
+        sys.exit(f"{script}: error: {e}")
+    except KeyboardInterrupt:
+        sys.exit(f"{script}: interrupted ({interrupted})")
 
 
 def machine() -> str:
@@ -32,6 +46,21 @@ def machine() -> str:
     except ImportError:
         gpu = "no GPU"
     return f"{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}, {gpu}"
+
+
+def write_results(json_path: str | Path, script: str, argv: list[str], table_md: str, fields: dict,
+                  md_tail: str = "") -> dict:
+    """OUT.json ({"command", "machine", "date", **fields}) and OUT's .md (those three lines, the table,
+    md_tail); the record."""
+    cmd = f"python benchmarks/{script} " + " ".join(shlex.quote(a) for a in argv)
+    record = {"command": cmd, "machine": machine(),
+              "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="minutes"), **fields}
+    out = Path(json_path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(record, indent=1) + "\n")
+    out.with_suffix(".md").write_text(f"Command: `{cmd}`  \nMachine: {record['machine']}  \nDate: {record['date']}"
+                                      f"\n\n{table_md}\n{md_tail}")
+    return record
 
 
 def peak_rss_mb() -> float:

@@ -38,7 +38,6 @@ an empty WORK, so its times are a cold build). Timings on a shared machine are i
 from __future__ import annotations
 
 import argparse
-import datetime
 import json
 import re
 import shlex
@@ -49,7 +48,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT / "benchmarks") not in sys.path:  # benchmarks/_common.py, also when the tests load this file
     sys.path.insert(0, str(ROOT / "benchmarks"))
-from _common import BenchError, child_main, machine, run_child  # noqa: E402
+from _common import BenchError, child_main, one_line_errors, run_child, write_results  # noqa: E402
 
 STAGES = ("features", "pairs", "matching", "reconstruction", "landmarks")
 MODEL_STAGES = STAGES[:-1]  # the reference model; the landmarks come after it
@@ -261,7 +260,7 @@ def main(argv: list[str] | None = None) -> None:
         sys.exit(child_main(argv[1:]))
     args = parse_args(argv)
     out_dir = Path(args.out)
-    try:
+    with one_line_errors("mapping_options.py", "finished variants are kept: the same command resumes"):
         variants = check(args)
         out_dir.mkdir(parents=True, exist_ok=True)
         dataset = Path(args.dataset)
@@ -284,22 +283,11 @@ def main(argv: list[str] | None = None) -> None:
             print(f"   map {row['map_seconds']:.0f} s ({row['seconds_per_mapping_image']:.2f} s per image), "
                   f"{row['points3d_reconstructed']:,} points", flush=True)
             rows.append(row)
-    except BenchError as e:
-        sys.exit(f"mapping_options.py: error: {e}")
-    except KeyboardInterrupt:
-        sys.exit("mapping_options.py: interrupted (finished variants are kept: the same command resumes)")
     md = table(rows)
     print(md)
-    cmd = "python benchmarks/mapping_options.py " + " ".join(shlex.quote(a) for a in argv)
-    record = {"command": cmd, "machine": machine(),
-              "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="minutes"),
-              "dataset": str(Path(args.dataset).resolve()), "mapping_images": args.mapping_images,
-              "sets": args.sets, "recall_steps": args.recall_steps, "variants": rows}
-    js = Path(args.json)
-    js.parent.mkdir(parents=True, exist_ok=True)
-    js.write_text(json.dumps(record, indent=1) + "\n")
-    js.with_suffix(".md").write_text(f"Command: `{cmd}`  \nMachine: {record['machine']}  \nDate: {record['date']}\n\n"
-                                     f"{md}\n")
+    write_results(args.json, "mapping_options.py", argv, md,
+                  {"dataset": str(Path(args.dataset).resolve()), "mapping_images": args.mapping_images,
+                   "sets": args.sets, "recall_steps": args.recall_steps, "variants": rows})
 
 
 if __name__ == "__main__":

@@ -27,7 +27,6 @@ again with every phase after it (the map always from an empty WORK, so that its 
 from __future__ import annotations
 
 import argparse
-import datetime
 import json
 import shutil
 import sys
@@ -37,7 +36,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT / "benchmarks") not in sys.path:  # benchmarks/_common.py, also when the tests load this file
     sys.path.insert(0, str(ROOT / "benchmarks"))
-from _common import BenchError, child_main, machine, run_child  # noqa: E402
+from _common import BenchError, child_main, one_line_errors, run_child, write_results  # noqa: E402
 
 PHASES = ("dataset", "map", "train", "localize", "hm")
 STAGES = ("features", "pairs", "matching", "reconstruction", "landmarks")
@@ -280,26 +279,17 @@ def main(argv: list[str] | None = None) -> None:
     if argv[:1] == ["_child"]:
         sys.exit(child_main(argv[1:], {"dataset": _child_dataset}))
     args = parse_args(argv)
-    try:
+    with one_line_errors("scale.py", "finished phases are kept: the same command resumes"):
         sizes, settings = check(args)
         Path(args.out).mkdir(parents=True, exist_ok=True)
         rows = [run_size(n, args, settings[n]) for n in sizes]
-    except BenchError as e:
-        sys.exit(f"scale.py: error: {e}")
-    except KeyboardInterrupt:
-        sys.exit("scale.py: interrupted (finished phases are kept: the same command resumes)")
     md = table(rows)
     print(md)
-    out = Path(args.json)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    cmd = "python benchmarks/scale.py " + " ".join(argv)
-    record = {"command": cmd, "machine": machine(), "date": datetime.datetime.now(datetime.timezone.utc).isoformat(
-        timespec="minutes"), "seed": args.seed, "max_steps": args.max_steps, "sizes": rows}
-    out.write_text(json.dumps(record, indent=1) + "\n")
-    png = out.with_suffix(".png")
+    png = Path(args.json).with_suffix(".png")
+    png.parent.mkdir(parents=True, exist_ok=True)
     chart(rows, png)
-    out.with_suffix(".md").write_text(f"Command: `{cmd}`  \nMachine: {machine()}  \nDate: {record['date']}\n\n"
-                                      f"{md}\n\n![growth curves]({png.name})\n")
+    write_results(args.json, "scale.py", argv, md, {"seed": args.seed, "max_steps": args.max_steps, "sizes": rows},
+                  f"\n![growth curves]({png.name})\n")
 
 
 if __name__ == "__main__":
