@@ -53,7 +53,7 @@ from _common import BenchError, child_main, one_line_errors, run_child, write_re
 STAGES = ("features", "pairs", "matching", "reconstruction", "landmarks")
 MODEL_STAGES = STAGES[:-1]  # the reference model; the landmarks come after it
 DEFAULT_VARIANTS = ("matcher.mapping=guided", "pairs.rule=overlap", "matcher.mapping=guided pairs.rule=overlap")
-RECALL_KEYS = ("0.05m_5deg", "0.25m_2deg")
+RECALL_KEYS = ("0.01m_1deg", "0.02m_2deg", "0.05m_5deg", "0.25m_2deg")
 
 
 # input ---------------------------------------------------------------------------------------
@@ -234,7 +234,7 @@ def table(rows: list[dict]) -> str:
             "| reproj. px | map s | s / image (model) | features / pairs / matching / reconstruction / landmarks s "
             "| s / pair | map RSS MB |")
     if recall:
-        head += " train steps | precision@1 | recall 5 cm, 5° | 25 cm, 2° | ms / query |"
+        head += " train steps | precision@1 | recall 1 cm, 1° | 2 cm, 2° | 5 cm, 5° | 25 cm, 2° | ms / query |"
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for r in rows:
         st, share, spp = r["map_seconds_per_stage"], r["verified_share"], r["seconds_per_pair"]
@@ -248,8 +248,8 @@ def table(rows: list[dict]) -> str:
         if recall:
             p1 = r.get("recognition_precision_at_1")
             line += (f" {r['train_steps']:,} | {'-' if p1 is None else f'{p1:.2f}'} | "
-                     + " | ".join(f"{r['recall'][k]:.2f}" for k in RECALL_KEYS) + f" | {r['ms_per_query']:.0f} |"
-                     if "recall" in r else " - | - | - | - | - |")
+                     + " | ".join("-" if r["recall"].get(k) is None else f"{r['recall'][k]:.2f}" for k in RECALL_KEYS) + f" | {r['ms_per_query']:.0f} |"
+                     if "recall" in r else " - |" * (3 + len(RECALL_KEYS)))
         lines.append(line)
     return "\n".join(lines)
 

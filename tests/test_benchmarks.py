@@ -285,7 +285,7 @@ def test_mapping_options_maps_each_variant_from_an_empty_work_and_resumes(tiny_s
     # the recall columns, from a work of this run with a training summary and METRICS beside it
     work = out / "default" / "work"
     (work / "training_summary.json").write_text(json.dumps({"steps": 7, "train_minutes": 0.1}))
-    metrics = {"recall": {"0.05m_5deg": 0.5, "0.25m_2deg": 1.0}, "num_queries": 2, "median_translation_m": 0.01,
+    metrics = {"recall": {"0.01m_1deg": 0.0, "0.02m_2deg": 0.5, "0.05m_5deg": 0.5, "0.25m_2deg": 1.0}, "num_queries": 2, "median_translation_m": 0.01,
                "median_rotation_deg": 0.2, "timing_ms": {"total": 90.0}, "recognition_precision_at_1": 0.8}
     done = {"map": {"peak_rss_mb": 500.0}, "train": {"peak_rss_mb": 600.0},
             "localize": {"metrics": metrics, "peak_rss_mb": 400.0}}
@@ -293,7 +293,8 @@ def test_mapping_options_maps_each_variant_from_an_empty_work_and_resumes(tiny_s
     assert row["train_steps"] == 7 and row["recall"] == metrics["recall"] and row["ms_per_query"] == 90.0
     assert row["peak_rss_mb"] == {"map": 500.0, "train": 600.0, "localize": 400.0}
     md = opts.table([row, both])
-    assert "| 7 | 0.80 | 0.50 | 1.00 | 90 |" in md and md.splitlines()[-1].endswith(" - | - | - | - | - |")
+    assert "| 7 | 0.80 | 0.00 | 0.50 | 0.50 | 1.00 | 90 |" in md
+    assert md.splitlines()[-1].endswith(" - | - | - | - | - | - | - |")
 
 
 @pytest.mark.parametrize("argv, message", [
