@@ -334,19 +334,20 @@ def test_killed_map_resumes_extraction(scene, tmp_path, monkeypatch):
     import pram.mapping.build as mapping
     from pram.config import PramConfig
     from pram.datasets.layout import load_datasets
+    from pram.io_utils import ImageSource
     from pram.work import WorkDir
     cfg = PramConfig().updated({"features": {"name": "sift"}})
     datasets = load_datasets([scene])
     calls = {"n": 0}
-    real = mapping._read_mapping_image
+    real = ImageSource.__call__
 
-    def dying(ds, name):
+    def dying(source):
         calls["n"] += 1
         if calls["n"] == 6:
             raise KeyboardInterrupt
-        return real(ds, name)
+        return real(source)
 
-    monkeypatch.setattr(mapping, "_read_mapping_image", dying)
+    monkeypatch.setattr(ImageSource, "__call__", dying)
     work = tmp_path / "W"
     with pytest.raises(KeyboardInterrupt):
         mapping.build_reference_models(datasets, WorkDir(work), cfg)

@@ -23,7 +23,7 @@ PKG = SRC / "pram"
 # (the longest prefix names a module's layer; "pram" is the package's own __init__ only).
 LAYERS: list[tuple[str, tuple[str, ...]]] = [
     ("base", ("pram", "pram.config", "pram.geometry", "pram.io_utils", "pram.validation", "pram.work",
-              "pram.posefile")),
+              "pram.posefile", "pram.engine")),
     ("data", ("pram.datasets",)),
     ("features", ("pram.features", "pram.retrieval")),
     ("mapping", ("pram.mapping",)),
@@ -191,6 +191,47 @@ def test_known_upward_imports_are_absent(low, high):
     bad = [(m, t) for m, ts in graph.items() if m == low or m.startswith(low + ".")
            for t in ts if t == high or t.startswith(high + ".")]
     assert not bad, f"{low} must not import {high}: {bad}"
+
+
+def third_party_imports(name: str) -> dict[str, int]:
+    """pram module -> line of its first import of the top-level package `name` (module or function level)."""
+    out: dict[str, int] = {}
+    for mod, (path, _) in modules().items():
+        if path is None:
+            continue
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if isinstance(node, ast.Import):
+                hit = any(a.name.split(".")[0] == name for a in node.names)
+            elif isinstance(node, ast.ImportFrom):
+                hit = not node.level and (node.module or "").split(".")[0] == name
+            else:
+                continue
+            if hit:
+                out.setdefault(mod, node.lineno)
+    return out
+
+
+def test_one_module_imports_ray():
+    """Stages never know where they run: the Ray engine is the one module that imports ray, and only the
+    engine chooser imports it (inside engine_for, for --engine ray)."""
+    assert set(third_party_imports("ray")) == {"pram.engine.ray_engine"}
+    importers = [m for m, ts in import_graph().items() if "pram.engine.ray_engine" in ts]
+    assert importers == ["pram.engine.choose"]
+    tree = ast.parse((PKG / "engine" / "choose.py").read_text())
+    top = [n for n in tree.body if isinstance(n, ast.ImportFrom) and (n.module or "").endswith("ray_engine")]
+    assert not top, "pram.engine.choose imports the Ray engine at module level"
+
+
+def test_local_engine_imports_no_ray():
+    """`pip install pram` runs without Ray: the CLI, the jobs and the local engine never import it."""
+    import subprocess
+    import sys
+    code = ("import sys; import pram.cli, pram.pipeline, pram.mapping.build, pram.recognition.train, "
+            "pram.localization.batch; from pram.engine.choose import engine_for; engine_for().close(); "
+            "assert 'ray' not in sys.modules, 'ray imported'")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                       env={**__import__("os").environ, "PYTHONPATH": str(SRC)})
+    assert r.returncode == 0, r.stderr
 
 
 def defined_names(path: Path) -> set[str]:

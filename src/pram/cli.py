@@ -173,6 +173,24 @@ def _config(args, datasets=None):
     return cfg.updated(sets) if sets else cfg
 
 
+def _engine(args):
+    """The engine of --engine / --ray-address / --workers / --ship-images (a context manager); a one-line
+    PramError for Ray missing, an address that does not answer, or Ray options with the local engine."""
+    from .engine.base import EngineOptions
+    from .engine.choose import engine_for
+    return engine_for(EngineOptions(name=getattr(args, "engine", "local") or "local",
+                                    address=getattr(args, "ray_address", None), workers=getattr(args, "workers", None),
+                                    ship_images=bool(getattr(args, "ship_images", False))))
+
+
+def _engine_line(d: dict) -> str:
+    """The engine of a summary, for the printed tables."""
+    if d.get("engine", "local") == "local":
+        return "local (this process)"
+    return (f"ray at {d.get('address')}: {d.get('nodes')} node(s), {d.get('cpus', 0):g} CPUs, "
+            f"{d.get('workers')} workers" + (", images shipped" if d.get("ship_images") else ""))
+
+
 def _print_table(rows: list[tuple[str, str]], title: str | None = None) -> None:
     if title:
         print(title)
@@ -228,7 +246,8 @@ def print_map_summary(summary: dict) -> None:
             rows.append(("map / hierarchical, every keypoint's descriptor",
                          f"{100 * st['map_bytes'] / st['hierarchical_map_bytes_all_descriptors']:.2f} %"))
         _print_table(rows, title="landmark map:")
-    _print_table([(k, _fmt_s(v)) for k, v in summary["timings_s"].items()], title="time per stage:")
+    _print_table([(k, _fmt_s(v)) for k, v in summary["timings_s"].items()]
+                 + [("engine", _engine_line(summary.get("engine", {})))], title="time per stage:")
 
 
 def print_metrics(m: dict) -> None:
@@ -265,8 +284,9 @@ def cmd_map(args) -> int:
     datasets, made = checked_datasets(args.datasets, work, force=args.force, sfm=args.sfm,
                                       camera=args.camera, colmap=args.colmap, images=args.images)
     cfg = _config(args, datasets)
-    summary = map_prepared(datasets, made, work, cfg, imported=args.colmap is not None,
-                           metric=args.metric, known_distance=args.scale, force=args.force)
+    with _engine(args) as engine:
+        summary = map_prepared(datasets, made, work, cfg, imported=args.colmap is not None,
+                               metric=args.metric, known_distance=args.scale, force=args.force, engine=engine)
     print_map_summary(summary)
     if made is not None:
         print(f"dataset of the images: {made} (train / localize use it)")
@@ -280,9 +300,10 @@ def cmd_train(args) -> int:
     work = WorkDir(args.work)
     work.info()  # a WORK folder, before any work
     over = _overrides(args)
-    s = train_recognizer(work, train_config(work.config().updated(over).train, args.max_minutes, args.max_steps),
-                         TrainOptions(preset=args.preset, force=args.force, model_overrides=over.get("recognizer"),
-                                      require_resume=args.resume))
+    with _engine(args) as engine:
+        s = train_recognizer(work, train_config(work.config().updated(over).train, args.max_minutes, args.max_steps),
+                             TrainOptions(preset=args.preset, force=args.force, model_overrides=over.get("recognizer"),
+                                          require_resume=args.resume, engine=engine))
     _print_table([(k, str(v)) for k, v in s.items() if not isinstance(v, (dict, list))], title="training:")
     return 0
 
@@ -305,12 +326,13 @@ def cmd_localize(args) -> int:
         if size is not None and size != (int(cam.width), int(cam.height)):
             raise PramError(f"query {name}: intrinsics in {args.queries} are for {cam.width}x{cam.height}, "
                             f"the image is {size[0]}x{size[1]}")
-    run = localize_work(work, items, Path(args.out), _work_config(work, _overrides(args)))
+    with _engine(args) as engine:
+        run = localize_work(work, items, Path(args.out), _work_config(work, _overrides(args)), engine=engine)
     unread = [n for n, r in run.results.items() if not r.success and r.reason and "image" in r.reason
               and ("not found" in r.reason or "cannot read" in r.reason)]
     if len(unread) == len(items):
         raise PramError(f"none of the {len(items)} query images could be read (first: {unread[0]})")
-    print(f"localized {run.num_localized} / {len(items)} queries -> {args.out}")
+    print(f"localized {run.num_localized} / {len(items)} queries -> {args.out} (engine: {args.engine})")
     _print_table([(k, f"{v:.0f} ms") for k, v in run.timing_ms.items()], title="median time per query:")
     return 0
 
@@ -372,9 +394,11 @@ def cmd_run(args) -> int:
     if args.json:
         check_output_file(args.json, work.inputs(), "--json")
     datasets = load_datasets(args.datasets)
-    m = run_pram(datasets, work, _config(args, datasets), preset=args.preset,
-                 max_minutes=args.max_minutes, max_steps=args.max_steps, report=args.report, force=args.force,
-                 model_overrides=_overrides(args).get("recognizer"))
+    cfg = _config(args, datasets)
+    with _engine(args) as engine:
+        m = run_pram(datasets, work, cfg, preset=args.preset,
+                     max_minutes=args.max_minutes, max_steps=args.max_steps, report=args.report, force=args.force,
+                     model_overrides=_overrides(args).get("recognizer"), engine=engine)
     if args.json:
         from .io_utils import write_json
         write_json(args.json, m)
@@ -549,6 +573,20 @@ def build_parser() -> argparse.ArgumentParser:
         sp.add_argument("--max-minutes", type=_minutes, default=None,
                         help="training time cap, 30 by default (a run it stops is not reproducible)")
 
+    def engine(sp, what):
+        sp.add_argument("--engine", choices=["local", "ray"], default="local",
+                        help=f"where {what} runs: local (this process, the default) or ray (a Ray cluster; "
+                             'pip install "pram[ray]")')
+        sp.add_argument("--ray-address", default=None, metavar="ADDR",
+                        help="--engine ray: join the running cluster at ADDR (host:port of `ray start --head`, "
+                             "or auto); default $RAY_ADDRESS, else a local Ray started for this command")
+        sp.add_argument("--workers", type=_positive, default=None, metavar="N",
+                        help="--engine ray: parallel workers (default: one per CPU of the cluster); training: "
+                             "N DDP workers (default 1)")
+        sp.add_argument("--ship-images", action="store_true",
+                        help="--engine ray: send the images' bytes to the workers (default: workers read the "
+                             "image files, which must be on a path every node sees)")
+
     def preset(sp):
         from .config import DATASET_PRESETS
         sp.add_argument("--dataset-preset", dest="preset_name", default=None, choices=sorted(DATASET_PRESETS),
@@ -572,6 +610,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="rebuild a WORK that holds a finished map (the old one is kept as map.h5.prev)")
     sp.add_argument("--descriptors", choices=["float16", "int8", "pq"], default=None,
                     help="how the map stores point descriptors (default: LandmarkConfig.descriptor_encoding)")
+    engine(sp, "feature extraction and pair matching")
     set_option(sp, "map")
     sp.set_defaults(func=cmd_map)
 
@@ -587,6 +626,7 @@ def build_parser() -> argparse.ArgumentParser:
                          "end) of this map and training configuration, e.g. after a --max-minutes cap or a kill; "
                          "an error when there is none (without --resume a matching checkpoint is resumed too, and "
                          "a missing one starts afresh)")
+    engine(sp, "training")
     set_option(sp, "train")
     sp.set_defaults(func=cmd_train)
 
@@ -595,6 +635,7 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--queries", required=True, help="list 'name MODEL W H params...'")
     sp.add_argument("--images", required=True)
     sp.add_argument("--out", required=True)
+    engine(sp, "localization")
     set_option(sp, "localize")
     sp.set_defaults(func=cmd_localize)
 
@@ -632,6 +673,7 @@ def build_parser() -> argparse.ArgumentParser:
     train_limits(sp)
     sp.add_argument("--report", action="store_true", help="also write WORK/report.html")
     sp.add_argument("--force", action="store_true", help="rebuild a WORK that holds a finished map")
+    engine(sp, "extraction, matching, training and localization")
     set_option(sp, "run")
     sp.set_defaults(func=cmd_run)
 

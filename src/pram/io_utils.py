@@ -1,4 +1,4 @@
-"""Small I/O helpers: atomic writes, JSON, reading an image."""
+"""Small I/O helpers: atomic writes, JSON, reading an image, an image file a worker reads (`ImageSource`)."""
 from __future__ import annotations
 
 import contextlib
@@ -7,6 +7,7 @@ import math
 import os
 import shutil
 import tempfile
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Iterator
 
@@ -115,3 +116,32 @@ def decode_image(data, source: str = "upload"):
     if img is None:
         raise PramError(f"cannot read image (corrupt or not an image): {source}")
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+@dataclass(frozen=True)
+class ImageSource:
+    """An image file as a stage's item: calling it reads the RGB image (read_image), from the path or from
+    the file's bytes when the driver shipped them (`shipped`, `--ship-images`); with `size` (W, H) an
+    image of another size is a PramError naming `size_of` (what the size comes from)."""
+    path: str
+    size: tuple[int, int] | None = None
+    size_of: str = "its camera"
+    data: bytes | None = None
+
+    def __call__(self):
+        from . import PramError
+        img = read_image(self.path) if self.data is None else decode_image(self.data, self.path)
+        if self.size is not None and (img.shape[1], img.shape[0]) != tuple(self.size):
+            raise PramError(f"{self.path} is {img.shape[1]}x{img.shape[0]} but {self.size_of} is "
+                            f"{self.size[0]}x{self.size[1]}")
+        return img
+
+    def shipped(self) -> "ImageSource":
+        """This source with the file's bytes in it (a file that cannot be read is left to the worker to
+        report, by its path)."""
+        if self.data is not None:
+            return self
+        try:
+            return replace(self, data=Path(self.path).read_bytes())
+        except OSError:
+            return self

@@ -21,6 +21,7 @@ from . import PramError
 from .config import PramConfig, preset_config
 from .datasets.layout import PosedDataset, load_datasets, read_queries_with_intrinsics
 from .datasets.prepare import detect_preset
+from .engine.base import Engine
 from .evaluation.metrics import pose_errors, pose_metrics
 from .geometry import Camera
 from .io_utils import read_json, write_json
@@ -47,14 +48,16 @@ def config_for(datasets: Sequence[PosedDataset], preset: str | None = None) -> P
 
 
 # map -----------------------------------------------------------------------------------------
-def map_datasets(datasets: Sequence[PosedDataset], work: WorkDir | Path | str, cfg: PramConfig) -> dict:
-    """`pram map`: reference models, then the landmark map. Returns the summary."""
+def map_datasets(datasets: Sequence[PosedDataset], work: WorkDir | Path | str, cfg: PramConfig,
+                 engine: Engine | None = None) -> dict:
+    """`pram map`: reference models (extraction and matching on `engine`, default in this process), then
+    the landmark map. Returns the summary."""
     from .landmarks.build import build_landmark_map
     from .mapping.build import build_reference_models
 
     work = WorkDir.of(work)
     t0 = time.perf_counter()
-    summary = build_reference_models(datasets, work, cfg)
+    summary = build_reference_models(datasets, work, cfg, engine)
     t1 = time.perf_counter()
     stats = build_landmark_map(work.load_scene_models(), work.features, work, cfg.landmarks,
                                cfg.features.name)
@@ -89,7 +92,7 @@ def scale_to_known_distance(work: WorkDir | Path | str, cfg: PramConfig, a: str,
 
 def map_prepared(datasets: Sequence[PosedDataset], made: Path | None, work: WorkDir, cfg: PramConfig, *,
                  imported: bool = False, metric: bool = False, known_distance: str | None = None,
-                 force: bool = False) -> dict:
+                 force: bool = False, engine: Engine | None = None) -> dict:
     """`pram map` on datasets from datasets.own.checked_datasets (own place or posed datasets); the
     dataset folder made in WORK is removed again if the map fails (nothing half-made is left looking
     finished). force: the finished map WORK holds is kept as map.h5.prev. known_distance: --scale."""
@@ -99,7 +102,7 @@ def map_prepared(datasets: Sequence[PosedDataset], made: Path | None, work: Work
     if force:
         keep_previous(work.map)
     try:
-        summary = map_datasets(datasets, work, cfg)
+        summary = map_datasets(datasets, work, cfg, engine)
         if known:
             factor = scale_to_known_distance(work, cfg, *known)
             summary["map_stats"] = read_json(work.map_stats)
@@ -126,7 +129,7 @@ def map_prepared(datasets: Sequence[PosedDataset], made: Path | None, work: Work
 def map_own_place(inputs: Sequence[str | Path], work: WorkDir | Path | str, cfg: PramConfig | None = None, *,
                   sfm: bool = False, camera: str | None = None, colmap: str | Path | None = None,
                   images: str | Path | None = None, metric: bool = False,
-                  known_distance: str | None = None, force: bool = False) -> dict:
+                  known_distance: str | None = None, force: bool = False, engine: Engine | None = None) -> dict:
     """`pram map` for every kind of input (the Python API of the command), with its checks: a WORK
     holding a finished map is only rebuilt with force, and bad inputs fail before any work."""
     from .datasets.own import checked_datasets
@@ -134,7 +137,7 @@ def map_own_place(inputs: Sequence[str | Path], work: WorkDir | Path | str, cfg:
     datasets, made = checked_datasets(inputs, work, force=force, sfm=sfm, camera=camera, colmap=colmap,
                                       images=images)
     return map_prepared(datasets, made, work, cfg or config_for(datasets), imported=colmap is not None,
-                        metric=metric, known_distance=known_distance, force=force)
+                        metric=metric, known_distance=known_distance, force=force, engine=engine)
 
 
 # localize ------------------------------------------------------------------------------------
@@ -170,10 +173,26 @@ def localize_items(localizer, items: Sequence[QueryItem], out: Path | str) -> Lo
     return LocalizationRun(results, median_timings(results.values(), localizer.stages))
 
 
+def localize_on_engine(engine: Engine, work: WorkDir, items: Sequence[QueryItem], out: Path | str,
+                       cfg: PramConfig | None = None) -> LocalizationRun:
+    """Localize queries with WORK's map and recognizer on the engine's workers (pram.localization.batch)
+    and write the pose file of the localized ones."""
+    from .localization.base import STAGES
+    from .localization.batch import localize_on
+    results = localize_on(engine, work, items, cfg or work.config())
+    logger.info("localize: localized %d of %d queries on %s", sum(r.success for r in results.values()),
+                len(results), engine.name)
+    write_poses(out, {n: r.pose for n, r in results.items() if r.success})
+    return LocalizationRun(results, median_timings(results.values(), STAGES))
+
+
 def localize_work(work: WorkDir | Path | str, items: Sequence[QueryItem], out: Path | str,
-                  cfg: PramConfig | None = None) -> LocalizationRun:
-    """`pram localize`: WORK's map and recognizer, queries -> pose file."""
+                  cfg: PramConfig | None = None, engine: Engine | None = None) -> LocalizationRun:
+    """`pram localize`: WORK's map and recognizer, queries -> pose file (on `engine`: default in this
+    process)."""
     from .localization.localizer import Localizer
+    if engine is not None and not engine.is_local:
+        return localize_on_engine(engine, WorkDir.of(work), items, out, cfg)
     return localize_items(Localizer.from_work(work, cfg), items, out)
 
 
@@ -217,17 +236,21 @@ def recognition_precision_on_queries(loc, results: dict[str, LocalizationResult]
 
 
 def localize_and_evaluate(work: WorkDir | Path | str, datasets: Sequence[PosedDataset], cfg: PramConfig,
-                          precision: bool = True) -> tuple[dict, dict[str, LocalizationResult], Any]:
-    """Localize every query of the datasets with WORK's map and recognizer (WORK/poses.txt), compare with
-    GT. Returns (metrics with recall, errors, median timing_ms and recognition precision, the per-query
-    results, the Localizer)."""
+                          precision: bool = True, engine: Engine | None = None
+                          ) -> tuple[dict, dict[str, LocalizationResult], Any]:
+    """Localize every query of the datasets with WORK's map and recognizer (WORK/poses.txt; on `engine`,
+    default in this process), compare with GT. Returns (metrics with recall, errors, median timing_ms and
+    recognition precision, the per-query results, the Localizer)."""
     from .localization.localizer import Localizer
     work = WorkDir.of(work)
     items = query_items(datasets)
     if not items:
         raise PramError("the datasets list no queries to localize")
-    loc = Localizer.from_work(work, cfg)
-    run = localize_items(loc, items, work.poses)
+    loc = Localizer.from_work(work, cfg)  # here too for the recognition precision and the report
+    if engine is not None and not engine.is_local:
+        run = localize_on_engine(engine, work, items, work.poses, cfg)
+    else:
+        run = localize_items(loc, items, work.poses)
     metrics = evaluate_results(run.results, datasets, cfg)
     metrics["timing_ms"] = run.timing_ms
     metrics["recognition_precision_at_1"] = (
@@ -260,10 +283,12 @@ def add_run_metrics(metrics: dict, results: dict, map_stats: dict, train_summary
 def run_pram(datasets: Sequence[PosedDataset] | Sequence[str | Path], work: WorkDir | Path | str,
              cfg: PramConfig | None = None,
              preset: str = "cpu", max_minutes: float | None = None, max_steps: int | None = None,
-             report: bool = False, force: bool = False, model_overrides: dict[str, Any] | None = None) -> dict:
+             report: bool = False, force: bool = False, model_overrides: dict[str, Any] | None = None,
+             engine: Engine | None = None) -> dict:
     """`pram run`: map + train + localize + evaluate; writes WORK/metrics.json (and WORK/report.html).
     A WORK that holds a finished map is only rebuilt with force (the old map kept as map.h5.prev).
-    model_overrides: recognizer settings over the preset's (TrainOptions.model_overrides)."""
+    model_overrides: recognizer settings over the preset's (TrainOptions.model_overrides). engine: where
+    extraction, matching, training and localization run (default: in this process)."""
     from .recognition.train import TrainOptions, train_config, train_recognizer
     from .validation import check_map_target, keep_previous, validate_datasets
 
@@ -278,14 +303,16 @@ def run_pram(datasets: Sequence[PosedDataset] | Sequence[str | Path], work: Work
     if force:
         keep_previous(work.map)
     t0 = time.perf_counter()
-    map_summary = map_datasets(datasets, work, cfg)
+    map_summary = map_datasets(datasets, work, cfg, engine)
     t_map = time.perf_counter() - t0
     t0 = time.perf_counter()
     train_summary = train_recognizer(work, train_config(cfg.train, max_minutes, max_steps),
-                                     TrainOptions(preset=preset, force=force, model_overrides=model_overrides))
+                                     TrainOptions(preset=preset, force=force, model_overrides=model_overrides,
+                                                  engine=engine))
     t_train = time.perf_counter() - t0
-    metrics, results, loc = localize_and_evaluate(work, datasets, cfg)
+    metrics, results, loc = localize_and_evaluate(work, datasets, cfg, engine=engine)
     add_run_metrics(metrics, results, map_summary["map_stats"], train_summary, cfg, t_map, t_train)
+    metrics["engine"] = (engine.describe() if engine is not None else {"engine": "local"})["engine"]
     write_json(work.metrics, metrics)
     if report:
         from .report import write_report

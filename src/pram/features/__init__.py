@@ -31,8 +31,13 @@ def _load(registry: dict[str, str], name: str, what: str) -> type:
     return getattr(importlib.import_module(module), cls)
 
 
+def extractor_class(name: str) -> type[Extractor]:
+    """The Extractor class of a name (its `name` and `descriptor_dim`, without loading a model)."""
+    return _load(EXTRACTORS, name, "features")
+
+
 def get_extractor(cfg: FeatureConfig, device=None) -> Extractor:
-    cls = _load(EXTRACTORS, cfg.name, "features")
+    cls = extractor_class(cfg.name)
     ext = cls(max_keypoints=cfg.max_keypoints, detection_threshold=cfg.detection_threshold,
               resize_max=cfg.resize_max, device=device)
     ext.keypoint_density = cfg.keypoint_density

@@ -1,16 +1,19 @@
-"""features.h5 in hloc's layout, and resumable extraction of a list of images."""
+"""features.h5 in hloc's layout, and resumable extraction of a list of images (on an engine)."""
 from __future__ import annotations
 
 import logging
 import time
 from pathlib import Path
-from typing import Callable, Sequence
+from typing import Any, Callable, Sequence
 
 import h5py
 import numpy as np
 from tqdm import tqdm
 
 from .. import PramError
+from ..config import FeatureConfig
+from ..engine.base import Engine, Stage, local_engine
+from ..io_utils import ImageSource
 from .base import Extractor, Features
 
 logger = logging.getLogger("pram")
@@ -77,12 +80,54 @@ def stale_names(f: h5py.File, sources: dict[str, Path | str]) -> list[str]:
     return out
 
 
-def extract_images(extractor: Extractor, images: Sequence[tuple[str, Callable[[], np.ndarray]]],
+class ExtractionStage(Stage):
+    """Features of one image: item (name, loader) -> Features. The extractor is made on the worker from
+    `config` (`setup`), or is the given instance (which only the local engine can use: a loaded model is
+    not sent to workers)."""
+
+    batch_size = 4
+
+    def __init__(self, config: FeatureConfig | None = None, extractor: Extractor | None = None):
+        if (config is None) == (extractor is None):
+            raise ValueError("give an ExtractionStage either a FeatureConfig or an Extractor")
+        self.config, self.extractor = config, extractor
+
+    @property
+    def name(self) -> str:
+        return self.extractor.name if self.extractor is not None else self.config.name
+
+    @property
+    def descriptor_dim(self) -> int:
+        if self.extractor is not None:
+            return self.extractor.descriptor_dim
+        from . import extractor_class
+        return extractor_class(self.config.name).descriptor_dim
+
+    def __getstate__(self) -> dict[str, Any]:
+        if self.config is None:
+            raise PramError(f"a loaded {self.extractor.name} extractor cannot be sent to workers; give the "
+                            "extraction its FeatureConfig")
+        return {"config": self.config, "extractor": None}
+
+    def setup(self) -> None:
+        if self.extractor is None:
+            from . import get_extractor
+            self.extractor = get_extractor(self.config)
+
+    def run(self, item: tuple[str, Callable[[], np.ndarray]]) -> Features:
+        return self.extractor.extract(item[1]())
+
+
+def extract_images(extractor: Extractor | ExtractionStage, images: Sequence[tuple[str, Callable[[], np.ndarray]]],
                    out_path: Path | str, overwrite: bool = False, desc: str = "features",
-                   sources: dict[str, Path | str] | None = None) -> dict:
-    """Extract features of (name, loader) pairs into out_path. Images already in the file are skipped,
-    so an interrupted run resumes, unless `sources` (name -> image file) shows the file changed since.
-    Returns a summary (extracted, skipped, seconds per image, the names extracted again)."""
+                   sources: dict[str, Path | str] | None = None, engine: Engine | None = None) -> dict:
+    """Extract features of (name, loader) pairs into out_path, on `engine` (default: in this process).
+    A loader is any callable giving the RGB image; an `ImageSource` is shipped to the workers with its
+    bytes when the engine ships images. Images already in the file are skipped, so an interrupted run
+    resumes, unless `sources` (name -> image file) shows the file changed since. Results are written as
+    they arrive. Returns a summary (extracted, skipped, seconds per image, the names extracted again)."""
+    stage = extractor if isinstance(extractor, ExtractionStage) else ExtractionStage(extractor=extractor)
+    engine = local_engine(engine)
     out_path = Path(out_path)
     out_path.parent.mkdir(parents=True, exist_ok=True)
     mode = "w" if overwrite or not out_path.exists() else "a"
@@ -91,21 +136,35 @@ def extract_images(extractor: Extractor, images: Sequence[tuple[str, Callable[[]
     except OSError as e:
         raise PramError(f"cannot open feature file {out_path} ({e}); delete it to start again") from None
     with f:
-        if f.attrs.get("features", extractor.name) != extractor.name:
-            raise PramError(f"{out_path} holds {f.attrs['features']} features, not {extractor.name}")
-        f.attrs["features"] = extractor.name
-        f.attrs["descriptor_dim"] = extractor.descriptor_dim
+        if f.attrs.get("features", stage.name) != stage.name:
+            raise PramError(f"{out_path} holds {f.attrs['features']} features, not {stage.name}")
+        f.attrs["features"] = stage.name
+        f.attrs["descriptor_dim"] = stage.descriptor_dim
         stale = set(stale_names(f, sources or {}))
         if stale:
             logger.info("features: %d images changed since their features were extracted", len(stale))
         todo = [(n, load) for n, load in images if n not in f or "image_size" not in f[n] or n in stale]
+        # the stamp before the image is read: a file changed meanwhile is extracted again next time
+        stamps = {}
+        for n, _ in todo:
+            if sources and n in sources:
+                try:
+                    stamps[n] = source_stamp(sources[n])
+                except OSError:
+                    pass  # a missing image is reported when it is read
+        ship = engine.ship_images
+
+        def items():
+            for name, load in todo:
+                yield name, (load.shipped() if ship and isinstance(load, ImageSource) else load)
+
         t0 = time.perf_counter()
-        for name, load in tqdm(todo, desc=desc, unit="img", disable=not todo):
-            stamp = source_stamp(sources[name]) if sources and name in sources else None
-            feats = extractor.extract(load())
+        for i, feats in tqdm(engine.map(stage, items()), total=len(todo), desc=desc, unit="img",
+                             disable=not todo):
+            name = todo[i][0]
             write_features(f, name, feats)
-            if stamp is not None:
-                f[name].attrs["source_stamp"] = stamp
+            if name in stamps:
+                f[name].attrs["source_stamp"] = stamps[name]
             f.flush()
         dt = time.perf_counter() - t0
     summary = {"extracted": len(todo), "skipped": len(images) - len(todo), "reextracted": sorted(stale),

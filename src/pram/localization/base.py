@@ -15,7 +15,7 @@ import time
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable, Sequence
+from typing import Any, Callable, Iterable, Sequence
 
 import numpy as np
 from tqdm import tqdm
@@ -197,25 +197,30 @@ class BaseLocalizer(ABC):
         feats, t_feat = extract_features(self.extractor, image, camera)
         return add_feature_time(self.localize_features(feats, camera), t_feat)
 
+    def localize_file(self, name: str, image: Path | str | Callable[[], np.ndarray], camera: Camera
+                      ) -> LocalizationResult:
+        """Localize one query given by its file (a path, or a loader such as pram.io_utils.ImageSource). A
+        missing or unreadable image gives a failed result with the reason; intrinsics that do not fit the
+        image raise PramError naming the query."""
+        t0 = time.perf_counter()
+        try:
+            img = image() if callable(image) else read_image(image)
+        except PramError as e:
+            logger.warning("%s: %s", name, e)
+            r = self.failed(str(e))
+            r.timings_ms["total"] = (time.perf_counter() - t0) * 1000
+            return r
+        try:
+            return self.localize(img, camera)
+        except PramError as e:
+            raise PramError(f"query {name}: {e}") from None
+
     def localize_many(self, items: Iterable[tuple[str, Path | str, Camera]], desc: str | None = None
                       ) -> dict[str, LocalizationResult]:
-        """Localize (name, image path, camera) queries. A missing or unreadable image gives a failed
-        result with the reason; intrinsics that do not fit the image raise PramError (a broken list)."""
+        """Localize (name, image path, camera) queries (`localize_file` each)."""
         items = list(items)
         out: dict[str, LocalizationResult] = {}
         for name, path, camera in tqdm(items, desc=desc or self.name, unit="img", disable=not items):
-            t0 = time.perf_counter()
-            try:
-                image = read_image(path)
-            except PramError as e:
-                logger.warning("%s: %s", name, e)
-                r = self.failed(str(e))
-                r.timings_ms["total"] = (time.perf_counter() - t0) * 1000
-                out[name] = r
-                continue
-            try:
-                out[name] = self.localize(image, camera)
-            except PramError as e:
-                raise PramError(f"query {name}: {e}") from None
+            out[name] = self.localize_file(name, path, camera)
         logger.info("%s: localized %d of %d queries", self.name, sum(r.success for r in out.values()), len(out))
         return out

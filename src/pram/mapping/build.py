@@ -14,15 +14,16 @@ import pycolmap
 from .. import PramError
 from ..config import PramConfig
 from ..datasets.layout import PosedDataset
-from ..features import get_extractor, get_matcher, matcher_name
+from ..engine.base import Engine, local_engine
+from ..features import matcher_name
 from ..features.base import Matcher
-from ..features.io import extract_images, read_keypoints_group
-from ..io_utils import atomic_dir
+from ..features.io import ExtractionStage, extract_images, read_keypoints_group
+from ..io_utils import ImageSource, atomic_dir
 from ..work import WorkDir, WorkInfo
 from .guided import GuidedPairMatcher
 from .overlap import overlap_pairs, seed_depths
 from .reconstruction import (
-    match_pairs, model_summary, pairs_from_poses, triangulate_known_poses,
+    MatchingStage, match_pairs, model_summary, pairs_from_poses, triangulate_known_poses,
 )
 from .sfm import reconstruct_unposed, sfm_pairs
 
@@ -51,7 +52,8 @@ def feature_signature(cfg: PramConfig) -> str:
     return repr((sorted(cfg.features.__dict__.items()), matcher))
 
 
-def mapping_matcher(cfg: PramConfig, ds: PosedDataset, learned: Matcher) -> Matcher | GuidedPairMatcher:
+def mapping_matcher(cfg: PramConfig, ds: PosedDataset, learned: Matcher | MatchingStage
+                    ) -> Matcher | MatchingStage | GuidedPairMatcher:
     """The matcher of a scene's pairs: MatcherConfig.mapping "guided" for a scene with known poses
     (pram.mapping.guided), else the learned one."""
     check_mapping_options(cfg)
@@ -125,19 +127,19 @@ def _drop_matches_of(matches_path: Path, names: set[str]) -> None:
         matches_path.unlink(missing_ok=True)
 
 
-def _read_mapping_image(ds: PosedDataset, name: str):
-    img = ds.read_image(name)
+def mapping_image(ds: PosedDataset, name: str) -> ImageSource:
+    """A mapping image as an extraction item: its file, checked against its camera's size."""
     cam = ds.cameras.get(name)
-    if cam is not None and (img.shape[1], img.shape[0]) != (int(cam.width), int(cam.height)):
-        raise PramError(f"{ds.image_path(name)} is {img.shape[1]}x{img.shape[0]} but its camera in gt/cameras.txt "
-                        f"is {cam.width}x{cam.height}")
-    return img
+    size = None if cam is None else (int(cam.width), int(cam.height))
+    return ImageSource(str(ds.image_path(name)), size=size, size_of="its camera in gt/cameras.txt")
 
 
-def _pairs_of_scene(ds: PosedDataset, cfg: PramConfig, matcher: Matcher | GuidedPairMatcher, features_path: Path,
-                    matches_path: Path, desc: str, msums: list[dict]) -> tuple[list[tuple[str, str]], dict]:
+def _pairs_of_scene(ds: PosedDataset, cfg: PramConfig, matcher: Matcher | MatchingStage | GuidedPairMatcher,
+                    features_path: Path, matches_path: Path, desc: str, msums: list[dict], engine: Engine
+                    ) -> tuple[list[tuple[str, str]], dict]:
     """The pairs of one scene (PairsConfig.rule under known poses, SfM pairs otherwise) and a summary of
-    how they were chosen. The overlap rule matches its seed pairs here (their summary into msums)."""
+    how they were chosen. The overlap rule matches its seed pairs here, on the engine (their summary into
+    msums)."""
     names = [ds.prefix + n for n in ds.mapping]
     if not ds.has_mapping_poses:
         return sfm_pairs(names, features_path, cfg), {}
@@ -147,7 +149,7 @@ def _pairs_of_scene(ds: PosedDataset, cfg: PramConfig, matcher: Matcher | Guided
         return pairs_from_poses(names, poses, pc.num_neighbors, pc.max_view_angle_deg), {}
     cams = {ds.prefix + n: ds.cameras[n] for n in ds.mapping}
     seeds = pairs_from_poses(names, poses, pc.seed_neighbors, pc.max_view_angle_deg)
-    msums.append(match_pairs(matcher, features_path, seeds, matches_path, desc=desc + " (seeds)"))
+    msums.append(match_pairs(matcher, features_path, seeds, matches_path, desc=desc + " (seeds)", engine=engine))
     with h5py.File(features_path, "r") as ff:
         kps = {n: ff[n]["keypoints"][()] for n in names}  # (N, 2) float32 each: O(keypoints) memory
     depths = seed_depths(names, cams, poses, kps, matches_path, seeds, cfg.reconstruction.epipolar_threshold_px)
@@ -167,13 +169,17 @@ def images_without_points(rec: pycolmap.Reconstruction) -> list[str]:
     return sorted(im.name for im in rec.images.values() if im.num_points3D == 0)
 
 
-def build_reference_models(datasets: Sequence[PosedDataset], work: WorkDir, cfg: PramConfig) -> dict:
-    """Extract features, match and reconstruct every scene. WORK/sfm is replaced only on success."""
+def build_reference_models(datasets: Sequence[PosedDataset], work: WorkDir, cfg: PramConfig,
+                           engine: Engine | None = None) -> dict:
+    """Extract features, match and reconstruct every scene. Extraction and matching run on `engine`
+    (default: in this process; features.h5 and matches.h5 are written here as results arrive), the
+    pairs and the reconstruction here. WORK/sfm is replaced only on success."""
     check_mapping_options(cfg)
     work.root.mkdir(parents=True, exist_ok=True)
+    engine = local_engine(engine)
     timings: dict[str, float] = {}
-    extractor = get_extractor(cfg.features)
-    matcher = get_matcher(cfg.features.name, cfg.matcher)
+    extractor = ExtractionStage(config=cfg.features)
+    matcher = MatchingStage(cfg.features.name, config=cfg.matcher)
     signature = feature_signature(cfg)
     features_path, matches_path = _feature_files(work, signature)
     sources = {ds.prefix + n: ds.image_path(n) for ds in datasets for n in ds.mapping}
@@ -186,8 +192,8 @@ def build_reference_models(datasets: Sequence[PosedDataset], work: WorkDir, cfg:
         features_path, matches_path = partial
     _sign(features_path, signature)  # at the start, so that a killed run resumes its extraction
     t0 = time.perf_counter()
-    images = [(ds.prefix + n, (lambda d=ds, n=n: _read_mapping_image(d, n))) for ds in datasets for n in ds.mapping]
-    fsum = extract_images(extractor, images, features_path, desc="features", sources=sources)
+    images = [(ds.prefix + n, mapping_image(ds, n)) for ds in datasets for n in ds.mapping]
+    fsum = extract_images(extractor, images, features_path, desc="features", sources=sources, engine=engine)
     if fsum["reextracted"] and matches_path.exists():
         _drop_matches_of(matches_path, set(fsum["reextracted"]))
     timings["features"] = time.perf_counter() - t0
@@ -202,10 +208,11 @@ def build_reference_models(datasets: Sequence[PosedDataset], work: WorkDir, cfg:
         matcher_names[ds.name] = getattr(scene_matcher, "name", "")
         desc = f"matching {ds.name}" if len(datasets) > 1 else "matching"
         scene_pairs[ds.name], stats = _pairs_of_scene(ds, cfg, scene_matcher, features_path, matches_path, desc,
-                                                      msums)
+                                                      msums, engine)
         if stats:
             pair_stats[ds.name] = stats
-        msums.append(match_pairs(scene_matcher, features_path, scene_pairs[ds.name], matches_path, desc=desc))
+        msums.append(match_pairs(scene_matcher, features_path, scene_pairs[ds.name], matches_path, desc=desc,
+                                 engine=engine))
     msum = _merged_match_summaries(msums)
     timings["pairs"] = time.perf_counter() - t0 - msum["seconds"]  # choosing them (retrieval, overlap)
     timings["matching"] = msum["seconds"]
@@ -259,4 +266,5 @@ def build_reference_models(datasets: Sequence[PosedDataset], work: WorkDir, cfg:
     work.save_info(WorkInfo(datasets=[str(ds.root.resolve()) for ds in datasets], scenes=[ds.name for ds in datasets],
                             features=cfg.features.name, matcher=matcher_name(cfg.features.name, cfg.matcher),
                             config=cfg.to_dict(), metric=all(s["metric"] for s in summaries.values())))
-    return {"scenes": summaries, "timings_s": timings, "features": fsum, "matching": msum}
+    return {"scenes": summaries, "timings_s": timings, "features": fsum, "matching": msum,
+            "engine": engine.describe()}

@@ -7,7 +7,7 @@ import tempfile
 import time
 from collections import OrderedDict
 from pathlib import Path
-from typing import Iterator, Protocol, Sequence
+from typing import Any, Callable, Iterator, Protocol, Sequence
 
 import h5py
 import numpy as np
@@ -16,8 +16,9 @@ from scipy.spatial import cKDTree
 from tqdm import tqdm
 
 from .. import PramError
-from ..config import ReconstructionConfig
+from ..config import MatcherConfig, ReconstructionConfig
 from ..datasets.layout import write_colmap_text_model
+from ..engine.base import Engine, Stage, local_engine
 from ..features.base import Features, Matcher, Matches
 from ..features.io import read_features_group
 from ..geometry import Camera, Pose
@@ -111,40 +112,90 @@ class PairMatcher(Protocol):
 
 class FeatureCache:
     """The features of the images matched lately, read from features.h5 on demand: pairs come grouped by
-    their first image, so a few hundred images in memory serve any N (never every image's features)."""
+    their first image, so a few hundred images in memory serve any N (never every image's features).
+    `share` (an engine's) turns each image's features into what a pair's item holds: the features
+    themselves on the local engine, an object-store handle on Ray (put once for all the pairs that come
+    while it is held)."""
 
-    def __init__(self, ff: h5py.File, capacity: int | None = None):
+    def __init__(self, ff: h5py.File, capacity: int | None = None, share: Callable[[Features], Any] | None = None):
         self.ff, self.capacity = ff, FEATURE_CACHE_IMAGES if capacity is None else capacity
-        self.items: OrderedDict[str, Features] = OrderedDict()
+        self.share = share or (lambda feats: feats)
+        self.items: OrderedDict[str, Any] = OrderedDict()
         self.reads = 0
 
-    def get(self, name: str) -> Features:
+    def get(self, name: str) -> Any:
         if name in self.items:
             self.items.move_to_end(name)
             return self.items[name]
         if name not in self.ff:
             raise PramError(f"no features for {name} in {self.ff.filename}")
-        feats = self.items[name] = read_features_group(self.ff[name])
+        feats = self.items[name] = self.share(read_features_group(self.ff[name]))
         self.reads += 1
         if len(self.items) > self.capacity:
             self.items.popitem(last=False)
         return feats
 
 
-def match_pairs(matcher: Matcher | PairMatcher, features_path: Path, pairs: Sequence[tuple[str, str]],
-                matches_path: Path, desc: str = "matching") -> dict:
-    """Match every pair into matches_path (group per pair: matches (M,2) int32, scores (M,) float16),
-    each written as it is matched and flushed every few seconds. Pairs already in the file are skipped,
-    so an interrupted run resumes."""
-    match = matcher.match_pair if hasattr(matcher, "match_pair") else (lambda a, b, fa, fb: matcher.match(fa, fb))
+class MatchingStage(Stage):
+    """The matches of one image pair: item (name a, name b, features a, features b) -> Matches. The learned
+    matcher is made on the worker from (features name, MatcherConfig) (`setup`); a given matcher is used
+    as it is: a PairMatcher (guided matching: poses and cameras, no model) travels to workers with the
+    stage, a loaded learned Matcher only runs on the local engine."""
+
+    batch_size = 16
+
+    def __init__(self, features: str = "", config: MatcherConfig | None = None,
+                 matcher: Matcher | PairMatcher | None = None):
+        if (config is None) == (matcher is None):
+            raise ValueError("give a MatchingStage either a MatcherConfig or a matcher")
+        self.features, self.config, self.matcher = features, config, matcher
+
+    @property
+    def name(self) -> str:
+        if self.matcher is not None:
+            return getattr(self.matcher, "name", "")
+        from ..features import matcher_name
+        return matcher_name(self.features, self.config)
+
+    def __getstate__(self) -> dict:
+        if isinstance(self.matcher, Matcher):
+            if self.config is None:
+                raise PramError(f"a loaded {self.matcher.name} matcher cannot be sent to workers; give the "
+                                "matching its MatcherConfig")
+            return {**self.__dict__, "matcher": None}
+        return dict(self.__dict__)
+
+    def setup(self) -> None:
+        if self.matcher is None:
+            from ..features import get_matcher
+            self.matcher = get_matcher(self.features, self.config)
+
+    def run(self, item: tuple[str, str, Features, Features]) -> Matches:
+        a, b, fa, fb = item
+        if hasattr(self.matcher, "match_pair"):
+            return self.matcher.match_pair(a, b, fa, fb)
+        return self.matcher.match(fa, fb)
+
+
+def match_pairs(matcher: Matcher | PairMatcher | MatchingStage, features_path: Path,
+                pairs: Sequence[tuple[str, str]], matches_path: Path, desc: str = "matching",
+                engine: Engine | None = None) -> dict:
+    """Match every pair into matches_path (group per pair: matches (M,2) int32, scores (M,) float16) on
+    `engine` (default: in this process), each written as its result arrives and flushed every few
+    seconds. The features come from a FeatureCache (each image shared once with the engine while it is
+    held). Pairs already in the file are skipped, so an interrupted run resumes."""
+    stage = matcher if isinstance(matcher, MatchingStage) else MatchingStage(matcher=matcher)
+    engine = local_engine(engine)
     t0 = time.perf_counter()
     done = 0
     with h5py.File(features_path, "r") as ff, _open_matches(Path(matches_path)) as fm:
         todo = [(a, b) for a, b in pairs if pair_key(a, b) not in fm]
-        cache = FeatureCache(ff)
+        cache = FeatureCache(ff, share=engine.share)
+        items = ((a, b, cache.get(a), cache.get(b)) for a, b in todo)
         last_flush = time.perf_counter()
-        for a, b in tqdm(todo, desc=desc, unit="pair", disable=not todo):
-            m = match(a, b, cache.get(a), cache.get(b))
+        for i, m in tqdm(engine.map(stage, items, len(todo)), total=len(todo), desc=desc, unit="pair",
+                         disable=not todo):
+            a, b = todo[i]
             g = fm.create_group(pair_key(a, b))
             g.attrs["name0"], g.attrs["name1"] = a, b
             g.create_dataset("matches", data=m.indices.astype(np.int32))
@@ -155,7 +206,7 @@ def match_pairs(matcher: Matcher | PairMatcher, features_path: Path, pairs: Sequ
                 last_flush = time.perf_counter()
     dt = time.perf_counter() - t0
     return {"matched": done, "skipped": len(pairs) - done, "seconds": dt,
-            "seconds_per_pair": dt / done if done else 0.0, "matcher": getattr(matcher, "name", ""),
+            "seconds_per_pair": dt / done if done else 0.0, "matcher": stage.name,
             "feature_reads": cache.reads if todo else 0}
 
 

@@ -16,7 +16,14 @@ the model (`TrainingRun`: seeded model, optimizer and batch generator), the chec
 (`TrainingRun.loop`: batches, validations, plateaus, checkpoints) and the summary (`TrainingRun.finish`).
 The schedule, the augmentation and the seed are the TrainConfig (saved with the checkpoint, and
 compared when resuming); the model preset and how the run runs (force, resume, device, data given
-directly) are its TrainOptions.
+directly, the engine) are its TrainOptions.
+
+In a torch.distributed process group of N processes (`pram train --engine ray --workers N`:
+pram.recognition.distributed) every process runs the same TrainingRun: the same seeded batches, each
+process the forward and backward pass of its share of every batch (samples rank, rank + N, ...), the
+model wrapped in DistributedDataParallel, and the loss normalised by the whole batch's label counts, so
+that the averaged gradient is the whole batch's; validations are shared out and summed, and the time
+that stops a capped run is the processes' mean, so that every process takes the same decisions.
 """
 from __future__ import annotations
 
@@ -35,32 +42,44 @@ from tqdm import tqdm
 
 from .. import PramError
 from ..config import TrainConfig
+from ..engine.base import Engine
 from ..io_utils import atomic_path, write_json
 from ..work import WorkDir
+from .distributed import all_sum, process_group, train_on_engine
 from .model import Recognizer, count_parameters, predicted_labels, recognizer_config, save_recognizer
 from .samples import IGNORE, BatchSampler, Sample, TrainingData, training_data
 
 logger = logging.getLogger("pram")
 
 
-def loss_weights(labels: torch.Tensor) -> torch.Tensor:
+def loss_weights(labels: torch.Tensor, counts: tuple[float, float] | None = None) -> torch.Tensor:
     """Paper weights for labels (M,) without ignored entries: m0/m for labelled keypoints,
-    1 - m0/m for label 0 (m0 = number of label-0 keypoints, m = all)."""
-    m = labels.numel()
-    r = (labels == 0).sum().float() / max(m, 1)
+    1 - m0/m for label 0 (m0 = number of label-0 keypoints, m = all; `counts` (m, m0) of the whole
+    batch when these labels are a share of it)."""
+    if counts is None:
+        r = (labels == 0).sum().float() / max(labels.numel(), 1)
+    else:
+        r = torch.tensor(counts[1] / max(counts[0], 1), dtype=torch.float32, device=labels.device)
     return torch.where(labels > 0, r, 1 - r)
 
 
-def weighted_cross_entropy(logits: torch.Tensor, labels: torch.Tensor, label_smoothing: float = 0.0
-                           ) -> torch.Tensor:
-    """logits (..., C), labels (...) with IGNORE entries left out: -1/m sum_i w_i log S_i,gt."""
+def label_counts(labels: torch.Tensor) -> tuple[float, float]:
+    """(m, m0): the known labels and the label-0 ones."""
+    return float((labels != IGNORE).sum()), float((labels == 0).sum())
+
+
+def weighted_cross_entropy(logits: torch.Tensor, labels: torch.Tensor, label_smoothing: float = 0.0,
+                           counts: tuple[float, float] | None = None) -> torch.Tensor:
+    """logits (..., C), labels (...) with IGNORE entries left out: -1/m sum_i w_i log S_i,gt (counts: (m,
+    m0) of the whole batch these labels are a share of)."""
     logits, labels = logits.reshape(-1, logits.shape[-1]), labels.reshape(-1)
     keep = labels != IGNORE
     logits, labels = logits[keep], labels[keep]
     if labels.numel() == 0:
         return logits.sum() * 0.0
     ce = F.cross_entropy(logits, labels, reduction="none", label_smoothing=label_smoothing)
-    return (loss_weights(labels) * ce).sum() / labels.numel()
+    m = counts[0] if counts is not None else labels.numel()
+    return (loss_weights(labels, counts) * ce).sum() / max(m, 1)
 
 
 def label0_share(samples: list[Sample]) -> float:
@@ -78,19 +97,29 @@ def lr_factor(progress: float, warmup: float, final: float) -> float:
 
 
 @torch.inference_mode()
-def evaluate_samples(model: Recognizer, samples: list[Sample]) -> dict[str, float]:
-    """Precision@1 over the known-label keypoints of samples (all of them, and labelled ones only)."""
-    correct = total = correct_l = total_l = 0
+def precision_counts(model: Recognizer, samples: list[Sample]) -> np.ndarray:
+    """(correct, known, correct labelled, labelled) keypoints of samples."""
+    out = np.zeros(4, np.int64)
     for s in samples:
         pred = model.predict_labels(s.keypoints, s.descriptors, s.image_size)
         known = s.labels != IGNORE
         ok = (pred == s.labels) & known
-        correct += int(ok.sum())
-        total += int(known.sum())
         lab = s.labels > 0
-        correct_l += int((ok & lab).sum())
-        total_l += int(lab.sum())
+        out += [int(ok.sum()), int(known.sum()), int((ok & lab).sum()), int(lab.sum())]
+    return out
+
+
+def precision_of(counts: np.ndarray) -> dict[str, float]:
+    correct, total, correct_l, total_l = (int(v) for v in counts)
     return {"precision": correct / max(total, 1), "precision_labelled": correct_l / max(total_l, 1)}
+
+
+def evaluate_samples(model: Recognizer, samples: list[Sample]) -> dict[str, float]:
+    """Precision@1 over the known-label keypoints of samples (all of them, and labelled ones only)."""
+    return precision_of(precision_counts(model, samples))
+
+
+
 
 
 @dataclass
@@ -113,6 +142,9 @@ class TrainOptions:
     # run after each validation with the model and the validation record (experiments); its time is not
     # counted in the training time
     on_eval: Callable[[Recognizer, dict[str, Any]], Any] | None = None
+    # where training runs: None or the local engine, this process; another (--engine ray), on its
+    # workers (its --workers of them, 1 by default) through pram.recognition.distributed
+    engine: Engine | None = None
 
 
 def train_config(config: TrainConfig | None = None, max_minutes: float | None = None,
@@ -139,8 +171,17 @@ def train_recognizer(work: Path | str | WorkDir, config: TrainConfig | None = No
     opts = options or TrainOptions()
     if opts.num_threads:
         torch.set_num_threads(opts.num_threads)
+    if opts.engine is not None and not opts.engine.is_local:
+        return train_on_engine(work, cfg, opts, prepare_data(work, cfg, opts), run_training)
     device = torch.device(opts.device or ("cuda" if torch.cuda.is_available() else "cpu"))
-    run = TrainingRun(work, cfg, opts, prepare_data(work, cfg, opts), device)
+    return run_training(work, cfg, opts, prepare_data(work, cfg, opts), device)
+
+
+def run_training(work: WorkDir, cfg: TrainConfig, opts: TrainOptions, prepared: "PreparedData",
+                 device: torch.device) -> dict[str, Any]:
+    """The steps of one run (in this process, or in each process of a torch.distributed group): the
+    model, the checkpoint to resume, the bar, the loop, the summary."""
+    run = TrainingRun(work, cfg, opts, prepared, device)
     if opts.resume:
         run.resume()
     run.set_bar()
@@ -179,7 +220,9 @@ def _load_map_meta(work: WorkDir, landmark_map: Any) -> tuple[str, int]:
     return str(key), int(landmark_map.num_landmarks)
 
 
-def _existing_precision(best_path: Path, map_id: str, data: TrainingData) -> float | None:
+def _existing_precision(best_path: Path, map_id: str, data: TrainingData,
+                        evaluate: Callable[[Recognizer, list[Sample]], dict[str, float]] = evaluate_samples
+                        ) -> float | None:
     """Validation precision of the recognizer already in WORK, None if there is none for this map."""
     from .model import load_recognizer
     if not best_path.is_file():
@@ -189,7 +232,7 @@ def _existing_precision(best_path: Path, map_id: str, data: TrainingData) -> flo
     except PramError as e:
         logger.info("recognizer: %s is not comparable (%s)", best_path, e)
         return None
-    return evaluate_samples(model, data.validation)["precision"]
+    return evaluate(model, data.validation)["precision"]
 
 
 # TrainConfig fields a run may change when it resumes a checkpoint: caps and bookkeeping, not what
@@ -229,6 +272,8 @@ class TrainingRun:
         self.replaced = False  # recognizer.pt was replaced by this run (the old one kept as .prev)
         self.ema_loss: float | None = None
         self.ema_prec: float | None = None
+        self.rank, self.world = process_group()
+        self.forward: torch.nn.Module = self.model  # what the training step runs: DDP in a process group
 
     def build_model(self) -> None:
         """The model from the preset (seeded), its AdamW optimizer and the seeded batch generator."""
@@ -286,7 +331,8 @@ class TrainingRun:
 
     def set_bar(self) -> None:
         """The recognizer already in WORK sets the bar a new one must pass to replace it (none with force)."""
-        self.existing = None if self.opts.force else _existing_precision(self.best_path, self.map_id, self.data)
+        self.existing = None if self.opts.force else _existing_precision(self.best_path, self.map_id, self.data,
+                                                                          self.evaluate)
         self.bar_precision = -1.0 if self.existing is None else self.existing
 
     def save_checkpoint(self) -> None:
@@ -314,6 +360,10 @@ class TrainingRun:
             counts = torch.bincount(labels[labels != IGNORE], minlength=self.data.num_classes).float()
             with torch.no_grad():
                 self.model.head.bias.copy_(torch.log((counts + 1) / (counts.sum() + self.data.num_classes)))
+        if self.world > 1:
+            from torch.nn.parallel import DistributedDataParallel
+            ids = [self.device.index] if self.device.type == "cuda" and self.device.index is not None else None
+            self.forward = DistributedDataParallel(self.model, device_ids=ids)
         budget_s = cfg.max_minutes * 60
         logger.info("recognizer: %s preset, %d parameters, %d training / %d validation samples",
                     self.opts.preset, self.num_parameters, len(self.data.train), len(self.data.validation))
@@ -330,7 +380,7 @@ class TrainingRun:
             if state.get("stopped_by") == "plateau" and cfg.max_steps is None:
                 stopped_by = "plateau"  # a finished plateau run resumed: nothing more to do
                 break
-            if state["elapsed_s"] >= budget_s:
+            if self.agreed_elapsed() >= budget_s:
                 stopped_by = "max_minutes"
                 break
             lr = self.train_step()
@@ -358,8 +408,13 @@ class TrainingRun:
             g["lr"] = lr
         b = self.sampler.batch(self.gen, cfg.batch_size, cfg.min_keypoints, cfg.max_keypoints, cfg.jitter_px,
                                cfg.scale_range, cfg.shift_range, cfg.rotation_deg, cfg.track_swap)
-        logits = model(b["keypoints"], b["descriptors"], b["image_size"], b["mask"])
-        loss = weighted_cross_entropy(logits, b["labels"], cfg.label_smoothing)
+        counts = None
+        if self.world > 1:  # this process's share of the batch, the loss normalised by the whole batch's counts
+            b = {k: None if v is None else v[self.rank::self.world] for k, v in b.items()}
+            counts = tuple(all_sum(list(label_counts(b["labels"])), self.device))
+        logits = self.forward(b["keypoints"], b["descriptors"], b["image_size"], b["mask"])
+        # DDP averages the processes' gradients: world x the share's part of the whole-batch loss
+        loss = weighted_cross_entropy(logits, b["labels"], cfg.label_smoothing, counts) * self.world
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
         if cfg.grad_clip:
@@ -370,6 +425,10 @@ class TrainingRun:
             pred = predicted_labels(logits.softmax(-1), self.mcfg.train_label0_share)
             prec = float(((pred == b["labels"]) & known).sum() / known.sum().clamp(min=1))
         loss_v = loss.item()
+        if self.world > 1:  # the whole batch's
+            hits, seen, loss_v = all_sum([float(((pred == b["labels"]) & known).sum()), float(known.sum()),
+                                          loss_v / self.world], self.device)
+            prec = hits / max(seen, 1.0)
         self.ema_loss = loss_v if self.ema_loss is None else 0.9 * self.ema_loss + 0.1 * loss_v
         self.ema_prec = prec if self.ema_prec is None else 0.9 * self.ema_prec + 0.1 * prec
         state["step"] += 1
@@ -377,7 +436,20 @@ class TrainingRun:
         state["history"].append((state["step"], state["elapsed_s"] / 60, loss_v, prec, lr))
         return lr
 
+    def agreed_elapsed(self) -> float:
+        """The training time so far; in a process group the processes' mean (the same on every one)."""
+        if self.world == 1:
+            return self.state["elapsed_s"]
+        return all_sum([self.state["elapsed_s"]], self.device)[0] / self.world
+
     # validation -----------------------------------------------------------------------------------
+    def evaluate(self, model: Recognizer, samples: list[Sample]) -> dict[str, float]:
+        """evaluate_samples; in a process group each process takes its share of the samples."""
+        if self.world == 1:
+            return evaluate_samples(model, samples)
+        counts = precision_counts(model, samples[self.rank::self.world])
+        return precision_of(np.asarray(all_sum([float(c) for c in counts], self.device)))
+
     def validate(self) -> float:
         """Precision on the held-out views; a new best of this run that passes the bar replaces
         recognizer.pt (the old one kept as .prev once); the plateau count. Returns the seconds the
@@ -385,7 +457,7 @@ class TrainingRun:
         from ..validation import keep_previous
         cfg, state, model = self.cfg, self.state, self.model
         model.eval()
-        r = evaluate_samples(model, self.data.validation)
+        r = self.evaluate(model, self.data.validation)
         model.train()
         state["evals"].append({"step": state["step"], "minutes": state["elapsed_s"] / 60, **r})
         run_best = r["precision"] > state["best_precision"]
@@ -455,7 +527,9 @@ class TrainingRun:
                    "validation_precision_labelled": best["precision_labelled"],
                    "kept_existing_recognizer": kept,
                    "final_train_loss": self.ema_loss, "final_train_precision": self.ema_prec,
-                   "recognizer": str(best_path), "curves": str(work.training_curves)}
+                   "recognizer": str(best_path), "curves": str(work.training_curves),
+                   "engine": self.opts.engine.name if self.opts.engine is not None else "local",
+                   "workers": self.world}
         write_json(work.training_summary, summary)
         logger.info("recognizer: %d steps in %.1f min (stopped by %s), validation precision %.3f", state["step"],
                     summary["train_minutes"], stopped_by, summary["validation_precision"])
