@@ -1,10 +1,12 @@
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import pytest
 
-SHARED_DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+# the project's ../shared/data; PRAM_SHARED_DATA names it where the checkout is elsewhere (a git worktree)
+SHARED_DATA = Path(os.environ.get("PRAM_SHARED_DATA") or Path(__file__).resolve().parents[2] / "shared" / "data")
 
 
 def pytest_addoption(parser):

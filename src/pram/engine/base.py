@@ -92,10 +92,11 @@ class Engine(ABC):
         return obj
 
     @abstractmethod
-    def map(self, stage: Stage, items: Iterable[Any]) -> Iterator[tuple[int, Any]]:
+    def map(self, stage: Stage, items: Iterable[Any], total: int | None = None) -> Iterator[tuple[int, Any]]:
         """(index of the item, stage.run(item)) for every item, as results finish. `items` is read lazily
-        (a generator may share data just before its item needs it). A PramError of the stage is raised
-        here as a PramError with its message."""
+        (a generator may share data just before its item needs it); `total`, their number where known,
+        lets an engine cut them into batches that keep all its workers busy. A PramError of the stage is
+        raised here as a PramError with its message."""
 
     def train(self, loop: Callable[[Any], Any], config: Any, workers: int) -> Any:
         """loop(config) on `workers` processes joined in one torch.distributed process group (DDP): what the
@@ -124,7 +125,7 @@ class LocalEngine(Engine):
     def __init__(self, options: EngineOptions | None = None):
         super().__init__(options or EngineOptions())
 
-    def map(self, stage: Stage, items: Iterable[Any]) -> Iterator[tuple[int, Any]]:
+    def map(self, stage: Stage, items: Iterable[Any], total: int | None = None) -> Iterator[tuple[int, Any]]:
         ready = False
         for i, item in enumerate(items):
             if not ready:

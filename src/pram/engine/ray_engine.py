@@ -5,7 +5,8 @@ The only module of pram that imports ray (`engine_for` imports it for `--engine 
 - Connection: `--ray-address ADDR` (host:port of `ray start --head`, "auto", ray://...), else $RAY_ADDRESS,
   else a local Ray started for the command (as many CPUs as this machine has, at least --workers) and stopped
   by `close`. A host:port that does not answer within a few seconds is a one-line PramError.
-- `map`: the items in batches of `stage.batch_size`, each batch one task (`max_retries`: a task whose worker
+- `map`: the items in batches of `stage.batch_size` (fewer where the items are too few to give every
+  worker two batches), each batch one task (`max_retries`: a task whose worker
   or node dies runs again elsewhere; an error the stage raises is not retried). A worker process sets a
   stage up once and keeps it for the next batches of that stage (one loaded model per worker process, as
   one per actor, but a dead node's work goes to the other nodes' free workers instead of waiting for an
@@ -191,13 +192,21 @@ class RayEngine(Engine):
     def share(self, obj: Any) -> Any:
         return ray.put(obj)
 
-    def map(self, stage: Stage, items: Iterable[Any]) -> Iterator[tuple[int, Any]]:
+    def batch_size(self, stage: Stage, total: int | None) -> int:
+        """Items per task: the stage's batch size, smaller where `total` items would not give every
+        worker IN_FLIGHT_PER_WORKER batches."""
+        size = max(1, int(stage.batch_size))
+        if total:
+            size = min(size, -(-total // (IN_FLIGHT_PER_WORKER * self.parallelism(stage.num_cpus))))
+        return max(1, size)
+
+    def map(self, stage: Stage, items: Iterable[Any], total: int | None = None) -> Iterator[tuple[int, Any]]:
         what = type(stage).__name__
         token = uuid.uuid4().hex
         stage_ref = ray.put(stage)
         run = _run_batch.options(num_cpus=stage.num_cpus, max_retries=self.options.max_retries,
                                  retry_exceptions=False)
-        size = max(1, int(stage.batch_size))
+        size = self.batch_size(stage, total)
         limit = IN_FLIGHT_PER_WORKER * self.parallelism(stage.num_cpus)
         source = iter(enumerate(items))
         in_flight: dict[ray.ObjectRef, list[int]] = {}

@@ -159,7 +159,7 @@ def extract_images(extractor: Extractor | ExtractionStage, images: Sequence[tupl
                 yield name, (load.shipped() if ship and isinstance(load, ImageSource) else load)
 
         t0 = time.perf_counter()
-        for i, feats in tqdm(engine.map(stage, items()), total=len(todo), desc=desc, unit="img",
+        for i, feats in tqdm(engine.map(stage, items(), len(todo)), total=len(todo), desc=desc, unit="img",
                              disable=not todo):
             name = todo[i][0]
             write_features(f, name, feats)

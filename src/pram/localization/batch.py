@@ -70,6 +70,6 @@ def localize_on(engine: Engine, work: WorkDir, items: Sequence[tuple[str, Path, 
             yield name, (source.shipped() if ship else source), camera
 
     got: dict[int, LocalizationResult] = {}
-    for i, r in tqdm(engine.map(stage, queries()), total=len(items), desc=desc, unit="img", disable=not items):
+    for i, r in tqdm(engine.map(stage, queries(), len(items)), total=len(items), desc=desc, unit="img", disable=not items):
         got[i] = r
     return {items[i][0]: got[i] for i in range(len(items))}
