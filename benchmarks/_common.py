@@ -6,7 +6,7 @@ this works when it is run as a script and when the tests load it from its file).
 
 A benchmark that runs phases in children calls `run_child(__file__, KIND, ARGS, RESULT, LOG)`; its
 `main` hands `SCRIPT _child KIND RESULT ARGS...` to `child_main(argv, kinds)`. Kind "cli" is `pram
-ARGS...`, "localize" is `localize_child(WORK, DATASET)`; a benchmark adds its own kinds.
+ARGS...`, "localize" is `localize_child(WORK, DATASET[, ENGINE_JSON])`; a benchmark adds its own kinds.
 """
 from __future__ import annotations
 
@@ -75,13 +75,17 @@ def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
-def localize_child(work: str, dataset: str) -> dict:
-    """PRAM on the dataset's queries with the WORK's configuration: METRICS.json without the failures."""
+def localize_child(work: str, dataset: str, engine_json: str = "{}") -> dict:
+    """PRAM on the dataset's queries with the WORK's configuration, on the engine of `engine_json`
+    (pram.engine.base.EngineOptions fields; {}: the local engine): METRICS.json without the failures."""
     from pram.datasets.layout import load_datasets
+    from pram.engine.base import EngineOptions
+    from pram.engine.choose import engine_for
     from pram.pipeline import localize_and_evaluate
     from pram.work import WorkDir
     wd = WorkDir(work)
-    metrics, _, _ = localize_and_evaluate(wd, load_datasets([dataset]), wd.config())
+    with engine_for(EngineOptions(**json.loads(engine_json))) as engine:
+        metrics, _, _ = localize_and_evaluate(wd, load_datasets([dataset]), wd.config(), engine=engine)
     return {"metrics": {k: v for k, v in metrics.items() if k != "failures"}}
 
 

@@ -4,7 +4,7 @@ walks with exact poses; about 70 mapping images a room).
 
     python benchmarks/scale.py --sizes 100,400[,...] --out DIR --json OUT.json [--seed S] [--max-steps N]
         [--features xfeat|aliked|sift] [--queries Q] [--width W --height H] [--set SECTION.KEY=VALUE ...]
-        [--rerun]
+        [--rerun] [--engine local|ray [--ray-address ADDR] [--workers N]]
 
 Per size N (N mapping images), each phase in a child process of its own, whose peak RSS (VmHWM) it
 reports:
@@ -19,6 +19,12 @@ from map_summary.json), seconds per mapping image, training steps and minutes, p
 METRICS.json, median ms per query of PRAM and of the HM, map bytes and HM map bytes (map_stats.json),
 peak RSS of map / train / localize (and hm). Prints a markdown table, writes OUT.json, OUT's .md and a
 PNG of the growth curves beside it (OUT's stem + .png).
+
+--engine ray runs map, train and localize on Ray (`pram ... --engine ray`; --ray-address: a running
+cluster, else a local Ray per phase; --workers: train's DDP workers, and the parallel tasks otherwise); the
+HM stays local. Each phase's engine is in its saved settings, so a size measured on one engine is measured
+again on the other. On a machine where Ray binds the network address (see README, "Large places on a
+cluster"), run the cluster and this script in a network namespace.
 
 Resumable: each finished phase is kept in DIR/N/phases/<phase>.json with the settings it ran with; a
 size whose phases are all there is not run again (unless --rerun), and a missing or stale phase is run
@@ -59,16 +65,32 @@ def _child_dataset(path: str, settings_json: str) -> dict:
 
 
 # the parent side -----------------------------------------------------------------------------
+def engine_options(args: argparse.Namespace) -> dict:
+    """The --engine / --ray-address / --workers of pram's commands, as EngineOptions fields."""
+    if args.engine == "local":
+        return {}
+    return {"name": args.engine, "address": args.ray_address, "workers": args.workers}
+
+
+def engine_flags(args: argparse.Namespace) -> list[str]:
+    e = engine_options(args)
+    if not e:
+        return []
+    return (["--engine", e["name"]] + (["--ray-address", e["address"]] if e["address"] else [])
+            + (["--workers", str(e["workers"])] if e["workers"] else []))
+
+
 def phase_args(phase: str, ds: Path, work: Path, args: argparse.Namespace) -> tuple[str, list[str]]:
     if phase == "map":
         feats = ["--features", args.features] if args.features else []
         sets = [a for kv in args.set for a in ("--set", kv)]
-        return "cli", ["-v", "map", str(ds), "--out", str(work), "--landmarks", "auto", *feats, *sets]
+        return "cli", ["-v", "map", str(ds), "--out", str(work), "--landmarks", "auto", *feats, *sets,
+                       *engine_flags(args)]
     if phase == "train":
         steps = ["--max-steps", str(args.max_steps)] if args.max_steps is not None else []
-        return "cli", ["-v", "train", str(work), *steps]
+        return "cli", ["-v", "train", str(work), *steps, *engine_flags(args)]
     if phase == "localize":
-        return "localize", [str(work), str(ds)]
+        return "localize", [str(work), str(ds), json.dumps(engine_options(args))]
     return "cli", ["-v", "baseline", str(ds), "--out", str(work), "--json", str(work / "metrics_hierarchical.json")]
 
 
@@ -92,6 +114,8 @@ def run_size(n: int, args: argparse.Namespace, settings: dict) -> dict:
     d = Path(args.out) / str(n)
     ds, work, phases, logs = d / "dataset", d / "work", d / "phases", d / "logs"
     key = {**settings, "features": args.features, "max_steps": args.max_steps, "set": sorted(args.set)}
+    if args.engine != "local":  # (a local key stays as before: results measured before engines are reused)
+        key["engine"] = engine_options(args)
     print(f"== {n} mapping images: dataset", flush=True)
     r = run_child(__file__, "dataset", [str(ds), json.dumps(settings)], phases / "dataset.result.json",
                   logs / "dataset.log")
@@ -158,6 +182,7 @@ def size_row(n: int, d: Path, done: dict[str, dict]) -> dict:
         "peak_rss_mb": {p: float(done[p]["peak_rss_mb"]) for p in ("map", "train", "localize", "hm")},
         "phase_wall_seconds": {p: float(done[p]["wall_seconds"]) for p in PHASES if "wall_seconds" in done[p]},
         "dataset_images_per_second": done["dataset"].get("images_per_second"),
+        "engine": summary.get("engine", {"engine": "local"}),
     }
 
 
@@ -238,6 +263,10 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                     help="a configuration value for `pram map` (repeatable; kept in WORK, so training and "
                          "localization use it too), e.g. pairs.num_neighbors=5")
     ap.add_argument("--rerun", action="store_true", help="measure sizes again whose results are in DIR")
+    ap.add_argument("--engine", choices=["local", "ray"], default="local",
+                    help="where map, train and localize run (pram's --engine; the HM stays local)")
+    ap.add_argument("--ray-address", default=None, help="--engine ray: a running cluster (default: a local Ray)")
+    ap.add_argument("--workers", type=int, default=None, help="--engine ray: pram's --workers")
     return ap.parse_args(argv)
 
 
@@ -259,6 +288,10 @@ def check(args: argparse.Namespace) -> tuple[list[int], dict[int, dict]]:
         raise BenchError(str(e)) from None
     if args.max_steps is not None and args.max_steps < 0:
         raise BenchError(f"--max-steps must be >= 0, not {args.max_steps}")
+    if args.engine == "local" and (args.ray_address or args.workers):
+        raise BenchError("--ray-address and --workers are for --engine ray")
+    if args.workers is not None and args.workers < 1:
+        raise BenchError(f"--workers must be >= 1, not {args.workers}")
     for flag, p in (("--out", Path(args.out)), ("--json", Path(args.json))):
         if p.exists() and (p.is_dir() != (flag == "--out")):
             raise BenchError(f"{flag} {p} is {'a file' if flag == '--out' else 'a folder'}")
@@ -288,8 +321,10 @@ def main(argv: list[str] | None = None) -> None:
     png = Path(args.json).with_suffix(".png")
     png.parent.mkdir(parents=True, exist_ok=True)
     chart(rows, png)
-    write_results(args.json, "scale.py", argv, md, {"seed": args.seed, "max_steps": args.max_steps, "sizes": rows},
-                  f"\n![growth curves]({png.name})\n")
+    write_results(args.json, "scale.py", argv, md, {"seed": args.seed, "max_steps": args.max_steps,
+                                                     "engine": engine_options(args) or {"name": "local"},
+                                                     "sizes": rows},
+                  f"\nEngine: {' '.join(engine_flags(args)) or 'local'}\n\n![growth curves]({png.name})\n")
 
 
 if __name__ == "__main__":

@@ -2,9 +2,9 @@
 
     python tests/ray_probe.py ADDRESS nodes
         -> {"nodes": [{"node_id", "ip", "head", "cpus"}, ...]}
-    python tests/ray_probe.py ADDRESS busy-worker [--timeout S] [--min-age S]
-        -> {"pid", "node_id", "job_id", "age_s"}: a live worker process of another job (the pram driver's)
-           on a node that is not the head, alive for at least --min-age seconds (its model loaded, a task
+    python tests/ray_probe.py ADDRESS busy-worker [--timeout S] [--min-age S] [--driver-pid PID]
+        -> {"pid", "node_id", "job_id", "age_s"}: a live worker process of another running job (the one of
+           the driver PID: `pram ... --engine ray`) on a node that is not the head, alive for at least --min-age seconds (its model loaded, a task
            of it running); an error after --timeout
     python tests/ray_probe.py ADDRESS task-attempts [--name _run_batch]
         -> {"tasks": N, "retried": M, "max_attempt": K}: the tasks of that function in the cluster's task
@@ -41,19 +41,21 @@ def _workers() -> list[gcs_pb2.WorkerTableData]:
     return [gcs_pb2.WorkerTableData.FromString(w) for w in accessor.get_worker_table()]
 
 
-def busy_worker(timeout: float, min_age: float) -> dict:
+def busy_worker(timeout: float, min_age: float, driver_pid: int | None) -> dict:
     own_job = ray.get_runtime_context().get_job_id()
     heads = {n["node_id"] for n in _nodes() if n["head"]}
     deadline = time.monotonic() + timeout
     first_seen: dict[int, float] = {}
     while time.monotonic() < deadline:
         now = time.monotonic()
+        running = {j["JobID"] for j in state.job_table()
+                   if not j.get("IsDead") and driver_pid in (None, j.get("DriverPid"))}
         for w in _workers():
             if not w.is_alive or w.worker_type != common_pb2.WORKER or w.pid <= 0:
                 continue
             node = w.worker_address.node_id.hex()
             job = w.job_id.hex() if w.job_id else ""
-            if node in heads or not job or job == own_job:
+            if node in heads or not job or job == own_job or job not in running:
                 continue
             first_seen.setdefault(w.pid, now)
             if now - first_seen[w.pid] >= min_age:
@@ -87,13 +89,14 @@ def main(argv: list[str]) -> int:
     p.add_argument("--timeout", type=float, default=120.0)
     p.add_argument("--min-age", type=float, default=3.0)
     p.add_argument("--name", default="_run_batch")
+    p.add_argument("--driver-pid", type=int, default=None)
     a = p.parse_args(argv)
     ray.init(address=a.address, logging_level="ERROR", log_to_driver=False)
     try:
         if a.what == "nodes":
             out = {"nodes": _nodes()}
         elif a.what == "busy-worker":
-            out = busy_worker(a.timeout, a.min_age)
+            out = busy_worker(a.timeout, a.min_age, a.driver_pid)
         else:
             out = task_attempts(a.name)
     finally:

@@ -27,7 +27,7 @@ from pathlib import Path
 
 HEAD_PORT = 6379
 READY = "Ray runtime started"
-START_TIMEOUT_S = 120.0
+START_TIMEOUT_S = 300.0  # a node comes up in ~7 s on an idle 2-core machine; much later on a busy one
 SUBNET = "10.231.{}.{}"  # veth addresses: head .1, workers .2, .3, ... (inside the namespaces only)
 TESTS = Path(__file__).resolve().parent
 

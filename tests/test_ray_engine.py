@@ -243,7 +243,8 @@ def test_killed_worker_is_retried_to_the_same_map_and_a_killed_run_resumes(clust
     # 2. the resumed run; one of the other node's worker processes is killed while it works
     proc, out = _driver(cluster, "map", temple, "--out", work)
     try:
-        victim = cluster.probe("busy-worker", "--timeout", "900", "--min-age", "2", timeout=960)
+        victim = cluster.probe("busy-worker", "--timeout", "900", "--min-age", "2", "--driver-pid", str(proc.pid),
+                               timeout=960)
         os.kill(victim["pid"], signal.SIGKILL)
         stdout, _ = proc.communicate(timeout=1800)
     finally:
@@ -329,3 +330,20 @@ def test_ray_map_across_a_veth_pair_is_the_local_map(temple, local_work, tmp_pat
     engine = json.loads((work / "map_summary.json").read_text())["engine"]
     assert engine["nodes"] == 2 and len(engine["batches_per_node"]) == 2, engine
     assert_same_map(local_work, work)
+
+
+@pytest.mark.slow
+def test_scale_benchmark_runs_on_ray(cluster, tmp_path):
+    """benchmarks/scale.py --engine ray on a tiny building, the benchmark a driver in the cluster's namespace."""
+    out, js = tmp_path / "runs", tmp_path / "r.json"
+    ok(cluster.run([sys.executable, ROOT / "benchmarks" / "scale.py", "--sizes", "40", "--out", out, "--json", js,
+                    "--seed", "2", "--max-steps", "3", "--features", "sift", "--queries", "3", "--width", "160",
+                    "--height", "120", "--texels-per-metre", "80", "--engine", "ray", "--ray-address",
+                    cluster.address, "--workers", "2"], timeout=1800))
+    record = json.loads(js.read_text())
+    row = record["sizes"][0]
+    assert record["engine"] == {"name": "ray", "address": cluster.address, "workers": 2}
+    assert row["engine"]["engine"] == "ray" and row["engine"]["nodes"] == 2 and row["train_steps"] == 3
+    train = json.loads((out / "40" / "work" / "training_summary.json").read_text())
+    assert train["engine"] == "ray" and train["workers"] == 2
+    assert "Engine: --engine ray" in js.with_suffix(".md").read_text()

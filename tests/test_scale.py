@@ -249,6 +249,7 @@ def test_scale_benchmark_end_to_end_and_resumed(tmp_path, capsys):
     (["--sizes", "1x"], "--sizes takes comma-separated numbers"),
     (["--sizes", "100", "--max-steps", "-1"], "--max-steps must be >= 0"),
     (["--sizes", "100", "--seed", "-3"], "the seed must be >= 0"),
+    (["--sizes", "100", "--ray-address", "127.0.0.1:6379"], "--ray-address and --workers are for --engine ray"),
     (["--sizes", "100", "OUT=FILE"], "is a file"),
     (["--sizes", "100", "JSON=DIR"], "is a folder"),
     (["--sizes", "100", "--set", "matcher.min_scor=0.2"], "(closest: matcher.min_score"),

@@ -20,9 +20,12 @@ The only module of pram that imports ray (`engine_for` imports it for `--engine 
 """
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
+import signal
 import socket
+import threading
 import tempfile
 import time
 import uuid
@@ -113,6 +116,35 @@ def _check_reachable(address: str) -> None:
                         "`ray start --head`, or leave --ray-address out for a local Ray") from None
 
 
+@contextlib.contextmanager
+def _python_signal_handlers():
+    """ray.init installs Ray's native SIGTERM handler (a stack dump and exit 15) over this process's Python
+    one; put the Python handlers of SIGTERM and SIGINT back afterwards (the CLI's: temporary files cleaned
+    up, exit 143)."""
+    main = threading.current_thread() is threading.main_thread()
+    saved = {s: signal.getsignal(s) for s in (signal.SIGTERM, signal.SIGINT)} if main else {}
+    try:
+        yield
+    finally:
+        for sig, handler in saved.items():
+            if handler is not None:
+                signal.signal(sig, handler)
+
+
+@contextlib.contextmanager
+def _signals_as_raised():
+    """A Python signal handler that raises (the CLI's SIGTERM -> Terminated, Ctrl-C) while Ray waits in
+    native code surfaces as "SystemError: ... returned a result with an exception set"; raise what the
+    handler raised instead."""
+    try:
+        yield
+    except SystemError as e:
+        cause = e.__cause__ or e.__context__
+        if isinstance(cause, BaseException) and not isinstance(cause, Exception):
+            raise cause from None
+        raise
+
+
 def _as_pram_error(e: RayError, what: str) -> Exception:
     """A stage's PramError as itself (one line); a worker or node that kept dying as a PramError too."""
     cause = getattr(e, "cause", None)
@@ -140,13 +172,8 @@ class RayEngine(Engine):
         address = options.address or os.environ.get("RAY_ADDRESS") or None
         common = dict(logging_level=logging.WARNING, log_to_driver=logger.isEnabledFor(logging.INFO))
         try:
-            if address is None:
-                cpus = max(os.cpu_count() or 1, options.workers or 0)
-                ray.init(num_cpus=cpus, include_dashboard=False, **common)
-                self._started_here = True
-            else:
-                _check_reachable(address)
-                ray.init(address=address, **common)
+            with _python_signal_handlers():
+                self._init(address, options, common)
         except PramError:
             raise
         except (ConnectionError, RuntimeError, ValueError) as e:
@@ -157,6 +184,15 @@ class RayEngine(Engine):
         logger.info("ray: %s %s, %d nodes, %g CPUs", "started" if self._started_here else "joined", gcs,
                     len(self.alive_nodes()), self.cluster_cpus())
         return gcs
+
+    def _init(self, address: str | None, options: EngineOptions, common: dict) -> None:
+        if address is None:
+            cpus = max(os.cpu_count() or 1, options.workers or 0)
+            ray.init(num_cpus=cpus, include_dashboard=False, **common)
+            self._started_here = True
+        else:
+            _check_reachable(address)
+            ray.init(address=address, **common)
 
     def close(self) -> None:
         if self._connected_here and ray.is_initialized():
@@ -222,10 +258,12 @@ class RayEngine(Engine):
             while len(in_flight) < limit and submit():
                 pass
             while in_flight:
-                done, _ = ray.wait(list(in_flight), num_returns=1)
+                with _signals_as_raised():
+                    done, _ = ray.wait(list(in_flight), num_returns=1)
                 indices = in_flight.pop(done[0])
                 try:
-                    results, node = ray.get(done[0])
+                    with _signals_as_raised():
+                        results, node = ray.get(done[0])
                 except RayError as e:
                     raise _as_pram_error(e, what) from None
                 self.batches_per_node[node] += 1
@@ -258,7 +296,8 @@ class RayEngine(Engine):
                                scaling_config=ScalingConfig(num_workers=workers, use_gpu=use_gpu),
                                run_config=RunConfig(name=f"pram-train-{int(time.time())}", storage_path=storage))
         try:
-            trainer.fit()
+            with _signals_as_raised():
+                trainer.fit()
         except RayError as e:
             raise _as_pram_error(e, "training") from None
         except Exception as e:  # Ray Train wraps a worker's error in its own

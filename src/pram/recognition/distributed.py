@@ -100,7 +100,8 @@ def train_on_engine(work: WorkDir, cfg: TrainConfig, opts: Any, prepared: Any,
             continue
         with atomic_path(work.root / name) as tmp:
             tmp.write_bytes(data)
+    # "workers": the process group's size as rank 0 saw it
     summary = {**out["summary"], "recognizer": str(work.recognizer), "curves": str(work.training_curves),
-               "engine": engine.name, "workers": workers}
+               "engine": engine.name}
     write_json(work.training_summary, summary)
     return summary
