@@ -27,9 +27,14 @@ from pathlib import Path
 
 HEAD_PORT = 6379
 READY = "Ray runtime started"
+START_ATTEMPTS = 3  # a cluster whose node timed out during startup is started again from scratch
 START_TIMEOUT_S = 300.0  # a node comes up in ~7 s on an idle 2-core machine; much later on a busy one
 SUBNET = "10.231.{}.{}"  # veth addresses: head .1, workers .2, .3, ... (inside the namespaces only)
 TESTS = Path(__file__).resolve().parent
+
+
+class NodeTimeout(RuntimeError):
+    """`ray start` gave up: its raylet did not register in time (Ray's own 30 s)."""
 
 
 def _ip(*args: str, check: bool = True) -> subprocess.CompletedProcess:
@@ -136,18 +141,24 @@ class RayCluster:
     """
 
     def __init__(self, nodes: int = 2, cpus: int = 1, veth: bool = False, object_store_mb: int = 80):
-        self.tag = secrets.token_hex(3)
-        self.temp_dir = Path(f"/tmp/prt{self.tag}")  # short: Ray's socket paths must stay < 108 bytes
-        self.namespaces: list[Namespace] = []
-        self.nodes: list[Node] = []
         self.veth = veth
         self.cpus = cpus
         self.object_store = str(object_store_mb * 1024 * 1024)
-        try:
-            self._start(nodes)
-        except BaseException:
-            self.close()
-            raise
+        for attempt in range(START_ATTEMPTS):
+            self.tag = secrets.token_hex(3)
+            self.temp_dir = Path(f"/tmp/prt{self.tag}")  # short: Ray's socket paths must stay < 108 bytes
+            self.namespaces: list[Namespace] = []
+            self.nodes: list[Node] = []
+            try:
+                self._start(nodes)
+                return
+            except NodeTimeout:
+                self.close()
+                if attempt + 1 == START_ATTEMPTS:
+                    raise
+            except BaseException:
+                self.close()
+                raise
 
     # set-up -------------------------------------------------------------------------------------
     def _namespace(self) -> Namespace:
@@ -176,7 +187,10 @@ class RayCluster:
         ready = _follow(proc, node.log)
         self.nodes.append(node)
         if not ready.wait(START_TIMEOUT_S) or proc.poll() is not None:
-            raise RuntimeError(f"ray start {' '.join(args)} did not come up:\n" + "\n".join(node.log[-30:]))
+            # Ray gives a raylet 30 s to register with the GCS; on a machine busy with other work it may not
+            log = "\n".join(node.log[-30:])
+            error = NodeTimeout if "timed out during startup" in log else RuntimeError
+            raise error(f"ray start {' '.join(args)} did not come up:\n{log}")
         return node
 
     def _start(self, nodes: int) -> None:

@@ -227,9 +227,27 @@ def _driver(cluster: RayCluster, *args) -> tuple[subprocess.Popen, Output]:
 
 
 @pytest.mark.slow
-def test_killed_worker_is_retried_to_the_same_map_and_a_killed_run_resumes(cluster, temple, local_work, tmp_path):
-    # 1. the driver is stopped (SIGTERM) after some features are written: the next run resumes them
+def test_killed_worker_is_retried_to_the_same_map_and_a_stopped_run_resumes(cluster, temple, local_work, tmp_path):
+    # 1. a worker process of the other node is killed while it runs a batch: the batch runs again
     work = tmp_path / "W"
+    proc, out = _driver(cluster, "map", temple, "--out", work)
+    try:
+        victim = cluster.probe("busy-worker", "--timeout", "900", "--min-age", "2", "--driver-pid", str(proc.pid),
+                               timeout=960)
+        os.kill(victim["pid"], signal.SIGKILL)
+        proc.wait(timeout=1800)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0, out.text[-5000:]
+    attempts = cluster.probe("task-attempts")
+    assert attempts["retried"] >= 1, (victim, attempts)
+    with pytest.raises(ProcessLookupError):
+        os.kill(victim["pid"], 0)
+    assert_same_map(local_work, work)
+    # 2. the driver is stopped (SIGTERM) once some features are written: the next run resumes them
+    work = tmp_path / "W2"
     proc, out = _driver(cluster, "map", temple, "--out", work)
     try:
         out.wait_for(r"features:\s+\d+%\|[^|\r]*\|\s*[2-9]/\d+", timeout=900)
@@ -239,26 +257,10 @@ def test_killed_worker_is_retried_to_the_same_map_and_a_killed_run_resumes(clust
         if proc.poll() is None:
             proc.kill()
             proc.wait()
-    assert not (work / "map.h5").exists()
-    # 2. the resumed run; one of the other node's worker processes is killed while it works
-    proc, out = _driver(cluster, "map", temple, "--out", work)
-    try:
-        victim = cluster.probe("busy-worker", "--timeout", "900", "--min-age", "2", "--driver-pid", str(proc.pid),
-                               timeout=960)
-        os.kill(victim["pid"], signal.SIGKILL)
-        stdout, _ = proc.communicate(timeout=1800)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-    assert proc.returncode == 0, out.text[-5000:]
-    summary = json.loads((work / "map_summary.json").read_text())
-    assert summary["features"]["skipped"] >= 2, summary["features"]  # resumed
-    assert summary["features"]["extracted"] + summary["features"]["skipped"] == 10
-    attempts = cluster.probe("task-attempts")
-    assert attempts["retried"] >= 1, attempts  # the killed worker's task ran again
-    with pytest.raises(ProcessLookupError):
-        os.kill(victim["pid"], 0)
+    assert "pram: terminated" in out.text and not (work / "map.h5").exists()
+    ok(cluster.pram("map", temple, "--out", work))
+    features = json.loads((work / "map_summary.json").read_text())["features"]
+    assert features["skipped"] >= 2 and features["extracted"] + features["skipped"] == 10, features
     assert_same_map(local_work, work)
 
 
@@ -319,16 +321,16 @@ def test_ray_train_runs_ddp_on_two_workers_to_a_usable_recognizer(cluster, templ
 
 @pytest.mark.slow
 def test_ray_map_across_a_veth_pair_is_the_local_map(temple, local_work, tmp_path):
-    """The head and the worker each in a namespace of its own, joined by a veth pair: features and
-    matches cross a network interface between the nodes."""
+    """The head and the worker each in a namespace of its own, joined by a veth pair: images (shipped),
+    features and matches cross a network interface between the nodes."""
     _skip_without_ray_and_netns()
     with RayCluster(nodes=2, cpus=1, veth=True) as c:
         nodes = c.probe("nodes")["nodes"]
         assert sorted(n["ip"] for n in nodes) == ["10.231.1.1", "10.231.1.2"]
         work = tmp_path / "W"
-        ok(c.pram("map", temple, "--out", work))
+        ok(c.pram("map", temple, "--out", work, "--ship-images"))
     engine = json.loads((work / "map_summary.json").read_text())["engine"]
-    assert engine["nodes"] == 2 and len(engine["batches_per_node"]) == 2, engine
+    assert engine["nodes"] == 2 and len(engine["batches_per_node"]) == 2 and engine["ship_images"], engine
     assert_same_map(local_work, work)
 
 

@@ -5,28 +5,32 @@ The only module of pram that imports ray (`engine_for` imports it for `--engine 
 - Connection: `--ray-address ADDR` (host:port of `ray start --head`, "auto", ray://...), else $RAY_ADDRESS,
   else a local Ray started for the command (as many CPUs as this machine has, at least --workers) and stopped
   by `close`. A host:port that does not answer within a few seconds is a one-line PramError.
-- `map`: the items in batches of `stage.batch_size` (fewer where the items are too few to give every
-  worker two batches), each batch one task (`max_retries`: a task whose worker
-  or node dies runs again elsewhere; an error the stage raises is not retried). A worker process sets a
-  stage up once and keeps it for the next batches of that stage (one loaded model per worker process, as
-  one per actor, but a dead node's work goes to the other nodes' free workers instead of waiting for an
-  actor to be placed again). At most two batches per worker are in flight; results are yielded as they
-  finish, and the next batch is submitted first, so that workers keep working while the driver writes.
+- `map`: the items in batches of `stage.batch_size` (smaller where the items are too few to give every
+  worker two batches), each batch one task (`max_retries`: a task whose worker or node dies runs again
+  elsewhere; an error the stage raises is not retried). A worker process sets a stage up once and keeps
+  it for the next batches of that stage (one loaded model per worker process, as one per actor, but a
+  dead node's work goes to the other nodes' free workers instead of waiting for an actor to be placed
+  again). At most two batches per worker are in flight; results are yielded as they finish, and the next
+  batch is submitted first, so that workers keep working while the driver writes.
 - `share`: `ray.put`; handles in items (at their top level or one level into a tuple, list or dict) and
   in a stage's attributes are fetched on the worker.
 - `train`: `ray.train.torch.TorchTrainer` with `ScalingConfig(num_workers=N)` (GPUs where the cluster has
   them), the loop run on every worker in one torch.distributed process group; rank 0's return value
   comes back through a small actor (no shared storage is needed).
+- Signals: ray.init replaces the process's SIGTERM handler by Ray's own (a stack dump, exit 15); the
+  Python handlers from before are put back, and what such a handler raises while Ray waits in native
+  code is raised as itself, so that a stopped `pram map` cleans up, exits 143 and resumes.
 """
 from __future__ import annotations
 
 import contextlib
 import logging
 import os
+import shutil
 import signal
 import socket
-import threading
 import tempfile
+import threading
 import time
 import uuid
 from collections import Counter
@@ -307,6 +311,8 @@ class RayEngine(Engine):
             if isinstance(cause, PramError):
                 raise PramError(str(cause)) from None
             raise
+        finally:
+            shutil.rmtree(storage, ignore_errors=True)  # Ray Train's run state: nothing pram needs
         try:
             return ray.get(inbox.get.remote(), timeout=60)
         except GetTimeoutError:
