@@ -190,7 +190,11 @@ class RayCluster:
             # Ray gives a raylet 30 s to register with the GCS; on a machine busy with other work it may not
             log = "\n".join(node.log[-30:])
             error = NodeTimeout if "timed out during startup" in log else RuntimeError
-            raise error(f"ray start {' '.join(args)} did not come up:\n{log}")
+            head = ""
+            if node is not self.nodes[0]:
+                h = self.nodes[0]
+                head = f"\nthe head (exit {h.proc.poll()}):\n" + "\n".join(h.log[-20:])
+            raise error(f"ray start {' '.join(args)} did not come up:\n{log}{head}")
         return node
 
     def _start(self, nodes: int) -> None:
@@ -250,7 +254,7 @@ class RayCluster:
                 node.proc.terminate()
         for node in reversed(self.nodes):
             try:
-                node.proc.wait(timeout=20)
+                node.proc.wait(timeout=10)
             except subprocess.TimeoutExpired:
                 node.proc.kill()
                 node.proc.wait(timeout=10)

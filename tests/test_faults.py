@@ -452,6 +452,31 @@ def test_sigterm_exits_143_without_a_native_dump(work_copy):
     assert digests(work_copy)["map.h5"] == before["map.h5"]
 
 
+def test_sigterm_inside_a_weakref_callback_still_ends_the_command():
+    """Python ignores an exception raised in a weakref callback or __del__: a SIGTERM whose handler runs
+    there (Ray's object references have many) is sent again and ends the command all the same."""
+    code = """
+import os, signal, sys, time, weakref
+from pram import cli
+cli.install_signal_handlers()
+class A: pass
+def callback(_):
+    os.kill(os.getpid(), signal.SIGTERM)
+    for _ in range(1000):  # bytecode: the handler runs in here, and its Terminated is ignored
+        pass
+a = A(); r = weakref.ref(a, callback); del a
+try:
+    time.sleep(20)
+except cli.Terminated:
+    sys.exit(143)
+sys.exit(0)
+"""
+    t0 = time.monotonic()
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=_env(), timeout=120)
+    assert r.returncode == 143, r.stderr
+    assert time.monotonic() - t0 < 15 and "Exception ignored" not in r.stderr
+
+
 def test_atomic_outputs_get_the_usual_mode(tmp_path):
     from pram.io_utils import atomic_dir, atomic_path
     with atomic_path(tmp_path / "a.txt") as t:

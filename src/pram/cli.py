@@ -23,9 +23,23 @@ def _on_sigterm(signum, frame):
     raise Terminated()
 
 
+def _on_unraisable(unraisable) -> None:
+    """A signal's exception (Terminated, KeyboardInterrupt) that Python ignored because the handler ran
+    inside a __del__ or a weakref callback (Ray's object references have many): the same signal again a
+    moment later, so that it reaches the command. Anything else as Python reports it."""
+    import signal
+    import threading
+    sig = {Terminated: signal.SIGTERM, KeyboardInterrupt: signal.SIGINT}.get(type(unraisable.exc_value))
+    if sig is None:
+        sys.__unraisablehook__(unraisable)
+        return
+    threading.Timer(0.05, os.kill, (os.getpid(), sig)).start()
+
+
 def install_signal_handlers() -> None:
     """Python's handlers for SIGTERM (and SIGINT), installed after pycolmap, whose native handler prints
-    a stack dump on SIGTERM."""
+    a stack dump on SIGTERM; a signal whose exception was raised where Python ignores exceptions is sent
+    again (`_on_unraisable`)."""
     import signal
     try:
         import pycolmap  # noqa: F401 - installs its handlers at import: ours must come after
@@ -33,6 +47,7 @@ def install_signal_handlers() -> None:
         pass
     signal.signal(signal.SIGTERM, _on_sigterm)
     signal.signal(signal.SIGINT, signal.default_int_handler)
+    sys.unraisablehook = _on_unraisable
 
 
 def _minutes(text: str) -> float:
