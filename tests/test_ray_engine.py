@@ -2,9 +2,12 @@
 --head` / `ray start --address` (tests/raynet.py), each with its driver in a network namespace of the
 test's own, on the temple set of ../shared/data.
 
-What "the same map" means here: the same landmarks (labels of every labelled point), the same number of
-3D points, and xyz and descriptors within MAP_TOLERANCE of the local engine's, which is what two local runs
-differ by (both are single-threaded, as every Ray worker is: bit-identical on this machine).
+What "the same map" means here: the same landmarks (labels of every labelled point), the same 3D points and
+VRFs, and xyz and descriptors within MAP_TOLERANCE of the local engine's, which is what two local runs
+differ by: nothing. Two local runs with the same thread count give byte-identical map.h5 files here, and
+every process of these tests runs one thread (a Ray worker runs as many as its task's CPUs, one); a local
+run with two threads instead gave the same landmarks and points, xyz equal and descriptors within 6.1e-5
+(measured on the temple subset of `temple` below).
 """
 from __future__ import annotations
 
@@ -25,7 +28,7 @@ from raynet import RayCluster, netns_unavailable, ray_unavailable, child_env
 
 ROOT = Path(__file__).resolve().parents[1]
 TEMPLE = "temple-hemisphere"
-# two local runs (OMP_NUM_THREADS=1) give bit-identical maps; the Ray engine's is compared with the same bar
+# two local runs (OMP_NUM_THREADS=1) give byte-identical maps; the Ray engine's is held to the same bar
 MAP_TOLERANCE = {"xyz": 0.0, "descriptors": 0.0}
 
 
