@@ -310,6 +310,9 @@ def test_ray_train_runs_ddp_on_two_workers_to_a_usable_recognizer(cluster, templ
     ok(r)
     s = json.loads((work / "training_summary.json").read_text())
     ref = json.loads((trained_work / "training_summary.json").read_text())
+    print(f"{TRAIN_STEPS} steps: validation precision local {ref['validation_precision']:.4f}, ray x2 "
+          f"{s['validation_precision']:.4f}; final train loss local {ref['final_train_loss']:.4f}, ray x2 "
+          f"{s['final_train_loss']:.4f}")
     assert s["engine"] == "ray" and s["workers"] == 2 and s["steps"] == TRAIN_STEPS
     # DDP over two processes computes the gradient of the local run's whole batch: the same training
     assert abs(s["validation_precision"] - ref["validation_precision"]) <= 0.02, (s, ref)
