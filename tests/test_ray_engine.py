@@ -326,6 +326,18 @@ def test_ray_train_runs_ddp_on_two_workers_to_a_usable_recognizer(cluster, templ
 
 
 @pytest.mark.slow
+def test_ray_map_with_guided_matching_and_overlap_pairs_is_the_local_map(cluster, temple, tmp_path):
+    """The posed-mapping options: the guided matcher (cameras and poses, no model) travels to the workers
+    with its stage, and the overlap rule's seed pairs are matched there too."""
+    sets = ["--set", "matcher.mapping=guided", "--set", "pairs.rule=overlap"]
+    pram_local("map", temple, "--out", tmp_path / "L", *sets)
+    ok(cluster.pram("map", temple, "--out", tmp_path / "R", *sets))
+    summary = json.loads((tmp_path / "R" / "map_summary.json").read_text())
+    assert summary["matching"]["matcher"] == "guided" and summary["engine"]["nodes"] == 2
+    assert_same_map(tmp_path / "L", tmp_path / "R")
+
+
+@pytest.mark.slow
 def test_ray_map_across_a_veth_pair_is_the_local_map(temple, local_work, tmp_path):
     """The head and the worker each in a namespace of its own, joined by a veth pair: images (shipped),
     features and matches cross a network interface between the nodes."""

@@ -8,10 +8,11 @@ The only module of pram that imports ray (`engine_for` imports it for `--engine 
 - `map`: the items in batches of `stage.batch_size` (smaller where the items are too few to give every
   worker two batches), each batch one task (`max_retries`: a task whose worker or node dies runs again
   elsewhere; an error the stage raises is not retried). A worker process sets a stage up once and keeps
-  it for the next batches of that stage (one loaded model per worker process, as one per actor, but a
-  dead node's work goes to the other nodes' free workers instead of waiting for an actor to be placed
-  again). At most two batches per worker are in flight; results are yielded as they finish, and the next
-  batch is submitted first, so that workers keep working while the driver writes.
+  it for the next batches of that stage object, in this map call and the next (one loaded model per
+  worker process, as one per actor, but a dead node's work goes to the other nodes' free workers instead
+  of waiting for an actor to be placed again). At most two batches per worker are in flight; results are
+  yielded as they finish, and the next batch is submitted first, so that workers keep working while the
+  driver writes.
 - `share`: `ray.put`; handles in items (at their top level or one level into a tuple, list or dict) and
   in a stage's attributes are fetched on the worker.
 - `train`: `ray.train.torch.TorchTrainer` with `ScalingConfig(num_workers=N)` (GPUs where the cluster has
@@ -33,6 +34,7 @@ import tempfile
 import threading
 import time
 import uuid
+import weakref
 from collections import Counter
 from typing import Any, Callable, Iterable, Iterator
 
@@ -47,7 +49,7 @@ logger = logging.getLogger("pram")
 CONNECT_TIMEOUT_S = 5.0
 IN_FLIGHT_PER_WORKER = 2
 
-# the stage set up in this worker process: (token of the map call, the set-up stage)
+# the stage set up in this worker process: {token of the stage, the set-up stage}
 _SET_UP: dict[str, Stage] = {}
 
 
@@ -75,7 +77,7 @@ def _fetch_attributes(obj: Any) -> Any:
 
 
 def _stage_here(token: str, stage: Stage) -> Stage:
-    """The stage of this map call, set up once per worker process (the one before it is dropped)."""
+    """The stage of this token, set up once per worker process (the one before it is dropped)."""
     ready = _SET_UP.get(token)
     if ready is None:
         _SET_UP.clear()
@@ -165,6 +167,8 @@ class RayEngine(Engine):
     def __init__(self, options: EngineOptions):
         super().__init__(options)
         self.batches_per_node: Counter[str] = Counter()
+        # a token per stage object: a stage mapped again (the matcher of every scene) stays set up on the workers
+        self._tokens: weakref.WeakKeyDictionary[Stage, str] = weakref.WeakKeyDictionary()
         self._started_here = False
         self._connected_here = False
         self.address = self._connect(options)
@@ -242,7 +246,7 @@ class RayEngine(Engine):
 
     def map(self, stage: Stage, items: Iterable[Any], total: int | None = None) -> Iterator[tuple[int, Any]]:
         what = type(stage).__name__
-        token = uuid.uuid4().hex
+        token = self._tokens.setdefault(stage, uuid.uuid4().hex)
         stage_ref = ray.put(stage)
         run = _run_batch.options(num_cpus=stage.num_cpus, max_retries=self.options.max_retries,
                                  retry_exceptions=False)
