@@ -78,6 +78,8 @@ class LandmarkMap:
     # (P,) bool: the point is one of its landmark's VRF points (kept by the pruning); the others are only
     # projected in the refinement. None: every point is a VRF point.
     point_in_vrf: np.ndarray | None = None
+    # map updates since `pram map` built it (`pram update`: 0, 1, 2, ...); an attribute, outside the id
+    revision: int = 0
 
     @property
     def recognizer_key(self) -> str:
@@ -238,6 +240,7 @@ def save_map(m: LandmarkMap, path: Path | str) -> Path:
             f.attrs["scene_names"] = json.dumps(list(m.scene_names))
             f.attrs["config"] = json.dumps(m.config, default=str)
             f.attrs["checksum"] = _checksum(arrays, m.descriptor_encoding)
+            f.attrs["revision"] = int(m.revision)
             for k in _datasets(m.descriptor_encoding, "point_in_vrf" in arrays):
                 f.create_dataset(k, data=arrays[k])
     return path
@@ -278,6 +281,7 @@ def load_map(path: Path | str) -> LandmarkMap:
             attrs = {k: f.attrs[k] for k in ("map_id", "feature_name", "descriptor_dim", "scene_names", "config",
                                              "checksum")}
             landmarks_id = f.attrs.get("landmarks_id", "")
+            revision = int(f.attrs.get("revision", 0))
         except (OSError, KeyError, ValueError) as e:
             raise PramError(f"{path} is a damaged pram map ({e})") from None
     if _checksum(arrays, encoding) != attrs["checksum"]:
@@ -310,7 +314,7 @@ def load_map(path: Path | str) -> LandmarkMap:
         config=json.loads(attrs["config"]), vrf_image_names=names,
         landmarks_id=landmarks_id.decode() if isinstance(landmarks_id, bytes) else str(landmarks_id),
         descriptor_encoding=encoding, descriptor_store=store,
-        point_in_vrf=arrays["point_in_vrf"].astype(bool) if "point_in_vrf" in arrays else None)
+        point_in_vrf=arrays["point_in_vrf"].astype(bool) if "point_in_vrf" in arrays else None, revision=revision)
 
 
 # ---------------------------------------------------------------------------------------------

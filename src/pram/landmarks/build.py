@@ -125,6 +125,14 @@ def _vrf_fields(cam: pycolmap.Camera, R: np.ndarray, t: np.ndarray) -> tuple:
 
 
 @dataclass
+class PruningReuse:
+    """What a map update keeps of the pruning of landmarks it did not change."""
+    kept: np.ndarray  # (F,) bool: the `kept` flag of each filtered point (used where `prune` is False)
+    radii: np.ndarray  # (K,) pruning radius of each landmark (px; NaN where unknown)
+    prune: np.ndarray  # (K,) bool: the landmarks pruned again
+
+
+@dataclass
 class SceneLandmarks:
     """One scene's landmarks as built by build_scene. Labels are 0..K-1 here; `offset` makes them the
     map's global labels (offset + 1 .. offset + K)."""
@@ -151,6 +159,20 @@ class SceneLandmarks:
     support_k: np.ndarray  # (I,) most kept points of a single landmark each image observes
     n_obs: int  # observations in the reference model
     offset: int = 0
+    # (K,) the map's label of each of the scene's landmarks; None: offset + 1 .. offset + K
+    landmark_ids: np.ndarray | None = None
+
+    @property
+    def global_ids(self) -> np.ndarray:
+        """(K,) the map's label of each landmark of the scene."""
+        if self.landmark_ids is not None:
+            return np.asarray(self.landmark_ids, np.int64)
+        return self.offset + 1 + np.arange(self.num_landmarks, dtype=np.int64)
+
+    @property
+    def point_global_labels(self) -> np.ndarray:
+        """(F,) the map's label of each filtered point."""
+        return self.global_ids[self.labels]
 
 
 def build_scene(scene: str, rec: pycolmap.Reconstruction, ff: h5py.File, cfg: LandmarkConfig) -> SceneLandmarks:
@@ -163,10 +185,7 @@ def build_scene(scene: str, rec: pycolmap.Reconstruction, ff: h5py.File, cfg: La
     fidx = np.nonzero(keep_f)[0]
     if len(fidx) == 0:
         raise PramError(f"scene {scene}: the covariance filter removed every 3D point")
-    remap = np.full(P, -1, np.int64)
-    remap[fidx] = np.arange(len(fidx))
-    osel = keep_f[sd.obs_point]
-    f_obs_point, f_obs_image = remap[sd.obs_point[osel]], sd.obs_image[osel]
+    f_obs_point, f_obs_image = filtered_observations(sd, fidx)
 
     up, up_method = estimate_up(sd.R, sd.centers)
     xy = project_to_ground(sd.xyz[fidx], up)
@@ -181,13 +200,33 @@ def build_scene(scene: str, rec: pycolmap.Reconstruction, ff: h5py.File, cfg: La
     K = int(labels.max()) + 1
     if K < n_req:
         logger.warning("scene %s: %d landmarks requested, %d formed", scene, n_req, K)
+    return describe_scene(scene, sd, fidx, labels, ff, cfg, up, up_method, n_req, trials)
 
+
+def filtered_observations(sd: SceneData, fidx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The observations of the points fidx (sorted indices into sd): (index into fidx, image index)."""
+    remap = np.full(len(sd.xyz), -1, np.int64)
+    remap[fidx] = np.arange(len(fidx))
+    osel = remap[sd.obs_point] >= 0
+    return remap[sd.obs_point[osel]], sd.obs_image[osel]
+
+
+def describe_scene(scene: str, sd: SceneData, fidx: np.ndarray, labels: np.ndarray, ff: h5py.File,
+                   cfg: LandmarkConfig, up: np.ndarray, up_method: str, requested: int, trials: list[dict],
+                   reuse: PruningReuse | None = None) -> SceneLandmarks:
+    """VRFs, pruning, descriptors and coverage of one scene's landmarks: the points fidx (sorted indices
+    into sd) with their labels 0..K-1. reuse (a map update): only its `prune` landmarks are pruned
+    again, the others keep their points' `kept` flags and their radii."""
+    I = len(sd.image_names)
+    f_obs_point, f_obs_image = filtered_observations(sd, fidx)
+    K = int(labels.max()) + 1
     counts = landmark_image_counts(labels, f_obs_point, f_obs_image, K, I)
     orders = image_order(counts)
     vrf = select_vrfs(counts)
 
-    kept = np.ones(len(fidx), dtype=bool)
-    radii_used = np.zeros(K)
+    todo = np.ones(K, bool) if reuse is None else np.asarray(reuse.prune, bool)
+    kept = np.ones(len(fidx), dtype=bool) if reuse is None else np.asarray(reuse.kept, bool).copy()
+    radii_used = np.zeros(K) if reuse is None else np.asarray(reuse.radii, np.float64).copy()
     if cfg.prune:
         projectors = [make_projector(c, R, t) for c, R, t in zip(sd.cameras, sd.R, sd.t)]
         radius = prune_radius(cfg, sd.cameras)
@@ -195,7 +234,7 @@ def build_scene(scene: str, rec: pycolmap.Reconstruction, ff: h5py.File, cfg: La
         if cfg.prune_min_vrf_coverage > 0 and radius > 0:
             radii = radius_steps(radius, prune_radius(cfg, sd.cameras, cfg.prune_max_radius_px))
         lab_of_obs = labels[f_obs_point]
-        for lab in tqdm(range(K), desc=f"pruning {scene}", unit="landmark", leave=False):
+        for lab in tqdm(np.nonzero(todo)[0], desc=f"pruning {scene}", unit="landmark", leave=False):
             pts = np.nonzero(labels == lab)[0]
             local = np.full(len(fidx), -1, np.int64)
             local[pts] = np.arange(len(pts))
@@ -232,7 +271,8 @@ def build_scene(scene: str, rec: pycolmap.Reconstruction, ff: h5py.File, cfg: La
     vrf_f = [_vrf_fields(sd.cameras[v], sd.R[v], sd.t[v]) for v in vrf]
     return SceneLandmarks(
         scene=scene, sd=sd, up=up, up_method=up_method, labels=labels, fidx=fidx, kept=kept, kidx=kidx,
-        stored=stored, desc=desc, vrf=vrf, vrf_fields=vrf_f, counts=counts, num_landmarks=K, requested=n_req, trials=trials,
+        stored=stored, desc=desc, vrf=vrf, vrf_fields=vrf_f, counts=counts, num_landmarks=K, requested=requested,
+        trials=trials,
         radii_used=radii_used, cov_f=cov_f, cov_k=cov_k, in_view_k=in_view_k, support_k=support_k,
         n_obs=len(sd.obs_point))
 
@@ -264,27 +304,49 @@ def build_landmark_map(models: dict[str, pycolmap.Reconstruction], features_path
 
     # globally unique labels 1..L in scene order
     offset = 0
-    xyz, desc, plab, lscene, covis, in_vrf = [], [], [], [], [], []
-    vrf_model, vrf_size, vrf_params, vrf_q, vrf_t, vrf_names = [], [], [], [], [], []
-    for s, r in enumerate(results):
-        K = r.num_landmarks
+    for r in results:
         r.offset = offset
+        offset += r.num_landmarks
+    return write_landmark_map(results, work, cfg, feature_name, full_dim, all_keypoints, t0)
+
+
+# the fields of a landmark no point belongs to any more (a map update removed its images): never a
+# candidate (the localizer masks its recognizer class), its label never given again
+_RETIRED_VRF = ("SIMPLE_PINHOLE", (1, 1), np.r_[1.0, 0.5, 0.5, np.zeros(VRF_PARAMS - 3)],
+                np.array([1.0, 0, 0, 0]), np.zeros(3))
+
+
+def write_landmark_map(results: list[SceneLandmarks], work: WorkDir, cfg: LandmarkConfig, feature_name: str,
+                       full_dim: int, num_keypoints: int, t0: float | None = None,
+                       retired: dict[int, str] | None = None, revision: int = 0) -> dict:
+    """The map of the scenes' landmarks (labels: SceneLandmarks.global_ids) and WORK/map.h5,
+    point_labels.h5, map_stats.json and the pictures. retired: label -> scene of the landmarks that
+    keep their label but no longer have points (a map update); revision: map updates since `pram map`.
+    Returns the statistics."""
+    t0 = time.perf_counter() if t0 is None else t0
+    retired = retired or {}
+    scenes = [r.scene for r in results]
+    L = max([int(r.global_ids.max()) for r in results if r.num_landmarks] + list(retired) + [0])
+    lscene = np.zeros(L, np.int32)
+    vrf_fields: list[tuple] = [_RETIRED_VRF] * L
+    vrf_names = [""] * L
+    for label, scene in retired.items():
+        lscene[label - 1] = scenes.index(scene)
+    xyz, desc, plab, covis, in_vrf = [], [], [], [], []
+    for s, r in enumerate(results):
+        ids = r.global_ids
         xyz.append(r.sd.xyz[r.fidx[r.stored]])
         desc.append(r.desc)
-        plab.append(r.labels[r.stored] + 1 + offset)
+        plab.append(ids[r.labels[r.stored]])
         in_vrf.append(r.kept[r.stored])
-        lscene.append(np.full(K, s, np.int32))
+        lscene[ids - 1] = s
         c = covisibility(r.counts, cfg.covisibility_min_points)
-        c[:, :2] += offset
+        c[:, :2] = ids[c[:, :2] - 1]
         covis.append(c)
-        for v, (model, size, params, q, t) in zip(r.vrf, r.vrf_fields):
-            vrf_model.append(model)
-            vrf_size.append(size)
-            vrf_params.append(params)
-            vrf_q.append(q)
-            vrf_t.append(t)
-            vrf_names.append(r.sd.image_names[v])
-        offset += K
+        for label, v, fields in zip(ids, r.vrf, r.vrf_fields):
+            vrf_fields[label - 1] = fields
+            vrf_names[label - 1] = r.sd.image_names[v]
+    model, size, params, q, t = zip(*vrf_fields) if L else ((), (), (), (), ())
     dim = desc[0].shape[1]
     desc_all = np.concatenate(desc)
     cfg_dict = dataclasses.asdict(cfg)
@@ -292,20 +354,21 @@ def build_landmark_map(models: dict[str, pycolmap.Reconstruction], features_path
     m = LandmarkMap(
         map_id="", feature_name=feature_name, descriptor_dim=dim, scene_names=scenes,
         xyz=np.concatenate(xyz), descriptors=desc_all.astype(np.float16),
-        point_landmark=np.concatenate(plab).astype(np.int32), landmark_scene=np.concatenate(lscene),
-        vrf_camera_model=vrf_model, vrf_camera_size=np.asarray(vrf_size, np.int32),
-        vrf_camera_params=np.asarray(vrf_params), vrf_qvec=np.asarray(vrf_q), vrf_tvec=np.asarray(vrf_t),
+        point_landmark=np.concatenate(plab).astype(np.int32), landmark_scene=lscene,
+        vrf_camera_model=list(model), vrf_camera_size=np.asarray(size, np.int32).reshape(L, 2),
+        vrf_camera_params=np.asarray(params).reshape(L, VRF_PARAMS), vrf_qvec=np.asarray(q).reshape(L, 4),
+        vrf_tvec=np.asarray(t).reshape(L, 3),
         covisibility=np.concatenate(covis), config=cfg_dict, vrf_image_names=vrf_names,
-        point_in_vrf=np.concatenate(in_vrf) if cfg.keep_pruned_for_refinement else None)
+        point_in_vrf=np.concatenate(in_vrf) if cfg.keep_pruned_for_refinement else None, revision=revision)
     # quantized from the float32 medoids; matching uses what the file decodes to
     encode_map_descriptors(m, cfg.descriptor_encoding, desc_all, cfg.descriptor_pq_subvectors, cfg.seed)
     m.landmarks_id = compute_landmarks_id(feature_name, {
-        r.scene: (r.sd.point_ids[r.fidx], r.labels + 1 + r.offset) for r in results})
+        r.scene: (r.sd.point_ids[r.fidx], r.point_global_labels) for r in results})
     work.root.mkdir(parents=True, exist_ok=True)
     save_map(m, work.map)
     _write_point_labels(work.point_labels, results)
 
-    stats = _stats(m, results, work.map, full_dim or dim, all_keypoints)
+    stats = _stats(m, results, work.map, full_dim or dim, num_keypoints)
     stats["seconds"] = time.perf_counter() - t0
     try:
         from .viz import write_landmarks_html, write_topdown_png
@@ -324,8 +387,12 @@ def _write_point_labels(path: Path, results: list[SceneLandmarks]) -> None:
             for r in results:
                 g = f.create_group(r.scene)
                 g.create_dataset("point3D_ids", data=r.sd.point_ids[r.fidx].astype(np.int64))
-                g.create_dataset("labels", data=(r.labels + 1 + r.offset).astype(np.int32))
+                g.create_dataset("labels", data=r.point_global_labels.astype(np.int32))
                 g.create_dataset("kept", data=r.kept)
+                # per landmark: its label and the pruning radius it was pruned with (a map update keeps
+                # both for the landmarks it does not change)
+                g.create_dataset("landmark_ids", data=r.global_ids.astype(np.int32))
+                g.create_dataset("prune_radius_px", data=np.asarray(r.radii_used, np.float64))
 
 
 def _descriptor_bytes(m: LandmarkMap) -> int:
@@ -353,15 +420,17 @@ def _stats(m: LandmarkMap, results: list[SceneLandmarks], map_path: Path, full_d
             "vrf_in_view_kept_min": float(r.in_view_k.min()),
             "vrf_in_view_kept_median": float(np.median(r.in_view_k)),
             "images_with_support_64": float(np.mean(r.support_k >= 64)),
-            "prune_radius_px_min": float(r.radii_used.min()),
-            "prune_radius_px_median": float(np.median(r.radii_used)),
-            "prune_radius_px_max": float(r.radii_used.max()),
+            "prune_radius_px_min": float(np.nanmin(r.radii_used)) if np.isfinite(r.radii_used).any() else None,
+            "prune_radius_px_median": float(np.nanmedian(r.radii_used)) if np.isfinite(r.radii_used).any() else None,
+            "prune_radius_px_max": float(np.nanmax(r.radii_used)) if np.isfinite(r.radii_used).any() else None,
             "auto_trials": r.trials,
         }
     filtered = sum(len(r.fidx) for r in results)
     kept = sum(len(r.kidx) for r in results)
+    active = sum(r.num_landmarks for r in results)
     return {
-        "landmarks": m.num_landmarks, "vrfs": int(len(m.vrf_qvec)), "points3d_reconstructed": n_pts,
+        # landmarks with points (a map update may leave labels without points: landmark_ids counts them)
+        "landmarks": active, "landmark_ids": m.num_landmarks, "vrfs": active, "points3d_reconstructed": n_pts,
         "points3d_filtered": filtered, "points3d_kept": kept,
         # kept (in a VRF) + the pruned ones kept for the refinement (LandmarkConfig.keep_pruned_for_refinement)
         "points3d_stored": m.num_points, "map_bytes": map_bytes,
@@ -376,5 +445,5 @@ def _stats(m: LandmarkMap, results: list[SceneLandmarks], map_path: Path, full_d
         "vrf_in_view_kept_min": min(float(r.in_view_k.min()) for r in results),
         "map_id": m.map_id, "landmarks_id": m.landmarks_id, "feature_name": m.feature_name, "descriptor_dim": m.descriptor_dim,
         "descriptor_encoding": m.descriptor_encoding, "descriptor_bytes": _descriptor_bytes(m),
-        "reference_images": n_img, "scenes": per_scene,
+        "reference_images": n_img, "scenes": per_scene, "revision": m.revision,
     }
