@@ -31,7 +31,7 @@ LAYERS: list[tuple[str, tuple[str, ...]]] = [
     ("recognition", ("pram.recognition",)),
     ("localization", ("pram.localization", "pram.baseline")),
     ("evaluation", ("pram.evaluation", "pram.report")),
-    ("jobs", ("pram.pipeline", "pram.baseline.run", "pram.demo")),
+    ("jobs", ("pram.pipeline", "pram.update", "pram.baseline.run", "pram.demo")),
     ("top", ("pram.service", "pram.client", "pram.cli", "pram.__main__")),
 ]
 

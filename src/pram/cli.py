@@ -77,6 +77,7 @@ SET_SECTIONS: dict[str, tuple[str, ...]] = {
     "evaluate": ("evaluation",),
     "baseline": ("features", "matcher", "pairs", "reconstruction", "sfm", "baseline", "evaluation"),
     "serve": ("features", "matcher", "localizer", "serve"),
+    "update": ("pairs", "reconstruction", "landmarks"),
 }
 # named options that set a configuration key: (argparse dest, option) -> section.key
 SET_SHORTHANDS: dict[tuple[str, str], str] = {
@@ -272,11 +273,33 @@ def cmd_map(args) -> int:
     return 0
 
 
+def cmd_update(args) -> int:
+    from .update import recover_update, remove_images
+    from .work import WorkDir
+    work = WorkDir(args.work)
+    if not args.remove:
+        if work.update_stage.exists():
+            print(f"interrupted update {recover_update(work)}")
+            return 0
+        raise PramError("give --remove LIST")
+    cfg = _work_config(work, _overrides(args)) if work.datasets_json.is_file() else None
+    s = remove_images(work, Path(args.remove), cfg)
+    _print_table([("images removed", str(s["images_removed"])), ("3D points removed", f"{s['points_removed']:,}"),
+                  ("3D points triangulated again", f"{s['points_retriangulated']:,}"),
+                  ("landmarks", f"{s['landmarks']} ({len(s['landmarks_retired'])} retired)"),
+                  ("3D points kept", f"{s['points3d_kept']:,}"), ("map revision", str(s["revision"])),
+                  ("files deleted", ", ".join(s["deleted"]) or "none"),
+                  ("time", _fmt_s(s["seconds"]))], title="map update:")
+    return 0
+
+
 def cmd_train(args) -> int:
     from .recognition.train import TrainOptions, train_config, train_recognizer
+    from .update import recover_update
     from .work import WorkDir
     work = WorkDir(args.work)
     work.info()  # a WORK folder, before any work
+    recover_update(work)  # an update killed during its renames is finished first
     over = _overrides(args)
     s = train_recognizer(work, train_config(work.config().updated(over).train, args.max_minutes, args.max_steps),
                          TrainOptions(preset=args.preset, force=args.force, model_overrides=over.get("recognizer"),
@@ -587,6 +610,13 @@ def build_parser() -> argparse.ArgumentParser:
                          "a missing one starts afresh)")
     set_option(sp, "train")
     sp.set_defaults(func=cmd_train)
+
+    sp = sub.add_parser("update", help="remove images from a map without a rebuild")
+    sp.add_argument("work")
+    sp.add_argument("--remove", default=None, metavar="LIST",
+                    help="a file of reference image names, one a line: they leave every file of WORK")
+    set_option(sp, "update")
+    sp.set_defaults(func=cmd_update)
 
     sp = sub.add_parser("localize", help="localize query images")
     sp.add_argument("work")

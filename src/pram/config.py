@@ -120,6 +120,13 @@ class LandmarkConfig:
     auto_max_landmarks: int = 512
     covisibility_min_points: int = 5  # an image "sees" a landmark with at least this many of its points
     seed: int = 0  # k-means++ initialisation
+    # `pram update --add` (docs/architecture.md, "Updating a map"): a new 3D point within this many times
+    # the scene's BIRCH subcluster radius (birch_threshold_for its labelled points and landmarks) of a
+    # labelled point on the ground plane joins that point's landmark; farther points are new ground,
+    # clustered into new landmarks at the scene's landmark density (points per landmark).
+    update_new_ground_factor: float = 3.0
+    # fewer new-ground points than this form no landmark of their own: they join their nearest landmark
+    update_min_new_ground_points: int = 64
 
 
 @dataclass

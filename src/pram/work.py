@@ -11,6 +11,8 @@ No other module spells a WORK file name: they ask a `WorkDir` for the path.
     point_labels.h5          landmark of every labelled 3D point (training labels, pruned points too)
     recognizer.pt            the best recognizer; recognizer_last.pt the latest (resume)
     recognizer_views.h5      augmented training views, extracted once
+    .update/                 a map update in progress (`pram update`): staged files and, once complete,
+                             the journal of their renames into WORK
     poses.txt, metrics.json, report.html                     `pram run`
     retrieval.h5, poses_hierarchical.txt, metrics_hierarchical.json   `pram baseline`
 """
@@ -33,6 +35,8 @@ class WorkInfo:
     matcher: str
     config: dict = field(default_factory=dict)
     metric: bool = True  # False for an SfM map (arbitrary scale) until aligned or scaled
+    # datasets `pram update --add ... --into SCENE` added to a scene: {"dataset": folder, "scene": name}
+    additions: list[dict] = field(default_factory=list)
 
 
 class WorkDir:
@@ -152,6 +156,11 @@ class WorkDir:
     def metrics_hierarchical(self) -> Path:
         return self.root / "metrics_hierarchical.json"
 
+    @property
+    def update_stage(self) -> Path:
+        """Where `pram update` stages the files it replaces (a WORK-shaped folder) and its journal."""
+        return self.root / ".update"
+
     def inputs(self) -> list[Path]:
         """Files of the WORK a command may read (an output must never be one of them)."""
         model_files = [d / n for d in self._model_dirs_on_disk() for n in ("images.bin", "cameras.bin", "points3D.bin")]
@@ -208,8 +217,8 @@ class WorkDir:
             raise PramError(f"{self.root} is not a pram WORK folder (no datasets.json); run `pram map` first")
         try:
             d = read_json(p)
-            return WorkInfo(**{k: d[k] for k in ("datasets", "scenes", "features", "matcher", "config", "metric")
-                               if k in d})
+            return WorkInfo(**{k: d[k] for k in ("datasets", "scenes", "features", "matcher", "config", "metric",
+                                                 "additions") if k in d})
         except (ValueError, TypeError, KeyError, AttributeError) as e:
             raise PramError(f"{p} is not a valid pram datasets.json ({type(e).__name__})") from None
 
@@ -228,18 +237,27 @@ class WorkDir:
         when the WORK does not say where its datasets are."""
         if not self.datasets_json.is_file():
             return None
-        roots = {Path(p).resolve().name: Path(p) for p in self.info().datasets}
+        info = self.info()
+        roots = {Path(p).resolve().name: Path(p) for p in info.datasets}
         if not roots:
             return None
         meta = self.datasets_json
+        # a scene's own dataset first, then those `pram update --into` added to it
+        sources = {scene: [root] for scene, root in roots.items()}
+        for a in info.additions:
+            sources.setdefault(a["scene"], []).append(Path(a["dataset"]))
+
+        def first(scene: str, rel: str) -> Path:
+            paths = [root / "images" / rel for root in sources[scene]]
+            return next((p for p in paths if p.is_file()), paths[0])
 
         def locate(name: str) -> Path:
             if len(roots) == 1:
-                return next(iter(roots.values())) / "images" / name
+                return first(next(iter(roots)), name)
             scene, _, rel = name.partition("/")
             if scene not in roots:
                 raise PramError(f"image {name}: scene {scene!r} is not in {meta}")
-            return roots[scene] / "images" / rel
+            return first(scene, rel)
         return locate
 
 

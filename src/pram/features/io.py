@@ -104,3 +104,22 @@ def extract_images(extractor: Extractor, images: Sequence[tuple[str, Callable[[]
                "seconds_per_image": dt / len(todo) if todo else 0.0, "seconds": dt}
     logger.info("features: %d extracted, %d already there", summary["extracted"], summary["skipped"])
     return summary
+
+
+def copy_groups(src: Path | str, dst: Path | str, names: dict[str, str],
+                edit: Callable[[str, h5py.Group], None] | None = None, desc: str = "copy") -> int:
+    """A new file dst holding the groups `names` (name in src -> name in dst, nested by '/') of src, with
+    src's file attributes; edit(new name, group) may change a copied group. Only what is copied is in
+    dst: unlike deleting groups in place (HDF5 keeps their bytes in the file), nothing else of src is.
+    Returns the number of groups copied."""
+    with h5py.File(src, "r") as fs, h5py.File(dst, "w") as fd:
+        for k, v in fs.attrs.items():
+            fd.attrs[k] = v
+        for old, new in tqdm(names.items(), desc=desc, unit="group", leave=False, disable=len(names) < 100):
+            parent = new.rpartition("/")[0]
+            if parent:
+                fd.require_group(parent)
+            fs.copy(fs[old], fd, name=new)
+            if edit is not None:
+                edit(new, fd[new])
+    return len(names)

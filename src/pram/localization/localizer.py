@@ -100,6 +100,8 @@ class Localizer(BaseLocalizer):
         self.point_descriptors = np.asarray(map.descriptors, np.float32).reshape(map.num_points, -1)
         self.point_descriptors_unit = unit_rows(self.point_descriptors)  # for the refinement, once per map
         self.point_landmark = np.asarray(map.point_landmark, np.int64)
+        # landmarks a map update left without points (their labels are never reused): never candidates
+        self.retired = np.nonzero(np.bincount(self.point_landmark, minlength=L + 1)[1:] == 0)[0] + 1
         self._matchers: dict[int, LandmarkMatcher] = {}
         if extractor is not None:  # refuse an impossible descriptor setup before the first query
             self.landmark_matcher(int(extractor.descriptor_dim))
@@ -243,6 +245,9 @@ class Localizer(BaseLocalizer):
         keypoints each candidate is matched with, and the keypoint count a candidate needs."""
         cfg = self.cfg
         t_rank = time.perf_counter()
+        if len(self.retired):  # their recognizer classes are masked
+            prob = np.array(prob, np.float32)
+            prob[:, self.retired] = 0.0
         min_kpts = cfg.min_candidate_keypoints if cfg.min_candidate_keypoints is not None else cfg.min_inliers
         min_kpts = max(min_kpts, cfg.min_matches, 1)
         # with widened matching the candidate's own count is not the one that limits it

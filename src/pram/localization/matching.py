@@ -52,7 +52,7 @@ def landmark_view(m, label: int) -> LandmarkView:
     uv, z = project_points(m.xyz[ids], R, t, cam)
     keep = (z > 0) & in_image(uv, int(cam.width), int(cam.height))
     ids = ids[keep]
-    desc = np.asarray(m.descriptors[ids], np.float32).reshape(len(ids), -1)
+    desc = np.asarray(m.descriptors, np.float32).reshape(len(m.xyz), -1)[ids]  # none: a retired landmark
     feats = Features(uv[keep].astype(np.float32), np.ones(len(ids), np.float32), desc,
                      (int(cam.width), int(cam.height)))
     if len(ids) < len(keep):

@@ -209,8 +209,19 @@ def triangulate_known_poses(names: Sequence[str], cameras: dict[str, Camera], po
                             image_paths: dict[str, Path] | None = None) -> pycolmap.Reconstruction:
     """Verify matches under the known poses, then triangulate and refine points with the poses fixed."""
     with tempfile.TemporaryDirectory(prefix="pram-tri-") as tmp:
+        rec = empty_model_from_poses(names, cameras, poses, Path(tmp) / "empty")
+        return triangulate_into(rec, cameras, poses, features, matches_path, pairs, out_dir, cfg, image_paths)
+
+
+def triangulate_into(rec: pycolmap.Reconstruction, cameras: dict[str, Camera], poses: dict[str, Pose],
+                     features: dict[str, Features], matches_path: Path, pairs: Sequence[tuple[str, str]],
+                     out_dir: Path, cfg: ReconstructionConfig, image_paths: dict[str, Path] | None = None,
+                     clear_points: bool = True) -> pycolmap.Reconstruction:
+    """Verify the pairs' matches under the model's known poses, then triangulate and refine points with
+    the poses fixed; clear_points False keeps the points `rec` holds and extends them (a map update:
+    pairs that touch its new images). features: every image of rec."""
+    with tempfile.TemporaryDirectory(prefix="pram-tri-") as tmp:
         tmp = Path(tmp)
-        rec = empty_model_from_poses(names, cameras, poses, tmp / "empty")
         ids, db = _write_database(tmp / "database.db", rec, features)
         verified = verify_with_poses(rec, features, matches_path, pairs, cameras, poses, cfg)
         for (a, b), m in verified.items():
@@ -224,7 +235,7 @@ def triangulate_known_poses(names: Sequence[str], cameras: dict[str, Camera], po
         out_dir.mkdir(parents=True, exist_ok=True)
         image_root = _link_images(tmp, image_paths or {})
         result = pycolmap.triangulate_points(rec, str(tmp / "database.db"), str(image_root), str(out_dir),
-                                             options=_triangulation_options(cfg))
+                                             clear_points=clear_points, options=_triangulation_options(cfg))
     return result
 
 

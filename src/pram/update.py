@@ -1,0 +1,324 @@
+"""`pram update WORK`: a finished map changed without building it again (docs/architecture.md,
+"Updating a map").
+
+- `--remove LIST`: the listed reference images leave every file of WORK: their observations and the
+  points only they (or fewer than two images left) saw leave the reference models, their features and
+  matches leave features.h5 / matches.h5, their augmented views leave recognizer_views.h5, the map is
+  made again with the landmarks kept (those left without points retired, their labels never given
+  again), and what cannot be filtered (the *.prev files, the HM's retrieval index, a run's report)
+  is deleted. A dataset inside WORK (the demo's scene/, an own place's dataset/) loses the images too.
+- `--add DATASET... [--into SCENE]`: posed images join scene SCENE (the same world frame) or, without
+  --into, become new scenes of the multi-scene map (a single-scene WORK becomes multi-scene: its names
+  take their scene's prefix). Only the new images are extracted, only the pairs that touch one are
+  matched, their points are triangulated into the existing model; landmarks keep their labels, new
+  points join them or form new landmarks (pram.landmarks.update).
+
+The recognizer is kept and stamped for the updated map (new classes added to its head; pram train then
+fine-tunes it). Nothing is lost: an update writes every file it changes into WORK/.update/, then a
+journal of the renames that put them in place, then renames them. Killed before the journal, WORK is
+as it was (the next `pram update` removes the stage); killed during the renames, the next `pram update`
+(or `pram train`) finishes them (`recover_update`).
+"""
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import shutil
+import time
+from pathlib import Path
+from typing import Callable, Iterator, Sequence
+
+from . import PramError
+from .config import PramConfig
+from .io_utils import read_json, write_json
+from .work import WorkDir
+
+logger = logging.getLogger("pram")
+
+JOURNAL = "journal.json"  # in WORK/.update/: written when every staged file is complete
+# what a removal deletes rather than filters: made from the previous map or with the removed images,
+# and not needed by the updated one (the previous map and recognizer, the last training checkpoint,
+# partial features, the HM's retrieval index); any other file of WORK that names a removed image (a
+# run's report, pose files, metrics) is deleted too
+DERIVED_FILES = ("map.h5.prev", "recognizer.pt.prev", "recognizer_last.pt", "recognizer_last.pt.prev",
+                 "features.partial.h5", "matches.partial.h5", "retrieval.h5")
+
+
+# ---------------------------------------------------------------------------------------------
+# the stage and its journal
+
+
+def _replace(src: Path, dst: Path) -> None:
+    """src onto dst by renames (a folder too); repeated after a kill it finishes what is left."""
+    if not src.exists():
+        return  # renamed before the kill
+    if src.is_dir():
+        old = dst.with_name("." + dst.name + ".old")
+        if dst.exists():
+            shutil.rmtree(old, ignore_errors=True)
+            os.replace(dst, old)
+        os.replace(src, dst)
+        shutil.rmtree(old, ignore_errors=True)
+    else:
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        os.replace(src, dst)
+
+
+def _remove(path: Path) -> None:
+    if path.is_dir() and not path.is_symlink():
+        shutil.rmtree(path)
+    elif path.exists() or path.is_symlink():
+        path.unlink()
+
+
+def apply_journal(work: WorkDir) -> None:
+    """The renames and deletions of a complete stage, then the stage is gone."""
+    stage = work.update_stage
+    journal = read_json(stage / JOURNAL)
+    for rel in journal["moves"]:
+        _replace(stage / rel, work.root / rel)
+    for rel in journal["delete"]:
+        _remove(work.root / rel)
+    shutil.rmtree(stage, ignore_errors=True)
+
+
+def recover_update(work: WorkDir) -> str | None:
+    """An update killed midway: its renames finished when its journal was written ("finished"), else its
+    stage removed ("discarded", WORK as before it). None: no update was interrupted."""
+    stage = work.update_stage
+    if not stage.exists():
+        return None
+    try:
+        complete = isinstance(read_json(stage / JOURNAL), dict)
+    except (OSError, ValueError):
+        complete = False
+    if complete:
+        apply_journal(work)
+        logger.warning("an interrupted map update was finished (%s)", work.root)
+        return "finished"
+    shutil.rmtree(stage, ignore_errors=True)
+    logger.warning("an interrupted map update was discarded; %s is as it was before it", work.root)
+    return "discarded"
+
+
+def _commit(work: WorkDir, stage: WorkDir, delete: Sequence[str] = ()) -> list[str]:
+    """Journal every file of the stage (its path inside the stage is its path in WORK; the reference
+    models' folder moves whole) and the files to delete, then apply it. Returns what was replaced."""
+    sfm = stage.sfm.relative_to(stage.root)
+    moves = [str(sfm)] if stage.sfm.is_dir() else []
+    moves += sorted(str(p.relative_to(stage.root)) for p in stage.root.rglob("*")
+                    if p.is_file() and not p.relative_to(stage.root).is_relative_to(sfm))
+    write_json(stage.root / JOURNAL, {"moves": moves, "delete": [d for d in delete if d not in moves]})
+    apply_journal(work)
+    return moves
+
+
+@contextlib.contextmanager
+def _staged(work: WorkDir) -> Iterator[WorkDir]:
+    """An empty stage (a WORK-shaped folder); removed again if the update fails before its journal."""
+    stage = WorkDir(work.update_stage)
+    shutil.rmtree(stage.root, ignore_errors=True)
+    stage.root.mkdir(parents=True)
+    try:
+        yield stage
+    except BaseException:
+        if not (stage.root / JOURNAL).is_file():
+            shutil.rmtree(stage.root, ignore_errors=True)
+        raise
+
+
+# ---------------------------------------------------------------------------------------------
+# checks before any work
+
+
+def _check_map(work: WorkDir) -> None:
+    if not work.map.is_file() or not work.has_models():
+        raise PramError(f"{work.root} holds no finished map (map.h5 and sfm/); run `pram map` first")
+    work.info()
+
+
+def read_name_list(path: Path | str) -> list[str]:
+    """Image names, one a line (blank lines and '#' comments skipped)."""
+    from .validation import check_image_name
+    path = Path(path)
+    if not path.is_file():
+        raise PramError(f"list of images to remove not found: {path}")
+    names = [ln.strip() for ln in path.read_text().splitlines()]
+    names = [check_image_name(n, str(path)) for n in names if n and not n.startswith("#")]
+    if not names:
+        raise PramError(f"{path} lists no image")
+    return list(dict.fromkeys(names))
+
+
+def _scene_images(models: dict) -> dict[str, str]:
+    return {im.name: scene for scene, rec in models.items() for im in rec.images.values()}
+
+
+# ---------------------------------------------------------------------------------------------
+# the steps both kinds of update share
+
+
+def _previous_scenes(work: WorkDir, models: dict) -> dict:
+    from .landmarks.update import read_previous_scenes
+    stats = read_json(work.map_stats) if work.map_stats.is_file() else {}
+    ups = {s: v.get("up") for s, v in stats.get("scenes", {}).items() if isinstance(v, dict)}
+    return read_previous_scenes(work.point_labels, models, ups)
+
+
+def _stage_map(work: WorkDir, stage: WorkDir, models: dict, previous: dict, cfg: PramConfig, what: dict
+               ) -> tuple[dict, dict]:
+    """The updated landmark map, map_stats.json and map_summary.json in the stage."""
+    from .landmarks.update import update_landmark_map
+    from .mapfile import load_map
+    from .mapping.build import images_without_points
+    from .mapping.reconstruction import model_summary
+    old = load_map(work.map)
+    label_scenes = {i + 1: old.scene_names[s] for i, s in enumerate(old.landmark_scene)}
+    features = stage.features if stage.features.is_file() else work.features
+    stats, changes = update_landmark_map(models, features, stage, cfg.landmarks, old.feature_name, previous,
+                                         old.num_landmarks, label_scenes, old.revision + 1)
+    before = read_json(work.map_stats) if work.map_stats.is_file() else {}
+    record = {**what, "revision": old.revision + 1, "date": time.strftime("%Y-%m-%d %H:%M:%S"),
+              "landmarks_before": before.get("landmarks"), "landmarks_after": stats["landmarks"],
+              "scenes": changes}
+    stats["updates"] = list(before.get("updates", [])) + [record]
+    stats["metric"] = before.get("metric", True)
+    write_json(stage.map_stats, stats)
+    summary = read_json(work.map_summary) if work.map_summary.is_file() else {"scenes": {}, "timings_s": {}}
+    for scene, rec in models.items():
+        s = summary.setdefault("scenes", {}).setdefault(scene, {})
+        s.update(model_summary(rec))
+        s["images_without_points"] = images_without_points(rec)
+        s["images"] = len(rec.images)
+    summary["scenes"] = {scene: summary["scenes"][scene] for scene in models}
+    summary["map_stats"] = stats
+    summary.setdefault("updates", []).append({k: v for k, v in record.items() if k != "scenes"})
+    write_json(stage.map_summary, summary)
+    return stats, record
+
+
+def _stage_recognizer(work: WorkDir, stage: WorkDir, stats: dict, num_classes: int, added: list[str],
+                      removed: set[str], rename: Callable[[str], str] | None = None) -> dict | None:
+    """recognizer.pt stamped for the updated map (grown by its new classes) and recognizer_views.h5
+    without the removed images' views, in the stage."""
+    from .recognition.update import adapt_recognizer, copy_views
+    record = None
+    if work.recognizer.is_file():
+        record = adapt_recognizer(work.recognizer, stage.recognizer, stats["landmarks_id"], num_classes, added,
+                                  removed, rename)
+    if work.recognizer_views.is_file() and (removed or rename):
+        copy_views(work.recognizer_views, stage.recognizer_views, removed, rename)
+    return record
+
+
+def _write_models(stage: WorkDir, models: dict) -> None:
+    for scene, rec in models.items():
+        d = stage.model_dir(scene, len(models))
+        d.mkdir(parents=True, exist_ok=True)
+        rec.write(str(d))
+
+
+# ---------------------------------------------------------------------------------------------
+# --remove
+
+
+def _stage_dataset_edits(work: WorkDir, stage: WorkDir, removed: dict[str, set[str]]) -> list[str]:
+    """Datasets inside WORK lose the removed images: their list files and gt/ in the stage, and the
+    image files (those really inside WORK) to delete. removed: dataset folder -> names in it."""
+    from .datasets.edit import dataset_without_images
+    delete = []
+    root = work.root.resolve()
+    for folder, names in removed.items():
+        folder = Path(folder).resolve()
+        if not folder.is_relative_to(root) or folder == root:
+            continue
+        rel = folder.relative_to(root)
+        dataset_without_images(folder, names, stage.root / rel)
+        for n in sorted(names):
+            p = folder / "images" / n
+            if p.is_file() and p.resolve().is_relative_to(root):
+                delete.append(str(rel / "images" / n))
+            elif p.exists():
+                logger.warning("%s stays where it is (outside %s)", p.resolve(), work.root)
+    return delete
+
+
+def _files_naming(work: WorkDir, stage: WorkDir, names: set[str], skip: set[str]) -> list[str]:
+    """Files of WORK an update neither replaces nor deletes already that name one of `names`."""
+    staged = {str(p.relative_to(stage.root)) for p in stage.root.rglob("*") if p.is_file()}
+    needles = [n.encode() for n in names]
+    out = []
+    for p in sorted(work.root.rglob("*")):
+        rel = p.relative_to(work.root)
+        if not p.is_file() or p.is_symlink() or str(rel) in staged | skip or rel.parts[0] in (
+                stage.root.name, work.sfm.name):
+            continue
+        data = p.read_bytes()
+        if any(nd in data for nd in needles):
+            logger.warning("update: %s names a removed image; deleted", rel)
+            out.append(str(rel))
+    return out
+
+
+def _dataset_of(work: WorkDir, name: str, num_scenes: int) -> tuple[str, str]:
+    """(dataset folder, name inside it) of a reference image."""
+    locate = work.image_locator()
+    path = locate(name) if locate else None
+    if path is None:
+        return "", name
+    rel = name if num_scenes == 1 else name.partition("/")[2]
+    return str(path.parents[len(Path(rel).parts)]), rel
+
+
+def remove_images(work: WorkDir | Path | str, list_file: Path | str, cfg: PramConfig | None = None) -> dict:
+    """`pram update WORK --remove LIST` (see the module doc). Returns the summary."""
+    from .mapping.update import copy_features, copy_matches, model_without_images
+    work = WorkDir.of(work)
+    recover_update(work)
+    _check_map(work)
+    names = read_name_list(list_file)
+    cfg = cfg or work.config()
+    t0 = time.perf_counter()
+    models = work.load_scene_models()
+    where = _scene_images(models)
+    unknown = [n for n in names if n not in where]
+    if unknown:
+        raise PramError(f"{list_file}: {len(unknown)} of {len(names)} names are no reference image of {work.root} "
+                        f"(e.g. {', '.join(unknown[:3])})")
+    drop = set(names)
+    for scene, rec in models.items():
+        left = sum(im.name not in drop for im in rec.images.values())
+        if left < 2:
+            raise PramError(f"removing these images would leave scene {scene or 'of the map'} with {left} "
+                            f"reference image{'s' if left != 1 else ''}; a scene needs at least 2")
+    with _staged(work) as stage:
+        locate = work.image_locator()
+        updated, counts = {}, {"images_removed": 0, "points_removed": 0, "points_retriangulated": 0}
+        for scene, rec in models.items():
+            paths = {im.name: locate(im.name) for im in rec.images.values()} if locate else None
+            updated[scene], s = model_without_images(rec, drop, cfg.reconstruction, paths)
+            for k in counts:
+                counts[k] += s[k]
+        _write_models(stage, updated)
+        copy_features(work.features, stage.features, drop)
+        if work.matches.is_file():
+            copy_matches(work.matches, stage.matches, drop)
+        previous = _previous_scenes(work, models)
+        stats, record = _stage_map(work, stage, updated, previous, cfg, {"removed_images": len(drop)})
+        num_classes = stats["landmark_ids"] + 1
+        _stage_recognizer(work, stage, stats, num_classes, [], drop)
+        per_dataset: dict[str, set[str]] = {}
+        for n in drop:
+            folder, rel = _dataset_of(work, n, len(models))
+            if folder:
+                per_dataset.setdefault(folder, set()).add(rel)
+        delete = _stage_dataset_edits(work, stage, per_dataset)
+        delete += [f for f in DERIVED_FILES if (work.root / f).exists()]
+        delete += _files_naming(work, stage, drop, set(delete))
+        stage_files = _commit(work, stage, delete)
+    summary = {**counts, "landmarks": stats["landmarks"], "landmarks_retired": stats["landmarks_retired"],
+               "points3d_kept": stats["points3d_kept"], "revision": record["revision"], "files": stage_files,
+               "deleted": delete, "seconds": time.perf_counter() - t0}
+    logger.info("update: %d images removed, %d landmarks left", len(drop), stats["landmarks"])
+    return summary

@@ -1,0 +1,173 @@
+"""Map updates (issue 35): `pram update WORK --remove LIST` leaves no trace of the removed images in any
+file of WORK, `--add DATASET... [--into SCENE]` extends a map with its landmarks kept, `pram train` then
+fine-tunes the kept recognizer, and an update that fails or is killed loses nothing."""
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from pram.datasets.layout import load_dataset
+from test_faults import one_line_error, run_cli
+
+SCENE_ARGS = dict(seed=3, num_mapping=24, num_queries=4, width=320, height=240)
+
+
+def tree_digests(work: Path) -> dict[str, str]:
+    """Every file of WORK (the update stage aside) -> its SHA-256."""
+    return {str(p.relative_to(work)): hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(work.rglob("*"))
+            if p.is_file() and ".update" not in p.relative_to(work).parts}
+
+
+def split_dataset(src: Path, dst: Path, names: list[str]) -> Path:
+    """A copy of dataset src whose mapping images are `names` (the images are links to src's)."""
+    dst.mkdir(parents=True)
+    (dst / "images").mkdir()
+    for p in (src / "images").iterdir():
+        (dst / "images" / p.name).symlink_to(p.resolve())
+    shutil.copytree(src / "gt", dst / "gt")
+    for f in ("queries.txt", "queries_with_intrinsics.txt"):
+        shutil.copy2(src / f, dst / f)
+    (dst / "mapping.txt").write_text("".join(f"{n}\n" for n in names))
+    return dst
+
+
+@pytest.fixture(scope="module")
+def scenes(tmp_path_factory):
+    """One generated room, its mapping images cut in two halves: A (inside the WORK folder, as the
+    demo's scene) and B (the other half, a dataset of its own)."""
+    from pram.demo.scene import generate_scene
+    root = tmp_path_factory.mktemp("update")
+    full = generate_scene(root / "full", **SCENE_ARGS)
+    names = (full / "mapping.txt").read_text().split()
+    work = root / "W"
+    work.mkdir()
+    a = work / "scene"
+    shutil.copytree(full, a)
+    (a / "mapping.txt").write_text("".join(f"{n}\n" for n in names[:12]))
+    b = split_dataset(full, root / "B", names[12:])
+    return root, a, b
+
+
+@pytest.fixture(scope="module")
+def base(scenes):
+    """WORK: half A mapped (SIFT, 4 landmarks), a recognizer trained 120 steps (one augmented view per
+    image), its queries localized (`pram run`). Read-only: copy it to change it."""
+    from pram.config import PramConfig
+    from pram.pipeline import run_pram
+    root, a, _ = scenes
+    cfg = PramConfig().updated({"features": {"name": "sift"}, "landmarks": {"num_landmarks": 4},
+                                "localizer": {"min_inliers": 20},
+                                "train": {"max_steps": 120, "num_augmented": 1, "num_validation_views": 6}})
+    run_pram([a], root / "W", cfg, max_minutes=60, report=True)
+    return root / "W"
+
+
+@pytest.fixture
+def work(base, tmp_path):
+    dst = tmp_path / "W"
+    shutil.copytree(base, dst, symlinks=True)
+    info = json.loads((dst / "datasets.json").read_text())  # the copy's own dataset folder
+    info["datasets"] = [str((dst / "scene").resolve())]
+    (dst / "datasets.json").write_text(json.dumps(info))
+    return dst
+
+
+def mapping_items(ds_root: Path, names: list[str]):
+    ds = load_dataset(ds_root)
+    return [(n, ds.image_path(n), ds.cameras[n]) for n in names]
+
+
+def localized(work: Path, items) -> int:
+    from pram.localization.localizer import Localizer
+    loc = Localizer.from_work(work)
+    return sum(r.success for r in loc.localize_many(items).values())
+
+
+# ---------------------------------------------------------------------------------------------
+# --remove
+
+
+def removed_needles(work: Path, names: list[str]) -> dict[str, bytes]:
+    """What of the removed images a file could hold: their names, keypoints, descriptor rows and
+    columns (as float32 and float16, the features' and the augmented views'), from the WORK before."""
+    out = {}
+    with h5py.File(work / "features.h5", "r") as f, h5py.File(work / "recognizer_views.h5", "r") as v:
+        groups = [(n, f[n]) for n in names] + [(k, v[k]) for k in
+                                                 (f"{t}/{i}/{n}" for t in ("train", "val") for i in range(4)
+                                                  for n in names) if k in v]
+        for key, g in groups:
+            out[key] = key.rpartition("/")[2].encode()
+            d, kp = g["descriptors"][()], g["keypoints"][()]
+            out[f"{key} keypoints"] = kp[:8].astype(np.float32).tobytes()
+            out[f"{key} descriptor row"] = d[0, :32].astype(np.float32).tobytes()
+            for i in (0, d.shape[1] // 2, d.shape[1] - 1):
+                col = np.ascontiguousarray(d[:, i])
+                out[f"{key} descriptor {i}"] = col.astype(np.float32).tobytes()
+                out[f"{key} descriptor {i} f16"] = col.astype(np.float16).tobytes()
+    return out
+
+
+def test_remove_leaves_no_trace_and_localizes(work, capsys):
+    from pram.mapfile import load_map
+    from pram.recognition.model import read_checkpoint
+    names = (work / "scene" / "mapping.txt").read_text().split()
+    removed, left = names[:5], names[5:]
+    needles = removed_needles(work, removed)
+    before = localized(work, mapping_items(work / "scene", left))
+    lst = work.parent / "remove.txt"
+    lst.write_text("\n".join(removed) + "\n")
+    code, out, err = run_cli(capsys, "update", work, "--remove", lst)
+    assert code == 0, err
+    assert "images removed" in out
+    hits = [f"{p.relative_to(work)}: {what}" for p in sorted(work.rglob("*")) if p.is_file() and not p.is_symlink()
+            for what, nd in needles.items() if nd in p.read_bytes()]
+    assert not hits, hits
+    assert not (work / ".update").exists()
+    assert not any((work / "scene" / "images" / n).exists() for n in removed)
+    assert (work / "scene" / "mapping.txt").read_text().split() == left
+    m = load_map(work / "map.h5")
+    assert m.revision == 1 and not set(m.vrf_image_names) & set(removed)
+    stats = json.loads((work / "map_stats.json").read_text())
+    assert stats["revision"] == 1 and stats["reference_images"] == len(left)
+    assert stats["landmark_ids"] == 4 == m.num_landmarks  # labels kept; none given again
+    ck = read_checkpoint(work / "recognizer.pt")
+    assert ck["map_id"] == m.recognizer_key and ck["config"]["num_classes"] == 5
+    # the landmarks left without points are masked, the rest still localizes the images left
+    from pram.localization.localizer import Localizer
+    loc = Localizer.from_work(work)
+    retired = [lab for lab in range(1, 5) if len(m.landmark_points(lab)) == 0]
+    assert list(loc.retired) == retired == stats["landmarks_retired"] and retired  # half the images: one goes
+    from pram.localization.base import LocalizationResult
+    prob = np.full((40, 5), 0.05, np.float32)
+    prob[:, retired[0]] = 0.8  # the recognizer's first choice is a retired landmark: never a candidate
+    loc.rank(prob, res := LocalizationResult(False))
+    assert retired[0] not in res.candidates and res.candidates
+    assert localized(work, mapping_items(work / "scene", left)) >= max(1, before - 2)
+
+
+def test_remove_bad_input_changes_nothing(work, capsys, tmp_path):
+    digest = tree_digests(work)
+    lst = tmp_path / "l.txt"
+    lst.write_text("map_000.png\nnot_an_image.png\n")
+    code, _, err = run_cli(capsys, "update", work, "--remove", lst)
+    one_line_error(code, err, "not_an_image.png", "no reference image")
+    names = (work / "scene" / "mapping.txt").read_text().split()
+    lst.write_text("\n".join(names[:-1]) + "\n")
+    code, _, err = run_cli(capsys, "update", work, "--remove", lst)
+    one_line_error(code, err, "at least 2")
+    code, _, err = run_cli(capsys, "update", work, "--remove", tmp_path / "absent.txt")
+    one_line_error(code, err, "not found")
+    code, _, err = run_cli(capsys, "update", work)
+    one_line_error(code, err, "--remove")
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    lst.write_text("map_000.png\n")
+    code, _, err = run_cli(capsys, "update", empty, "--remove", lst)
+    one_line_error(code, err, "no finished map")
+    assert tree_digests(work) == digest and not (work / ".update").exists()
