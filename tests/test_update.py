@@ -164,10 +164,106 @@ def test_remove_bad_input_changes_nothing(work, capsys, tmp_path):
     code, _, err = run_cli(capsys, "update", work, "--remove", tmp_path / "absent.txt")
     one_line_error(code, err, "not found")
     code, _, err = run_cli(capsys, "update", work)
-    one_line_error(code, err, "--remove")
+    one_line_error(code, err, "--add", "--remove")
     empty = tmp_path / "empty"
     empty.mkdir()
     lst.write_text("map_000.png\n")
     code, _, err = run_cli(capsys, "update", empty, "--remove", lst)
     one_line_error(code, err, "no finished map")
+    assert tree_digests(work) == digest and not (work / ".update").exists()
+
+
+# ---------------------------------------------------------------------------------------------
+# --add
+
+
+def point_labels(work: Path) -> dict[int, int]:
+    with h5py.File(work / "point_labels.h5", "r") as f:
+        g = f[next(iter(f))]
+        return dict(zip(g["point3D_ids"][()].tolist(), g["labels"][()].tolist()))
+
+
+def test_add_into_scene_keeps_landmarks(work, scenes, capsys):
+    from pram.mapfile import load_map
+    from pram.recognition.model import read_checkpoint
+    from pram.update import add_datasets
+    _, a, b = scenes
+    old_names = (work / "scene" / "mapping.txt").read_text().split()
+    new_names = (b / "mapping.txt").read_text().split()
+    with h5py.File(work / "features.h5", "r") as f:
+        old_desc = {n: f[n]["descriptors"][()] for n in old_names}
+    with h5py.File(work / "matches.h5", "r") as f:
+        old_pairs = set(f)
+    labels_before, m0 = point_labels(work), load_map(work / "map.h5")
+    from pram.service.maps import MapRegistry
+    served = MapRegistry.load([work])
+    old_served = served.get()
+    s = add_datasets(work, [b], into="scene")
+    # `pram serve` picks the updated map up with its reload; a request on the old map still finishes
+    new_served = served.reload(served.default)
+    assert new_served.generation == 2 and new_served.localizer.map.num_landmarks > m0.num_landmarks
+    assert old_served.localizer.map.map_id == m0.map_id
+    assert s["features"]["extracted"] == 12 and s["features"]["skipped"] == 0  # only the new images
+    with h5py.File(work / "features.h5", "r") as f:
+        assert all(np.array_equal(f[n]["descriptors"][()], old_desc[n]) for n in old_names)
+        assert all(n in f for n in new_names)
+    with h5py.File(work / "matches.h5", "r") as f:
+        added = set(f) - old_pairs
+        assert old_pairs <= set(f) and len(added) == s["matching"]["matched"] > 0
+        assert all({f[k].attrs["name0"], f[k].attrs["name1"]} & set(new_names) for k in added)
+    labels_after, m = point_labels(work), load_map(work / "map.h5")
+    kept = {p: lab for p, lab in labels_before.items() if p in labels_after}
+    assert len(kept) > 0.9 * len(labels_before)
+    assert all(labels_after[p] == lab for p, lab in kept.items())  # landmarks keep their labels
+    fresh = {lab for p, lab in labels_after.items() if p not in labels_before}
+    assert s["landmarks_new"] and set(s["landmarks_new"]) <= fresh and min(s["landmarks_new"]) > m0.num_landmarks
+    assert m.revision == 1 and m.num_landmarks == m0.num_landmarks + len(s["landmarks_new"])
+    assert set(new_names) & set(m.vrf_image_names)  # the new ground's landmarks have VRFs among the new images
+    info = json.loads((work / "datasets.json").read_text())
+    assert info["scenes"] == ["scene"] and info["additions"] == [{"dataset": str(b.resolve()), "scene": "scene"}]
+    ck = read_checkpoint(work / "recognizer.pt")
+    assert ck["config"]["num_classes"] == m.num_landmarks + 1 and ck["map_id"] == m.recognizer_key
+    assert ck["pending_update"]["added_images"] == new_names
+    assert (work / "map.h5.prev").is_file() and (work / "recognizer.pt.prev").is_file()
+    # the old places localize as before, with the grown recognizer
+    assert localized(work, mapping_items(a, old_names[::3])) >= 2
+
+
+def test_add_new_scene_makes_a_multi_scene_map(work, scenes, capsys):
+    from pram.demo.scene import generate_scene
+    from pram.mapfile import load_map
+    root = scenes[0]
+    other = root / "room5"
+    if not other.exists():
+        generate_scene(other, seed=5, num_mapping=16, num_queries=1, width=320, height=240)
+    code, out, err = run_cli(capsys, "update", work, "--add", other)
+    assert code == 0, err
+    info = json.loads((work / "datasets.json").read_text())
+    assert info["scenes"] == ["scene", "room5"]
+    assert (work / "sfm" / "scene" / "images.bin").is_file() and (work / "sfm" / "room5" / "images.bin").is_file()
+    assert not (work / "sfm" / "images.bin").exists()
+    with h5py.File(work / "features.h5", "r") as f:
+        assert "scene/map_000.png" in f and "room5/map_000.png" in f and "map_000.png" not in f
+    m = load_map(work / "map.h5")
+    assert m.scene_names == ["scene", "room5"] and all(n.partition("/")[0] in m.scene_names for n in m.vrf_image_names)
+    assert localized(work, [(f"scene/{n}", p, c) for n, p, c in mapping_items(work / "scene", ["map_003.png"])]) == 1
+    code, out, err = run_cli(capsys, "train", work, "--max-steps", "10")
+    assert code == 0, err
+
+
+def test_add_bad_input_changes_nothing(work, scenes, capsys, tmp_path):
+    b = scenes[2]
+    digest = tree_digests(work)
+    code, _, err = run_cli(capsys, "update", work, "--add", b, "--into", "elsewhere")
+    one_line_error(code, err, "--into elsewhere", "no such scene")
+    code, _, err = run_cli(capsys, "update", work, "--add", work / "scene", "--into", "scene")
+    one_line_error(code, err, "already in the map")
+    code, _, err = run_cli(capsys, "update", work, "--add", work / "scene")
+    one_line_error(code, err, "--into scene")
+    unposed = split_dataset(b, tmp_path / "unposed", (b / "mapping.txt").read_text().split())
+    shutil.rmtree(unposed / "gt")
+    code, _, err = run_cli(capsys, "update", work, "--add", unposed, "--into", "scene")
+    one_line_error(code, err, "no poses")
+    code, _, err = run_cli(capsys, "update", work, "--remove", tmp_path / "x.txt", "--add", b)
+    one_line_error(code, err, "one of them")
     assert tree_digests(work) == digest and not (work / ".update").exists()

@@ -274,22 +274,34 @@ def cmd_map(args) -> int:
 
 
 def cmd_update(args) -> int:
-    from .update import recover_update, remove_images
+    from .update import add_datasets, recover_update, remove_images
     from .work import WorkDir
     work = WorkDir(args.work)
-    if not args.remove:
-        if work.update_stage.exists():
+    if bool(args.add) == bool(args.remove):
+        if not args.add and not args.remove and work.update_stage.exists():
             print(f"interrupted update {recover_update(work)}")
             return 0
-        raise PramError("give --remove LIST")
+        raise PramError("give --add DATASET... or --remove LIST (one of them)")
+    if args.into and not args.add:
+        raise PramError("--into goes with --add")
     cfg = _work_config(work, _overrides(args)) if work.datasets_json.is_file() else None
-    s = remove_images(work, Path(args.remove), cfg)
-    _print_table([("images removed", str(s["images_removed"])), ("3D points removed", f"{s['points_removed']:,}"),
-                  ("3D points triangulated again", f"{s['points_retriangulated']:,}"),
-                  ("landmarks", f"{s['landmarks']} ({len(s['landmarks_retired'])} retired)"),
-                  ("3D points kept", f"{s['points3d_kept']:,}"), ("map revision", str(s["revision"])),
-                  ("files deleted", ", ".join(s["deleted"]) or "none"),
-                  ("time", _fmt_s(s["seconds"]))], title="map update:")
+    if args.remove:
+        s = remove_images(work, Path(args.remove), cfg)
+        _print_table([("images removed", str(s["images_removed"])), ("3D points removed", f"{s['points_removed']:,}"),
+                      ("3D points triangulated again", f"{s['points_retriangulated']:,}"),
+                      ("landmarks", f"{s['landmarks']} ({len(s['landmarks_retired'])} retired)"),
+                      ("3D points kept", f"{s['points3d_kept']:,}"), ("map revision", str(s["revision"])),
+                      ("files deleted", ", ".join(s["deleted"]) or "none"),
+                      ("time", _fmt_s(s["seconds"]))], title="map update:")
+    else:
+        s = add_datasets(work, args.add, args.into, cfg)
+        _print_table([("images added", str(s["added_images"])), ("scenes", ", ".join(s["scenes"])),
+                      ("pairs matched", str(s["matching"]["matched"])),
+                      ("landmarks", f"{s['landmarks']} ({len(s['landmarks_new'])} new, "
+                                    f"{len(s['landmarks_changed'])} changed)"),
+                      ("3D points kept", f"{s['points3d_kept']:,}"), ("map revision", str(s["revision"]))]
+                     + [(f"time {k}", _fmt_s(v)) for k, v in s["timings_s"].items()], title="map update:")
+        print(f"run `pram train {args.work}` to fine-tune the recognizer for the new landmarks")
     return 0
 
 
@@ -611,8 +623,12 @@ def build_parser() -> argparse.ArgumentParser:
     set_option(sp, "train")
     sp.set_defaults(func=cmd_train)
 
-    sp = sub.add_parser("update", help="remove images from a map without a rebuild")
+    sp = sub.add_parser("update", help="add posed images to a map or remove images from it, without a rebuild")
     sp.add_argument("work")
+    sp.add_argument("--add", nargs="+", default=None, metavar="DATASET",
+                    help="posed datasets whose mapping images join the map (new scenes, or --into SCENE)")
+    sp.add_argument("--into", default=None, metavar="SCENE",
+                    help="with --add: the scene the images join (the same world frame)")
     sp.add_argument("--remove", default=None, metavar="LIST",
                     help="a file of reference image names, one a line: they leave every file of WORK")
     set_option(sp, "update")

@@ -22,17 +22,20 @@ as it was (the next `pram update` removes the stage); killed during the renames,
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import logging
 import os
 import shutil
+import tempfile
 import time
+from dataclasses import asdict
 from pathlib import Path
 from typing import Callable, Iterator, Sequence
 
 from . import PramError
 from .config import PramConfig
 from .io_utils import read_json, write_json
-from .work import WorkDir
+from .work import WorkDir, WorkInfo
 
 logger = logging.getLogger("pram")
 
@@ -322,3 +325,184 @@ def remove_images(work: WorkDir | Path | str, list_file: Path | str, cfg: PramCo
                "deleted": delete, "seconds": time.perf_counter() - t0}
     logger.info("update: %d images removed, %d landmarks left", len(drop), stats["landmarks"])
     return summary
+
+
+# ---------------------------------------------------------------------------------------------
+# --add
+
+
+@dataclasses.dataclass
+class _Addition:
+    """The plan of an --add: where each dataset's images go and under which names."""
+    datasets: list  # PosedDataset
+    scene_of: dict[str, str]  # dataset name -> scene (existing with --into, else its own name)
+    names: dict[str, list[str]]  # dataset name -> the names its mapping images get in the map
+    multi: bool  # the updated map has several scenes
+    rename: Callable[[str], str] | None  # old names -> names in the updated map (a map becoming multi-scene)
+
+
+def _plan_addition(work: WorkDir, models: dict, datasets: Sequence, into: str | None) -> _Addition:
+    info = work.info()
+    scenes = list(info.scenes)
+    posed = [ds for ds in datasets if not ds.has_mapping_poses]
+    if posed:
+        raise PramError(f"{posed[0].root}: its mapping images have no poses in gt/; pram update adds posed images "
+                        "(images without poses: map them with `pram map`)")
+    if into is not None and into not in scenes:
+        raise PramError(f"--into {into}: no such scene in {work.root} (scenes: {', '.join(scenes)})")
+    if into is None:
+        clash = [ds.name for ds in datasets if ds.name in scenes]
+        if clash:
+            raise PramError(f"scene {clash[0]} is already in {work.root}: give --into {clash[0]} to add images to it")
+    multi = len(scenes) + (0 if into else len(datasets)) > 1
+    rename = (lambda n, s=scenes[0]: f"{s}/{n}") if multi and len(scenes) == 1 else None
+    scene_of = {ds.name: into or ds.name for ds in datasets}
+    names = {ds.name: [(f"{scene_of[ds.name]}/" if multi else "") + n for n in ds.mapping] for ds in datasets}
+    existing = {(rename or (lambda n: n))(n) for n in _scene_images(models)}
+    seen: set[str] = set()
+    for ds in datasets:
+        for n in names[ds.name]:
+            if n in existing or n in seen:
+                raise PramError(f"{ds.root}: image {n} is already in the map (a dataset added twice?)")
+            seen.add(n)
+    return _Addition(list(datasets), scene_of, names, multi, rename)
+
+
+def _updated_info(info: WorkInfo, plan: _Addition) -> WorkInfo:
+    new = dataclasses.replace(info, datasets=list(info.datasets), scenes=list(info.scenes),
+                              additions=list(info.additions))
+    for ds in plan.datasets:
+        path = str(ds.root.resolve())
+        if plan.scene_of[ds.name] == ds.name:
+            new.datasets.append(path)
+            new.scenes.append(ds.name)
+        else:
+            new.additions.append({"dataset": path, "scene": plan.scene_of[ds.name]})
+    return new
+
+
+def add_datasets(work: WorkDir | Path | str, dataset_paths: Sequence[Path | str], into: str | None = None,
+                 cfg: PramConfig | None = None) -> dict:
+    """`pram update WORK --add DATASET... [--into SCENE]` (see the module doc). Returns the summary."""
+    from .datasets.layout import load_datasets
+    from .features import get_extractor, get_matcher
+    from .features.io import extract_images, read_features
+    from .mapping.reconstruction import match_pairs, pairs_from_poses, triangulate_known_poses
+    from .mapping.update import (add_posed_images, copy_features, copy_matches, model_cameras_poses,
+                                 new_image_pairs, renamed_model, triangulate_new_images)
+    from .validation import validate_datasets
+    work = WorkDir.of(work)
+    recover_update(work)
+    _check_map(work)
+    if not dataset_paths:
+        raise PramError("--add needs at least one DATASET")
+    datasets = load_datasets(dataset_paths)
+    for ds in datasets:
+        ds.prefix = ""
+    validate_datasets(datasets)
+    cfg = cfg or work.config()
+    info = work.info()
+    old_models = work.load_scene_models()
+    plan = _plan_addition(work, old_models, datasets, into)
+    t0 = time.perf_counter()
+    timings: dict[str, float] = {}
+    with _staged(work) as stage:
+        new_info = _updated_info(info, plan)
+        locate_old = work.image_locator()
+        models = {s: (renamed_model(r, plan.rename) if plan.rename else r) for s, r in old_models.items()}
+        unrename = {plan.rename(n): n for n in _scene_images(old_models)} if plan.rename else {}
+
+        def old_path(n: str) -> Path | None:
+            return locate_old(unrename.get(n, n)) if locate_old else None
+
+        # features: the old ones (renamed for a map becoming multi-scene), then the new images only
+        if plan.rename:
+            copy_features(work.features, stage.features, rename=plan.rename)
+            copy_matches(work.matches, stage.matches, rename=plan.rename)
+        else:
+            shutil.copy2(work.features, stage.features)
+            shutil.copy2(work.matches, stage.matches)
+        extractor = get_extractor(dataclasses.replace(cfg.features, name=info.features))
+        sources = {n: ds.image_path(r) for ds in datasets for n, r in zip(plan.names[ds.name], ds.mapping)}
+        images = [(n, (lambda d=ds, r=r: d.read_image(r))) for ds in datasets
+                  for n, r in zip(plan.names[ds.name], ds.mapping)]
+        fsum = extract_images(extractor, images, stage.features, desc="features (new images)", sources=sources)
+        timings["features"] = time.perf_counter() - t0
+
+        # pairs that touch a new image, matched; the new images triangulated into their scene
+        t1 = time.perf_counter()
+        by_scene: dict[str, list] = {}
+        for ds in datasets:
+            by_scene.setdefault(plan.scene_of[ds.name], []).append(ds)
+        scene_pairs = {}
+        for scene, sets in by_scene.items():
+            new_names = [n for ds in sets for n in plan.names[ds.name]]
+            poses = {n: ds.poses[r] for ds in sets for n, r in zip(plan.names[ds.name], ds.mapping)}
+            if scene in models:
+                _, old_poses = model_cameras_poses(models[scene])
+                scene_pairs[scene] = new_image_pairs(list(old_poses), new_names, {**old_poses, **poses}, cfg.pairs)
+            else:
+                scene_pairs[scene] = pairs_from_poses(new_names, poses, cfg.pairs.num_neighbors,
+                                                      cfg.pairs.max_view_angle_deg)
+        matcher = get_matcher(info.features, cfg.matcher)
+        msum = match_pairs(matcher, stage.features, [p for ps in scene_pairs.values() for p in ps], stage.matches,
+                           desc="matching (new pairs)")
+        timings["matching"] = time.perf_counter() - t1
+
+        t1 = time.perf_counter()
+        previous = _previous_scenes(work, models)  # before the models take the new images
+        order = list(models) + [s for s in by_scene if s not in models]
+        updated = {}
+        with tempfile.TemporaryDirectory(prefix="pram-update-", dir=stage.root) as tmp:
+            for scene in order:
+                if scene not in by_scene:
+                    updated[scene] = models[scene]
+                    continue
+                sets = by_scene[scene]
+                names = [n for ds in sets for n in plan.names[ds.name]]
+                cams = {n: ds.cameras[r] for ds in sets for n, r in zip(plan.names[ds.name], ds.mapping)}
+                poses = {n: ds.poses[r] for ds in sets for n, r in zip(plan.names[ds.name], ds.mapping)}
+                out_dir = Path(tmp) / (scene or "scene")
+                try:
+                    if scene in models:
+                        rec = add_posed_images(models[scene], names, cams, poses)
+                        paths = {**{n: old_path(n) for n in _scene_images({scene: models[scene]}) if old_path(n)},
+                                 **sources}
+                        updated[scene] = triangulate_new_images(rec, stage.features, stage.matches, scene_pairs[scene],
+                                                                out_dir, cfg.reconstruction, paths)
+                    else:
+                        feats = {n: read_features(stage.features, n) for n in names}
+                        updated[scene] = triangulate_known_poses(names, cams, poses, feats, stage.matches,
+                                                                 scene_pairs[scene], out_dir, cfg.reconstruction,
+                                                                 {n: sources[n] for n in names})
+                except PramError as e:
+                    raise PramError(f"{scene}: {e}") from None
+            _write_models(stage, updated)
+        timings["reconstruction"] = time.perf_counter() - t1
+
+        t1 = time.perf_counter()
+        added = [n for ds in datasets for n in plan.names[ds.name]]
+        what = {"added_images": len(added), "datasets": [str(ds.root.resolve()) for ds in datasets],
+                "into": into, "new_scenes": [s for s in by_scene if s not in models]}
+        stats, record = _stage_map(work, stage, updated, previous, cfg, what)
+        timings["landmarks"] = time.perf_counter() - t1
+        _stage_recognizer(work, stage, stats, stats["landmark_ids"] + 1, added, set(), plan.rename)
+        new_info.metric = info.metric
+        write_json(stage.datasets_json, asdict(new_info))
+        # the finished map and recognizer this update replaces are kept as *.prev (hard links: the renames
+        # below leave their content under those names)
+        for path in (work.map, work.recognizer):
+            if path.is_file():
+                prev = stage.root / (path.name + ".prev")
+                try:
+                    os.link(path, prev)
+                except OSError:
+                    shutil.copy2(path, prev)
+        timings["total"] = time.perf_counter() - t0
+        files = _commit(work, stage)
+    new_landmarks = sorted(i for s in record["scenes"].values() for i in s.get("landmarks_new", []))
+    changed = sorted(i for s in record["scenes"].values() for i in s.get("landmarks_changed", []))
+    logger.info("update: %d images added, %d new landmarks, %d changed", len(added), len(new_landmarks), len(changed))
+    return {"added_images": len(added), "features": fsum, "matching": msum, "landmarks": stats["landmarks"],
+            "landmarks_new": new_landmarks, "landmarks_changed": changed, "points3d_kept": stats["points3d_kept"],
+            "scenes": list(updated), "revision": record["revision"], "timings_s": timings, "files": files}
