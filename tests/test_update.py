@@ -183,7 +183,7 @@ def point_labels(work: Path) -> dict[int, int]:
         return dict(zip(g["point3D_ids"][()].tolist(), g["labels"][()].tolist()))
 
 
-def test_add_into_scene_keeps_landmarks(work, scenes, capsys):
+def test_add_into_scene_keeps_landmarks_then_fine_tunes(work, scenes, capsys):
     from pram.mapfile import load_map
     from pram.recognition.model import read_checkpoint
     from pram.update import add_datasets
@@ -227,6 +227,13 @@ def test_add_into_scene_keeps_landmarks(work, scenes, capsys):
     assert (work / "map.h5.prev").is_file() and (work / "recognizer.pt.prev").is_file()
     # the old places localize as before, with the grown recognizer
     assert localized(work, mapping_items(a, old_names[::3])) >= 2
+    code, out, err = run_cli(capsys, "train", work, "--max-steps", "20")
+    assert code == 0, err
+    summary = json.loads((work / "training_summary.json").read_text())
+    assert summary["fine_tuned"] and summary["new_classes"] == len(s["landmarks_new"]) and summary["steps"] == 20
+    code, out, err = run_cli(capsys, "train", work, "--max-steps", "20", "--from-scratch", "--force")
+    assert code == 0, err
+    assert not json.loads((work / "training_summary.json").read_text())["fine_tuned"]
 
 
 def test_add_new_scene_makes_a_multi_scene_map(work, scenes, capsys):

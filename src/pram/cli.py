@@ -315,7 +315,7 @@ def cmd_train(args) -> int:
     over = _overrides(args)
     s = train_recognizer(work, train_config(work.config().updated(over).train, args.max_minutes, args.max_steps),
                          TrainOptions(preset=args.preset, force=args.force, model_overrides=over.get("recognizer"),
-                                      require_resume=args.resume))
+                                      require_resume=args.resume, from_scratch=args.from_scratch))
     _print_table([(k, str(v)) for k, v in s.items() if not isinstance(v, (dict, list))], title="training:")
     return 0
 
@@ -620,6 +620,8 @@ def build_parser() -> argparse.ArgumentParser:
                          "end) of this map and training configuration, e.g. after a --max-minutes cap or a kill; "
                          "an error when there is none (without --resume a matching checkpoint is resumed too, and "
                          "a missing one starts afresh)")
+    sp.add_argument("--from-scratch", action="store_true",
+                    help="after `pram update`: train a new recognizer instead of fine-tuning the updated one")
     set_option(sp, "train")
     sp.set_defaults(func=cmd_train)
 

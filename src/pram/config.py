@@ -208,6 +208,13 @@ class TrainConfig:
     plateau_max_cuts: int = 2
     checkpoint_every_s: float = 60.0  # recognizer_last.pt for resuming (does not change the weights)
     seed: int = 0
+    # `pram train` after `pram update` fine-tunes the recognizer it kept (docs/architecture.md, "Updating
+    # a map"): a cosine over finetune_steps (max_steps, when given, instead; a plateau may end it
+    # earlier) at finetune_lr_factor x lr; finetune_new_share of the batches' images are the images the
+    # updates added (their augmented views too), the rest the old ones, so that old places stay known.
+    finetune_steps: int = 2_000
+    finetune_lr_factor: float = 0.5
+    finetune_new_share: float = 0.5
 
 
 @dataclass

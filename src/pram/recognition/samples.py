@@ -259,10 +259,13 @@ class BatchSampler:
     of keypoints (a random subset of each, padded and masked when an image has fewer), jittered and
     rescaled, and optionally with descriptors swapped along the 3D points' tracks."""
 
-    def __init__(self, samples: Sequence[Sample], device: torch.device | str = "cpu"):
+    def __init__(self, samples: Sequence[Sample], device: torch.device | str = "cpu",
+                 weights: np.ndarray | None = None):
+        """weights (len(samples),): how often each sample is drawn (None: uniformly)."""
         if not samples:
             raise PramError("no training samples")
         self.device = torch.device(device)
+        self.weights = None if weights is None else torch.as_tensor(np.asarray(weights, np.float64))
         self.kpts = torch.from_numpy(np.concatenate([s.keypoints for s in samples])).float()
         self.desc = torch.from_numpy(np.concatenate([s.descriptors for s in samples])).float()
         self.labels = torch.from_numpy(np.concatenate([s.labels for s in samples])).long()
@@ -295,7 +298,8 @@ class BatchSampler:
     def batch(self, gen: torch.Generator, batch_size: int, min_kpts: int, max_kpts: int,
               jitter_px: float = 0.0, scale_range: float = 0.0, shift_range: float = 0.0,
               rotation_deg: float = 0.0, track_swap: float = 0.0) -> dict[str, torch.Tensor]:
-        ids = torch.randint(self.num_samples, (batch_size,), generator=gen)
+        ids = torch.randint(self.num_samples, (batch_size,), generator=gen) if self.weights is None else \
+            torch.multinomial(self.weights, batch_size, replacement=True, generator=gen)
         n = int(torch.randint(min_kpts, max_kpts + 1, (1,), generator=gen))
         n = min(n, int(self.counts[ids].max()))
         rows, mask = [], []

@@ -104,6 +104,8 @@ class TrainOptions:
     # `pram train --resume`: a checkpoint of this map, model and training configuration must be there
     # to go on from (else a PramError); without it a missing or other checkpoint starts afresh
     require_resume: bool = False
+    # after `pram update`: train a new model rather than fine-tune the updated map's recognizer.pt
+    from_scratch: bool = False
     model_overrides: dict[str, Any] | None = None  # RecognizerConfig fields over the preset's (tests, experiments)
     data: TrainingData | None = None  # the training data, instead of making it from WORK (tests)
     landmark_map: Any = None  # the map (or a stand-in with map_id, num_landmarks) instead of WORK/map.h5
@@ -143,6 +145,8 @@ def train_recognizer(work: Path | str | WorkDir, config: TrainConfig | None = No
     run = TrainingRun(work, cfg, opts, prepare_data(work, cfg, opts), device)
     if opts.resume:
         run.resume()
+    if not opts.from_scratch and run.state["step"] == 0:
+        run.start_fine_tune()
     run.set_bar()
     return run.finish(run.loop())
 
@@ -223,12 +227,24 @@ class TrainingRun:
         self.last_path, self.best_path = work.recognizer_last, work.recognizer
         self.build_model()
         self.state = fresh_state()
-        self.total_steps = cfg.max_steps if cfg.max_steps is not None else cfg.horizon_steps
         self.existing: float | None = None  # validation precision of the recognizer already in WORK
         self.bar_precision = -1.0  # what a new best must pass to replace it
         self.replaced = False  # recognizer.pt was replaced by this run (the old one kept as .prev)
         self.ema_loss: float | None = None
         self.ema_prec: float | None = None
+
+    @property
+    def fine_tune(self) -> dict[str, Any] | None:
+        """What a fine-tune after `pram update` trains for (added images, new classes); None otherwise."""
+        return self.state.get("fine_tune")
+
+    @property
+    def total_steps(self) -> int:
+        """The step budget: max_steps, else the horizon (finetune_steps for a fine-tune)."""
+        cfg = self.cfg
+        if cfg.max_steps is not None:
+            return cfg.max_steps
+        return cfg.finetune_steps if self.fine_tune else cfg.horizon_steps
 
     def build_model(self) -> None:
         """The model from the preset (seeded), its AdamW optimizer and the seeded batch generator."""
@@ -241,6 +257,48 @@ class TrainingRun:
         self.num_parameters = count_parameters(self.model)
         self.opt = torch.optim.AdamW(self.model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
         self.gen = torch.Generator().manual_seed(cfg.seed)
+
+    def start_fine_tune(self) -> bool:
+        """After `pram update` (recognizer.pt stamped for this map, with the update's record): start from
+        its weights (its head grown by the new landmarks' classes) instead of a fresh model. False when
+        there is nothing to fine-tune."""
+        from .model import read_checkpoint
+        from .update import pending_update
+        if not self.best_path.is_file():
+            return False
+        try:
+            ck = read_checkpoint(self.best_path)
+        except PramError:
+            return False
+        record = pending_update(ck)
+        if record is None or ck.get("map_id") != self.map_id:
+            return False
+        now = dataclasses.asdict(self.mcfg)
+        filled = ("num_classes", "train_label0_share", "descriptor_dim")
+        differ = [k for k in now if k not in filled and k in ck["config"]
+                  and _as_list(ck["config"][k]) != _as_list(now[k])]
+        if differ:
+            raise PramError(f"{self.best_path} is a {ck['config'].get('preset')} recognizer ({', '.join(differ)} "
+                            f"differ from the {self.opts.preset} preset's): give --preset "
+                            f"{ck['config'].get('preset')} to fine-tune it, or --from-scratch")
+        self.model.load_state_dict(ck["state_dict"])
+        self.state["fine_tune"] = {k: record[k] for k in ("added_images", "new_classes", "trained_classes")}
+        logger.info("recognizer: fine-tuning %s for the updated map (%d new classes, %d images added)",
+                    self.best_path.name, len(record["new_classes"]), len(record["added_images"]))
+        return True
+
+    def sample_weights(self) -> np.ndarray | None:
+        """A fine-tune's batches: finetune_new_share of the images drawn from those the updates added
+        (and their views), the rest from the old ones; None (uniform) otherwise."""
+        ft = self.fine_tune
+        if not ft:
+            return None
+        added = set(ft["added_images"])
+        new = np.asarray([s.name in added or s.name.split("/", 2)[-1] in added for s in self.data.train], bool)
+        if new.all() or not new.any():
+            return None
+        share = float(np.clip(self.cfg.finetune_new_share, 0.0, 1.0))
+        return np.where(new, share / new.sum(), (1 - share) / (~new).sum())
 
     # resume / checkpoint ------------------------------------------------------------------------
     def resume(self) -> None:
@@ -259,6 +317,11 @@ class TrainingRun:
         except Exception as e:
             raise PramError(f"cannot resume from {last_path} ({type(e).__name__}); delete it to start afresh") from None
         same_map = isinstance(ck, dict) and ck.get("map_id") == self.map_id
+        if same_map and self.opts.from_scratch and (ck.get("state") or {}).get("fine_tune"):
+            logger.info("recognizer: --from-scratch: not resuming the fine-tune in %s (kept as %s.prev)",
+                        last_path, last_path.name)
+            keep_previous(last_path)
+            return
         same_model = same_map and ck.get("config") == dataclasses.asdict(self.mcfg)
         changed = _changed_training_fields(ck.get("train_config"), self.cfg) if same_map else []
         if self.opts.require_resume and not (same_model and not changed):
@@ -303,17 +366,22 @@ class TrainingRun:
         """Warmup + cosine over the step budget (times the plateau cuts of a default run)."""
         cfg = self.cfg
         f = lr_factor(step / max(self.total_steps, 1), cfg.warmup_fraction, cfg.final_lr_fraction)
-        return cfg.lr * f * self.state["lr_scale"]
+        return cfg.lr * f * self.state["lr_scale"] * (cfg.finetune_lr_factor if self.fine_tune else 1.0)
 
     def loop(self) -> str:
         """Train until a stop: max_steps, the horizon, a plateau or the max_minutes cap. Returns which."""
         cfg, state = self.cfg, self.state
-        self.sampler = BatchSampler(self.data.train, self.device)
+        self.sampler = BatchSampler(self.data.train, self.device, self.sample_weights())
         if state["step"] == 0:  # start the head at the class priors: no steps spent learning them
             labels = self.sampler.labels
             counts = torch.bincount(labels[labels != IGNORE], minlength=self.data.num_classes).float()
+            prior = torch.log((counts + 1) / (counts.sum() + self.data.num_classes))
             with torch.no_grad():
-                self.model.head.bias.copy_(torch.log((counts + 1) / (counts.sum() + self.data.num_classes)))
+                if self.fine_tune:  # the trained classes keep theirs; the new ones start at their priors
+                    new = torch.as_tensor(self.fine_tune["new_classes"], dtype=torch.long)
+                    self.model.head.bias[new] = prior[new].to(self.model.head.bias)
+                else:
+                    self.model.head.bias.copy_(prior)
         budget_s = cfg.max_minutes * 60
         logger.info("recognizer: %s preset, %d parameters, %d training / %d validation samples",
                     self.opts.preset, self.num_parameters, len(self.data.train), len(self.data.validation))
@@ -454,12 +522,18 @@ class TrainingRun:
                    "run_validation_precision": best["precision"],
                    "validation_precision_labelled": best["precision_labelled"],
                    "kept_existing_recognizer": kept,
+                   "fine_tuned": bool(self.fine_tune),
+                   "new_classes": len(self.fine_tune["new_classes"]) if self.fine_tune else 0,
                    "final_train_loss": self.ema_loss, "final_train_precision": self.ema_prec,
                    "recognizer": str(best_path), "curves": str(work.training_curves)}
         write_json(work.training_summary, summary)
         logger.info("recognizer: %d steps in %.1f min (stopped by %s), validation precision %.3f", state["step"],
                     summary["train_minutes"], stopped_by, summary["validation_precision"])
         return summary
+
+
+def _as_list(v: Any) -> Any:
+    return list(v) if isinstance(v, (list, tuple)) else v
 
 
 def write_training_curves(path: Path, state: dict) -> None:
