@@ -239,3 +239,24 @@ def test_gt_consistency_keeps_an_exact_gt_and_flags_inflated_rotations(tiny_scen
         pycolmap.Reconstruction(str(gt_consistency.model_dir(tiny_work))),
         gt_consistency.load_gt_poses(bad / "gt"), min_angle=1.0)
     assert stats["angle_ratio"] < 0.9
+
+
+def test_update_benchmark_splits_maps_updates_and_compares(tiny_scene, tmp_path, monkeypatch, capsys):
+    """benchmarks/update.py: a dataset cut in two, the first half mapped and updated with the second
+    (--into), against the fresh map of the whole; recall of each half and the time share."""
+    bench = _script("update")
+    names = (tiny_scene / "mapping.txt").read_text().split()
+    first, rest = bench.split_dataset(tiny_scene, names[12], tmp_path / "parts", "nearest")
+    assert (first / "mapping.txt").read_text().split() == names[:12]
+    assert (rest / "mapping.txt").read_text().split() == names[12:]
+    out = tmp_path / "update.md"
+    monkeypatch.setattr(sys, "argv", [
+        "update.py", "run", str(first), str(rest), "--into", "--fresh", str(tiny_scene), "--work",
+        str(tmp_path / "w"), "--max-steps", "5", "--json", str(tmp_path / "u.json"), "--out", str(out),
+        "--set", "features.name=sift", "--set", "landmarks.num_landmarks=4", "--set", "train.num_augmented=0",
+        "--set", "train.num_validation_views=4", "--set", "localizer.min_inliers=20"])
+    bench.main()
+    r = json.loads((tmp_path / "u.json").read_text())
+    assert r["update"]["fine_tuned"] and r["update"]["steps"] == 5
+    assert set(r["recall"]) == {"first, base", "first, updated", "second, updated", "first, fresh", "second, fresh"}
+    assert "| first, updated" in out.read_text() and r["update_share_of_fresh_time"] > 0

@@ -5,7 +5,12 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import shutil
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import h5py
@@ -13,7 +18,7 @@ import numpy as np
 import pytest
 
 from pram.datasets.layout import load_dataset
-from test_faults import one_line_error, run_cli
+from test_faults import SRC, one_line_error, run_cli
 
 SCENE_ARGS = dict(seed=3, num_mapping=24, num_queries=4, width=320, height=240)
 
@@ -274,3 +279,64 @@ def test_add_bad_input_changes_nothing(work, scenes, capsys, tmp_path):
     code, _, err = run_cli(capsys, "update", work, "--remove", tmp_path / "x.txt", "--add", b)
     one_line_error(code, err, "one of them")
     assert tree_digests(work) == digest and not (work / ".update").exists()
+
+
+# ---------------------------------------------------------------------------------------------
+# nothing lost
+
+
+def test_failed_update_changes_nothing(work, scenes, monkeypatch):
+    import pram.landmarks.update as lu
+    from pram.update import add_datasets
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("injected failure")
+
+    digest = tree_digests(work)
+    monkeypatch.setattr(lu, "update_landmark_map", broken)
+    with pytest.raises(RuntimeError, match="injected"):
+        add_datasets(work, [scenes[2]], into="scene")
+    assert tree_digests(work) == digest and not (work / ".update").exists()
+
+
+def test_killed_update_loses_nothing(work, scenes, capsys):
+    """SIGKILL while the update stages its files: WORK is as before and still localizes; the next
+    `pram update` discards the stage."""
+    digest = tree_digests(work)
+    env = {**os.environ, "PYTHONPATH": str(SRC), "OMP_NUM_THREADS": "1"}
+    proc = subprocess.Popen([sys.executable, "-m", "pram", "update", str(work), "--add", str(scenes[2]), "--into",
+                             "scene"], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    stage = work / ".update"
+    deadline = time.time() + 1200  # a busy machine imports slowly
+    while time.time() < deadline and proc.poll() is None and not (stage / "matches.h5").exists():
+        time.sleep(0.05)
+    assert proc.poll() is None, "the update ended before it could be killed"
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert stage.exists() and tree_digests(work) == digest
+    assert localized(work, mapping_items(work / "scene", ["map_003.png"])) == 1
+    code, out, err = run_cli(capsys, "update", work)
+    assert code == 0 and "discarded" in out, err
+    assert not stage.exists() and tree_digests(work) == digest
+
+
+def test_update_killed_during_its_renames_is_finished(work, scenes, monkeypatch):
+    """A failure after the journal (half the renames done): the next update or train finishes it."""
+    import pram.update as up
+    from pram.mapfile import load_map
+    real, calls = up._replace, []
+
+    def flaky(src, dst):
+        calls.append(dst)
+        if len(calls) == 4:
+            raise OSError("injected failure during the renames")
+        real(src, dst)
+
+    monkeypatch.setattr(up, "_replace", flaky)
+    with pytest.raises(OSError, match="injected"):
+        up.add_datasets(work, [scenes[2]], into="scene")
+    monkeypatch.setattr(up, "_replace", real)
+    assert (work / ".update" / "journal.json").is_file()
+    assert up.recover_update(up.WorkDir(work)) == "finished"
+    assert not (work / ".update").exists() and load_map(work / "map.h5").revision == 1
+    assert localized(work, mapping_items(work / "scene", ["map_003.png"])) == 1
