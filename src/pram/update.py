@@ -444,6 +444,10 @@ def add_datasets(work: WorkDir | Path | str, dataset_paths: Sequence[Path | str]
             else:
                 scene_pairs[scene] = pairs_from_poses(new_names, poses, cfg.pairs.num_neighbors,
                                                       cfg.pairs.max_view_angle_deg)
+        if cfg.pairs.rule != "nearest" or cfg.matcher.mapping != "learned":
+            logger.warning("update: the new images are paired by the nearest rule and matched by the learned "
+                           "matcher (the WORK was mapped with pairs.rule=%s, matcher.mapping=%s)", cfg.pairs.rule,
+                           cfg.matcher.mapping)
         matcher = get_matcher(info.features, cfg.matcher)
         msum = match_pairs(matcher, stage.features, [p for ps in scene_pairs.values() for p in ps], stage.matches,
                            desc="matching (new pairs)")
@@ -468,13 +472,14 @@ def add_datasets(work: WorkDir | Path | str, dataset_paths: Sequence[Path | str]
                         rec = add_posed_images(models[scene], names, cams, poses)
                         paths = {**{n: old_path(n) for n in _scene_images({scene: models[scene]}) if old_path(n)},
                                  **sources}
-                        updated[scene] = triangulate_new_images(rec, stage.features, stage.matches, scene_pairs[scene],
-                                                                out_dir, cfg.reconstruction, paths)
+                        updated[scene], _ = triangulate_new_images(rec, stage.features, stage.matches,
+                                                                   scene_pairs[scene], out_dir, cfg.reconstruction,
+                                                                   paths)
                     else:
                         feats = {n: read_features(stage.features, n) for n in names}
-                        updated[scene] = triangulate_known_poses(names, cams, poses, feats, stage.matches,
-                                                                 scene_pairs[scene], out_dir, cfg.reconstruction,
-                                                                 {n: sources[n] for n in names})
+                        updated[scene], _ = triangulate_known_poses(names, cams, poses, feats, stage.matches,
+                                                                    scene_pairs[scene], out_dir, cfg.reconstruction,
+                                                                    {n: sources[n] for n in names})
                 except PramError as e:
                     raise PramError(f"{scene}: {e}") from None
             _write_models(stage, updated)

@@ -197,9 +197,10 @@ def new_image_pairs(old: Sequence[str], new: Sequence[str], poses: dict[str, Pos
 
 def triangulate_new_images(rec: pycolmap.Reconstruction, features_path: Path, matches_path: Path,
                            pairs: Sequence[tuple[str, str]], out_dir: Path, cfg: ReconstructionConfig,
-                           image_paths: dict[str, Path] | None = None) -> pycolmap.Reconstruction:
+                           image_paths: dict[str, Path] | None = None) -> tuple[pycolmap.Reconstruction, dict]:
     """New points of the pairs (verified under the model's poses) triangulated into the model, which
-    keeps its points (extended by the new observations). Written to out_dir."""
+    keeps its points (extended by the new observations). Written to out_dir. Returns the model and the
+    verification summary (as triangulate_known_poses)."""
     cameras, poses = model_cameras_poses(rec)
     with h5py.File(features_path, "r") as ff:
         missing = [n for n in cameras if n not in ff]
