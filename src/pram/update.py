@@ -418,10 +418,13 @@ def add_datasets(work: WorkDir | Path | str, dataset_paths: Sequence[Path | str]
         # features: the old ones (renamed for a map becoming multi-scene), then the new images only
         if plan.rename:
             copy_features(work.features, stage.features, rename=plan.rename)
-            copy_matches(work.matches, stage.matches, rename=plan.rename)
         else:
             shutil.copy2(work.features, stage.features)
-            shutil.copy2(work.matches, stage.matches)
+        if work.matches.is_file():  # an imported COLMAP model has none: only the new pairs then
+            if plan.rename:
+                copy_matches(work.matches, stage.matches, rename=plan.rename)
+            else:
+                shutil.copy2(work.matches, stage.matches)
         extractor = get_extractor(dataclasses.replace(cfg.features, name=info.features))
         sources = {n: ds.image_path(r) for ds in datasets for n, r in zip(plan.names[ds.name], ds.mapping)}
         images = [(n, (lambda d=ds, r=r: d.read_image(r))) for ds in datasets
