@@ -92,6 +92,7 @@ SET_SECTIONS: dict[str, tuple[str, ...]] = {
     "evaluate": ("evaluation",),
     "baseline": ("features", "matcher", "pairs", "reconstruction", "sfm", "baseline", "evaluation"),
     "serve": ("features", "matcher", "localizer", "serve"),
+    "update": ("pairs", "reconstruction", "landmarks"),
 }
 # named options that set a configuration key: (argparse dest, option) -> section.key
 SET_SHORTHANDS: dict[tuple[str, str], str] = {
@@ -309,16 +310,51 @@ def cmd_map(args) -> int:
     return 0
 
 
+def cmd_update(args) -> int:
+    from .update import add_datasets, recover_update, remove_images
+    from .work import WorkDir
+    work = WorkDir(args.work)
+    if bool(args.add) == bool(args.remove):
+        if not args.add and not args.remove and work.update_stage.exists():
+            print(f"interrupted update {recover_update(work)}")
+            return 0
+        raise PramError("give --add DATASET... or --remove LIST (one of them)")
+    if args.into and not args.add:
+        raise PramError("--into goes with --add")
+    cfg = _work_config(work, _overrides(args)) if work.datasets_json.is_file() else None
+    if args.remove:
+        s = remove_images(work, Path(args.remove), cfg)
+        _print_table([("images removed", str(s["images_removed"])), ("3D points removed", f"{s['points_removed']:,}"),
+                      ("3D points triangulated again", f"{s['points_retriangulated']:,}"),
+                      ("landmarks", f"{s['landmarks']} ({len(s['landmarks_retired'])} retired)"),
+                      ("3D points kept", f"{s['points3d_kept']:,}"), ("map revision", str(s["revision"])),
+                      ("files deleted", ", ".join(s["deleted"]) or "none"),
+                      ("time", _fmt_s(s["seconds"]))], title="map update:")
+    else:
+        s = add_datasets(work, args.add, args.into, cfg)
+        _print_table([("images added", str(s["added_images"])), ("scenes", ", ".join(s["scenes"])),
+                      ("pairs matched", str(s["matching"]["matched"])),
+                      ("landmarks", f"{s['landmarks']} ({len(s['landmarks_new'])} new, "
+                                    f"{len(s['landmarks_changed'])} changed)"),
+                      ("3D points kept", f"{s['points3d_kept']:,}"), ("map revision", str(s["revision"]))]
+                     + [(f"time {k}", _fmt_s(v)) for k, v in s["timings_s"].items()], title="map update:")
+        print(f"run `pram train {args.work}` to fine-tune the recognizer for the new landmarks")
+    return 0
+
+
 def cmd_train(args) -> int:
     from .recognition.train import TrainOptions, train_config, train_recognizer
+    from .update import recover_update
     from .work import WorkDir
     work = WorkDir(args.work)
     work.info()  # a WORK folder, before any work
+    recover_update(work)  # an update killed during its renames is finished first
     over = _overrides(args)
     with _engine(args) as engine:
         s = train_recognizer(work, train_config(work.config().updated(over).train, args.max_minutes, args.max_steps),
                              TrainOptions(preset=args.preset, force=args.force, model_overrides=over.get("recognizer"),
-                                          require_resume=args.resume, engine=engine))
+                                          require_resume=args.resume, from_scratch=args.from_scratch,
+                                          engine=engine))
     _print_table([(k, str(v)) for k, v in s.items() if not isinstance(v, (dict, list))], title="training:")
     return 0
 
@@ -642,8 +678,21 @@ def build_parser() -> argparse.ArgumentParser:
                          "an error when there is none (without --resume a matching checkpoint is resumed too, and "
                          "a missing one starts afresh)")
     engine(sp, "training")
+    sp.add_argument("--from-scratch", action="store_true",
+                    help="after `pram update`: train a new recognizer instead of fine-tuning the updated one")
     set_option(sp, "train")
     sp.set_defaults(func=cmd_train)
+
+    sp = sub.add_parser("update", help="add posed images to a map or remove images from it, without a rebuild")
+    sp.add_argument("work")
+    sp.add_argument("--add", nargs="+", default=None, metavar="DATASET",
+                    help="posed datasets whose mapping images join the map (new scenes, or --into SCENE)")
+    sp.add_argument("--into", default=None, metavar="SCENE",
+                    help="with --add: the scene the images join (the same world frame)")
+    sp.add_argument("--remove", default=None, metavar="LIST",
+                    help="a file of reference image names, one a line: they leave every file of WORK")
+    set_option(sp, "update")
+    sp.set_defaults(func=cmd_update)
 
     sp = sub.add_parser("localize", help="localize query images")
     sp.add_argument("work")

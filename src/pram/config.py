@@ -141,6 +141,13 @@ class LandmarkConfig:
     auto_max_landmarks: int = 512
     covisibility_min_points: int = 5  # an image "sees" a landmark with at least this many of its points
     seed: int = 0  # k-means++ initialisation
+    # `pram update --add` (docs/architecture.md, "Updating a map"): a new 3D point within this many times
+    # the scene's BIRCH subcluster radius (birch_threshold_for its labelled points and landmarks) of a
+    # labelled point on the ground plane joins that point's landmark; farther points are new ground,
+    # clustered into new landmarks at the scene's landmark density (points per landmark).
+    update_new_ground_factor: float = 3.0
+    # fewer new-ground points than this form no landmark of their own: they join their nearest landmark
+    update_min_new_ground_points: int = 64
 
 
 @dataclass
@@ -222,6 +229,13 @@ class TrainConfig:
     plateau_max_cuts: int = 2
     checkpoint_every_s: float = 60.0  # recognizer_last.pt for resuming (does not change the weights)
     seed: int = 0
+    # `pram train` after `pram update` fine-tunes the recognizer it kept (docs/architecture.md, "Updating
+    # a map"): a cosine over finetune_steps (max_steps, when given, instead; a plateau may end it
+    # earlier) at finetune_lr_factor x lr; finetune_new_share of the batches' images are the images the
+    # updates added (their augmented views too), the rest the old ones, so that old places stay known.
+    finetune_steps: int = 2_000
+    finetune_lr_factor: float = 0.5
+    finetune_new_share: float = 0.5
 
 
 @dataclass

@@ -1,0 +1,342 @@
+"""Map updates (issue 35): `pram update WORK --remove LIST` leaves no trace of the removed images in any
+file of WORK, `--add DATASET... [--into SCENE]` extends a map with its landmarks kept, `pram train` then
+fine-tunes the kept recognizer, and an update that fails or is killed loses nothing."""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from pram.datasets.layout import load_dataset
+from test_faults import SRC, one_line_error, run_cli
+
+SCENE_ARGS = dict(seed=3, num_mapping=24, num_queries=4, width=320, height=240)
+
+
+def tree_digests(work: Path) -> dict[str, str]:
+    """Every file of WORK (the update stage aside) -> its SHA-256."""
+    return {str(p.relative_to(work)): hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(work.rglob("*"))
+            if p.is_file() and ".update" not in p.relative_to(work).parts}
+
+
+def split_dataset(src: Path, dst: Path, names: list[str]) -> Path:
+    """A copy of dataset src whose mapping images are `names` (the images are links to src's)."""
+    dst.mkdir(parents=True)
+    (dst / "images").mkdir()
+    for p in (src / "images").iterdir():
+        (dst / "images" / p.name).symlink_to(p.resolve())
+    shutil.copytree(src / "gt", dst / "gt")
+    for f in ("queries.txt", "queries_with_intrinsics.txt"):
+        shutil.copy2(src / f, dst / f)
+    (dst / "mapping.txt").write_text("".join(f"{n}\n" for n in names))
+    return dst
+
+
+@pytest.fixture(scope="module")
+def scenes(tmp_path_factory):
+    """One generated room, its mapping images cut in two halves: A (inside the WORK folder, as the
+    demo's scene) and B (the other half, a dataset of its own)."""
+    from pram.demo.scene import generate_scene
+    root = tmp_path_factory.mktemp("update")
+    full = generate_scene(root / "full", **SCENE_ARGS)
+    names = (full / "mapping.txt").read_text().split()
+    work = root / "W"
+    work.mkdir()
+    a = work / "scene"
+    shutil.copytree(full, a)
+    (a / "mapping.txt").write_text("".join(f"{n}\n" for n in names[:12]))
+    b = split_dataset(full, root / "B", names[12:])
+    return root, a, b
+
+
+@pytest.fixture(scope="module")
+def base(scenes):
+    """WORK: half A mapped (SIFT, 4 landmarks), a recognizer trained 120 steps (one augmented view per
+    image), its queries localized (`pram run`). Read-only: copy it to change it."""
+    from pram.config import PramConfig
+    from pram.pipeline import run_pram
+    root, a, _ = scenes
+    cfg = PramConfig().updated({"features": {"name": "sift"}, "landmarks": {"num_landmarks": 4},
+                                "localizer": {"min_inliers": 20},
+                                "train": {"max_steps": 120, "num_augmented": 1, "num_validation_views": 6}})
+    run_pram([a], root / "W", cfg, max_minutes=60, report=True)
+    return root / "W"
+
+
+@pytest.fixture
+def work(base, tmp_path):
+    dst = tmp_path / "W"
+    shutil.copytree(base, dst, symlinks=True)
+    info = json.loads((dst / "datasets.json").read_text())  # the copy's own dataset folder
+    info["datasets"] = [str((dst / "scene").resolve())]
+    (dst / "datasets.json").write_text(json.dumps(info))
+    return dst
+
+
+def mapping_items(ds_root: Path, names: list[str]):
+    ds = load_dataset(ds_root)
+    return [(n, ds.image_path(n), ds.cameras[n]) for n in names]
+
+
+def localized(work: Path, items) -> int:
+    from pram.localization.localizer import Localizer
+    loc = Localizer.from_work(work)
+    return sum(r.success for r in loc.localize_many(items).values())
+
+
+# ---------------------------------------------------------------------------------------------
+# --remove
+
+
+def removed_needles(work: Path, names: list[str]) -> dict[str, bytes]:
+    """What of the removed images a file could hold: their names, keypoints, descriptor rows and
+    columns (as float32 and float16, the features' and the augmented views'), from the WORK before."""
+    out = {}
+    with h5py.File(work / "features.h5", "r") as f, h5py.File(work / "recognizer_views.h5", "r") as v:
+        groups = [(n, f[n]) for n in names] + [(k, v[k]) for k in
+                                                 (f"{t}/{i}/{n}" for t in ("train", "val") for i in range(4)
+                                                  for n in names) if k in v]
+        for key, g in groups:
+            out[key] = key.rpartition("/")[2].encode()
+            d, kp = g["descriptors"][()], g["keypoints"][()]
+            out[f"{key} keypoints"] = kp[:8].astype(np.float32).tobytes()
+            out[f"{key} descriptor row"] = d[0, :32].astype(np.float32).tobytes()
+            for i in (0, d.shape[1] // 2, d.shape[1] - 1):
+                col = np.ascontiguousarray(d[:, i])
+                out[f"{key} descriptor {i}"] = col.astype(np.float32).tobytes()
+                out[f"{key} descriptor {i} f16"] = col.astype(np.float16).tobytes()
+    return out
+
+
+def test_remove_leaves_no_trace_and_localizes(work, capsys):
+    from pram.mapfile import load_map
+    from pram.recognition.model import read_checkpoint
+    names = (work / "scene" / "mapping.txt").read_text().split()
+    removed, left = names[:5], names[5:]
+    needles = removed_needles(work, removed)
+    before = localized(work, mapping_items(work / "scene", left))
+    lst = work.parent / "remove.txt"
+    lst.write_text("\n".join(removed) + "\n")
+    code, out, err = run_cli(capsys, "update", work, "--remove", lst)
+    assert code == 0, err
+    assert "images removed" in out
+    hits = [f"{p.relative_to(work)}: {what}" for p in sorted(work.rglob("*")) if p.is_file() and not p.is_symlink()
+            for what, nd in needles.items() if nd in p.read_bytes()]
+    assert not hits, hits
+    assert not (work / ".update").exists()
+    assert not any((work / "scene" / "images" / n).exists() for n in removed)
+    assert (work / "scene" / "mapping.txt").read_text().split() == left
+    m = load_map(work / "map.h5")
+    assert m.revision == 1 and not set(m.vrf_image_names) & set(removed)
+    stats = json.loads((work / "map_stats.json").read_text())
+    assert stats["revision"] == 1 and stats["reference_images"] == len(left)
+    assert stats["landmark_ids"] == 4 == m.num_landmarks  # labels kept; none given again
+    ck = read_checkpoint(work / "recognizer.pt")
+    assert ck["map_id"] == m.recognizer_key and ck["config"]["num_classes"] == 5
+    # the landmarks left without points are masked, the rest still localizes the images left
+    from pram.localization.localizer import Localizer
+    loc = Localizer.from_work(work)
+    retired = [lab for lab in range(1, 5) if len(m.landmark_points(lab)) == 0]
+    assert list(loc.retired) == retired == stats["landmarks_retired"] and retired  # half the images: one goes
+    from pram.localization.base import LocalizationResult
+    prob = np.full((40, 5), 0.05, np.float32)
+    prob[:, retired[0]] = 0.8  # the recognizer's first choice is a retired landmark: never a candidate
+    loc.rank(prob, res := LocalizationResult(False))
+    assert retired[0] not in res.candidates and res.candidates
+    assert localized(work, mapping_items(work / "scene", left)) >= max(1, before - 2)
+
+
+def test_remove_bad_input_changes_nothing(work, capsys, tmp_path):
+    digest = tree_digests(work)
+    lst = tmp_path / "l.txt"
+    lst.write_text("map_000.png\nnot_an_image.png\n")
+    code, _, err = run_cli(capsys, "update", work, "--remove", lst)
+    one_line_error(code, err, "not_an_image.png", "no reference image")
+    names = (work / "scene" / "mapping.txt").read_text().split()
+    lst.write_text("\n".join(names[:-1]) + "\n")
+    code, _, err = run_cli(capsys, "update", work, "--remove", lst)
+    one_line_error(code, err, "at least 2")
+    code, _, err = run_cli(capsys, "update", work, "--remove", tmp_path / "absent.txt")
+    one_line_error(code, err, "not found")
+    code, _, err = run_cli(capsys, "update", work)
+    one_line_error(code, err, "--add", "--remove")
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    lst.write_text("map_000.png\n")
+    code, _, err = run_cli(capsys, "update", empty, "--remove", lst)
+    one_line_error(code, err, "no finished map")
+    assert tree_digests(work) == digest and not (work / ".update").exists()
+
+
+# ---------------------------------------------------------------------------------------------
+# --add
+
+
+def point_labels(work: Path) -> dict[int, int]:
+    with h5py.File(work / "point_labels.h5", "r") as f:
+        g = f[next(iter(f))]
+        return dict(zip(g["point3D_ids"][()].tolist(), g["labels"][()].tolist()))
+
+
+def test_add_into_scene_keeps_landmarks_then_fine_tunes(work, scenes, capsys):
+    from pram.mapfile import load_map
+    from pram.recognition.model import read_checkpoint
+    from pram.update import add_datasets
+    _, a, b = scenes
+    old_names = (work / "scene" / "mapping.txt").read_text().split()
+    new_names = (b / "mapping.txt").read_text().split()
+    with h5py.File(work / "features.h5", "r") as f:
+        old_desc = {n: f[n]["descriptors"][()] for n in old_names}
+    with h5py.File(work / "matches.h5", "r") as f:
+        old_pairs = set(f)
+    labels_before, m0 = point_labels(work), load_map(work / "map.h5")
+    from pram.service.maps import MapRegistry
+    served = MapRegistry.load([work])
+    old_served = served.get()
+    s = add_datasets(work, [b], into="scene")
+    # `pram serve` picks the updated map up with its reload; a request on the old map still finishes
+    new_served = served.reload(served.default)
+    assert new_served.generation == 2 and new_served.localizer.map.num_landmarks > m0.num_landmarks
+    assert old_served.localizer.map.map_id == m0.map_id
+    assert s["features"]["extracted"] == 12 and s["features"]["skipped"] == 0  # only the new images
+    with h5py.File(work / "features.h5", "r") as f:
+        assert all(np.array_equal(f[n]["descriptors"][()], old_desc[n]) for n in old_names)
+        assert all(n in f for n in new_names)
+    with h5py.File(work / "matches.h5", "r") as f:
+        added = set(f) - old_pairs
+        assert old_pairs <= set(f) and len(added) == s["matching"]["matched"] > 0
+        assert all({f[k].attrs["name0"], f[k].attrs["name1"]} & set(new_names) for k in added)
+    labels_after, m = point_labels(work), load_map(work / "map.h5")
+    kept = {p: lab for p, lab in labels_before.items() if p in labels_after}
+    assert len(kept) > 0.9 * len(labels_before)
+    assert all(labels_after[p] == lab for p, lab in kept.items())  # landmarks keep their labels
+    fresh = {lab for p, lab in labels_after.items() if p not in labels_before}
+    assert s["landmarks_new"] and set(s["landmarks_new"]) <= fresh and min(s["landmarks_new"]) > m0.num_landmarks
+    assert m.revision == 1 and m.num_landmarks == m0.num_landmarks + len(s["landmarks_new"])
+    assert set(new_names) & set(m.vrf_image_names)  # the new ground's landmarks have VRFs among the new images
+    info = json.loads((work / "datasets.json").read_text())
+    assert info["scenes"] == ["scene"] and info["additions"] == [{"dataset": str(b.resolve()), "scene": "scene"}]
+    ck = read_checkpoint(work / "recognizer.pt")
+    assert ck["config"]["num_classes"] == m.num_landmarks + 1 and ck["map_id"] == m.recognizer_key
+    assert ck["pending_update"]["added_images"] == new_names
+    assert (work / "map.h5.prev").is_file() and (work / "recognizer.pt.prev").is_file()
+    # the old places localize as before, with the grown recognizer
+    assert localized(work, mapping_items(a, old_names[::3])) >= 2
+    code, out, err = run_cli(capsys, "train", work, "--max-steps", "20")
+    assert code == 0, err
+    summary = json.loads((work / "training_summary.json").read_text())
+    assert summary["fine_tuned"] and summary["new_classes"] == len(s["landmarks_new"]) and summary["steps"] == 20
+    code, out, err = run_cli(capsys, "train", work, "--max-steps", "20", "--from-scratch", "--force")
+    assert code == 0, err
+    assert not json.loads((work / "training_summary.json").read_text())["fine_tuned"]
+
+
+def test_add_new_scene_makes_a_multi_scene_map(work, scenes, capsys):
+    from pram.demo.scene import generate_scene
+    from pram.mapfile import load_map
+    root = scenes[0]
+    other = root / "room5"
+    if not other.exists():
+        generate_scene(other, seed=5, num_mapping=16, num_queries=1, width=320, height=240)
+    code, out, err = run_cli(capsys, "update", work, "--add", other)
+    assert code == 0, err
+    info = json.loads((work / "datasets.json").read_text())
+    assert info["scenes"] == ["scene", "room5"]
+    assert (work / "sfm" / "scene" / "images.bin").is_file() and (work / "sfm" / "room5" / "images.bin").is_file()
+    assert not (work / "sfm" / "images.bin").exists()
+    with h5py.File(work / "features.h5", "r") as f:
+        assert "scene/map_000.png" in f and "room5/map_000.png" in f and "map_000.png" not in f
+    m = load_map(work / "map.h5")
+    assert m.scene_names == ["scene", "room5"] and all(n.partition("/")[0] in m.scene_names for n in m.vrf_image_names)
+    assert localized(work, [(f"scene/{n}", p, c) for n, p, c in mapping_items(work / "scene", ["map_003.png"])]) == 1
+    code, out, err = run_cli(capsys, "train", work, "--max-steps", "10")
+    assert code == 0, err
+
+
+def test_add_bad_input_changes_nothing(work, scenes, capsys, tmp_path):
+    b = scenes[2]
+    digest = tree_digests(work)
+    code, _, err = run_cli(capsys, "update", work, "--add", b, "--into", "elsewhere")
+    one_line_error(code, err, "--into elsewhere", "no such scene")
+    code, _, err = run_cli(capsys, "update", work, "--add", work / "scene", "--into", "scene")
+    one_line_error(code, err, "already in the map")
+    code, _, err = run_cli(capsys, "update", work, "--add", work / "scene")
+    one_line_error(code, err, "--into scene")
+    unposed = split_dataset(b, tmp_path / "unposed", (b / "mapping.txt").read_text().split())
+    shutil.rmtree(unposed / "gt")
+    code, _, err = run_cli(capsys, "update", work, "--add", unposed, "--into", "scene")
+    one_line_error(code, err, "no poses")
+    code, _, err = run_cli(capsys, "update", work, "--remove", tmp_path / "x.txt", "--add", b)
+    one_line_error(code, err, "one of them")
+    assert tree_digests(work) == digest and not (work / ".update").exists()
+
+
+# ---------------------------------------------------------------------------------------------
+# nothing lost
+
+
+def test_failed_update_changes_nothing(work, scenes, monkeypatch):
+    import pram.landmarks.update as lu
+    from pram.update import add_datasets
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("injected failure")
+
+    digest = tree_digests(work)
+    monkeypatch.setattr(lu, "update_landmark_map", broken)
+    with pytest.raises(RuntimeError, match="injected"):
+        add_datasets(work, [scenes[2]], into="scene")
+    assert tree_digests(work) == digest and not (work / ".update").exists()
+
+
+def test_killed_update_loses_nothing(work, scenes, capsys):
+    """SIGKILL while the update stages its files: WORK is as before and still localizes; the next
+    `pram update` discards the stage."""
+    digest = tree_digests(work)
+    env = {**os.environ, "PYTHONPATH": str(SRC), "OMP_NUM_THREADS": "1"}
+    proc = subprocess.Popen([sys.executable, "-m", "pram", "update", str(work), "--add", str(scenes[2]), "--into",
+                             "scene"], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    stage = work / ".update"
+    deadline = time.time() + 1200  # a busy machine imports slowly
+    while time.time() < deadline and proc.poll() is None and not (stage / "matches.h5").exists():
+        time.sleep(0.05)
+    assert proc.poll() is None, "the update ended before it could be killed"
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert stage.exists() and tree_digests(work) == digest
+    assert localized(work, mapping_items(work / "scene", ["map_003.png"])) == 1
+    code, out, err = run_cli(capsys, "update", work)
+    assert code == 0 and "discarded" in out, err
+    assert not stage.exists() and tree_digests(work) == digest
+
+
+def test_update_killed_during_its_renames_is_finished(work, scenes, monkeypatch):
+    """A failure after the journal (half the renames done): the next update or train finishes it."""
+    import pram.update as up
+    from pram.mapfile import load_map
+    real, calls = up._replace, []
+
+    def flaky(src, dst):
+        calls.append(dst)
+        if len(calls) == 4:
+            raise OSError("injected failure during the renames")
+        real(src, dst)
+
+    monkeypatch.setattr(up, "_replace", flaky)
+    with pytest.raises(OSError, match="injected"):
+        up.add_datasets(work, [scenes[2]], into="scene")
+    monkeypatch.setattr(up, "_replace", real)
+    assert (work / ".update" / "journal.json").is_file()
+    assert up.recover_update(up.WorkDir(work)) == "finished"
+    assert not (work / ".update").exists() and load_map(work / "map.h5").revision == 1
+    assert localized(work, mapping_items(work / "scene", ["map_003.png"])) == 1
