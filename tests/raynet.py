@@ -147,6 +147,9 @@ class RayCluster:
         for attempt in range(START_ATTEMPTS):
             self.tag = secrets.token_hex(3)
             self.temp_dir = Path(f"/tmp/prt{self.tag}")  # short: Ray's socket paths must stay < 108 bytes
+            # token authentication (Ray's default from 2.61, opt-in since 2.52): a token of this cluster's
+            # own, given to every node and driver, as a user gives theirs (README, "Large places on a cluster")
+            self.env = child_env(RAY_AUTH_MODE="token", RAY_AUTH_TOKEN_PATH=str(self.temp_dir / "auth_token"))
             self.namespaces: list[Namespace] = []
             self.nodes: list[Node] = []
             try:
@@ -182,7 +185,7 @@ class RayCluster:
         argv = ["ray", "start", "--block", "--disable-usage-stats", f"--num-cpus={self.cpus}", "--num-gpus=0",
                 f"--node-ip-address={ip}", f"--object-store-memory={self.object_store}", *args]
         proc = subprocess.Popen(ns.cmd(argv), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                                env=child_env(), start_new_session=True)
+                                env=self.env, start_new_session=True)
         node = Node(ns, ip, proc)
         ready = _follow(proc, node.log)
         self.nodes.append(node)
@@ -198,6 +201,8 @@ class RayCluster:
         return node
 
     def _start(self, nodes: int) -> None:
+        self.temp_dir.mkdir(mode=0o700)
+        (self.temp_dir / "auth_token").write_text(secrets.token_hex(32))
         head_ns = self._namespace()
         head_ip = "127.0.0.1"
         workers: list[tuple[Namespace, str]] = []
@@ -229,10 +234,10 @@ class RayCluster:
         return self.head.ns.cmd(argv)
 
     def run(self, argv: list[str], timeout: float = 900, **kw) -> subprocess.CompletedProcess:
-        return subprocess.run(self.cmd(argv), capture_output=True, text=True, env=child_env(), timeout=timeout, **kw)
+        return subprocess.run(self.cmd(argv), capture_output=True, text=True, env=self.env, timeout=timeout, **kw)
 
     def popen(self, argv: list[str], **kw) -> subprocess.Popen:
-        return subprocess.Popen(self.cmd(argv), env=child_env(), **kw)
+        return subprocess.Popen(self.cmd(argv), env=self.env, **kw)
 
     def pram(self, *args, timeout: float = 900) -> subprocess.CompletedProcess:
         """`pram ARGS --engine ray --ray-address ADDRESS` as a driver in the head's namespace."""
