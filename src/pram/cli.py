@@ -97,7 +97,7 @@ SET_SECTIONS: dict[str, tuple[str, ...]] = {
 # named options that set a configuration key: (argparse dest, option) -> section.key
 SET_SHORTHANDS: dict[tuple[str, str], str] = {
     ("features", "--features"): "features.name", ("landmarks", "--landmarks"): "landmarks.num_landmarks",
-    ("descriptors", "--descriptors"): "landmarks.descriptor_encoding",
+    ("descriptors", "--descriptors"): "landmarks.descriptor_encoding", ("mapper", "--mapper"): "sfm.mapper",
     ("max_steps", "--max-steps"): "train.max_steps", ("max_minutes", "--max-minutes"): "train.max_minutes",
     ("host", "--host"): "serve.host", ("port", "--port"): "serve.port", ("workers", "--workers"): "serve.workers",
     ("queue", "--queue"): "serve.queue_size", ("max_upload_mb", "--max-upload-mb"): "serve.max_upload_mb",
@@ -184,6 +184,8 @@ def _config(args, datasets=None):
         over.setdefault("landmarks", {})["num_landmarks"] = v
     if getattr(args, "descriptors", None):
         over.setdefault("landmarks", {})["descriptor_encoding"] = args.descriptors
+    if getattr(args, "mapper", None):
+        over.setdefault("sfm", {})["mapper"] = args.mapper
     cfg = cfg.updated(over) if over else cfg
     sets = _pram_overrides(_overrides(args))  # after the named options (_overrides: the two agree)
     return cfg.updated(sets) if sets else cfg
@@ -297,6 +299,9 @@ def cmd_map(args) -> int:
     from .pipeline import map_prepared
     from .work import WorkDir
     work = WorkDir(args.out)
+    if getattr(args, "mapper", None) is not None:
+        from .mapping.sfm import check_mapper
+        check_mapper(args.mapper)  # before any work (a choices= error would be argparse's two lines)
     datasets, made = checked_datasets(args.datasets, work, force=args.force, sfm=args.sfm,
                                       camera=args.camera, colmap=args.colmap, images=args.images)
     cfg = _config(args, datasets)
@@ -648,6 +653,9 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("datasets", nargs="*", help="DATASET... or one plain IMAGES_DIR (structure from motion)")
     sp.add_argument("--out", required=True)
     sp.add_argument("--sfm", action="store_true", help="map the datasets as if their images had no poses")
+    sp.add_argument("--mapper", default=None, metavar="incremental|global",
+                    help="SfM of images without poses (a plain IMAGES_DIR, --sfm): pycolmap's incremental "
+                         "mapper (the default) or its global one (GLOMAP); sets sfm.mapper")
     sp.add_argument("--camera", default=None, help="one shared camera 'MODEL W H params...' for the mapping images")
     sp.add_argument("--colmap", default=None, metavar="MODEL_DIR", help="import an existing COLMAP / hloc model")
     sp.add_argument("--images", default=None, help="with --colmap: the folder of the model's images")

@@ -91,6 +91,11 @@ class SfmConfig:
     min_registered_share: float = 0.5  # fewer images in the largest model: the images do not overlap
     min_registered_images: int = 3
     refine_known_intrinsics: bool = False  # bundle adjustment keeps given intrinsics fixed
+    # "incremental": pycolmap.incremental_mapping (COLMAP's incremental SfM, one image at a time).
+    # "global": pycolmap.global_mapping (COLMAP's global SfM, the GLOMAP method: rotation averaging,
+    # then all camera positions and points at once, then bundle adjustment), on the same verified pairs.
+    mapper: str = "incremental"  # incremental | global (`pram map --mapper`)
+    global_seed: int = 0  # the global mapper's random seed (-1: from the clock)
 
 
 @dataclass

@@ -25,7 +25,7 @@ from .overlap import overlap_pairs, seed_depths
 from .reconstruction import (
     MatchingStage, match_pairs, model_summary, pairs_from_poses, triangulate_known_poses,
 )
-from .sfm import reconstruct_unposed, sfm_pairs
+from .sfm import check_mapper, reconstruct_unposed, sfm_pairs
 
 logger = logging.getLogger("pram")
 
@@ -65,8 +65,10 @@ def mapping_matcher(cfg: PramConfig, ds: PosedDataset, learned: Matcher | Matchi
 
 def check_mapping_options(cfg: PramConfig) -> None:
     """The posed-mapping options (MatcherConfig.mapping and guided_*, PairsConfig.rule and its overlap
-    keys) are possible values: checked before any work, a one-line PramError otherwise."""
+    keys) and the SfM mapper (SfmConfig.mapper) are possible values: checked before any work, a one-line
+    PramError otherwise."""
     m, p = cfg.matcher, cfg.pairs
+    check_mapper(cfg.sfm.mapper)
     if m.mapping not in MAPPING_MATCHERS:
         raise PramError(f"matcher.mapping must be one of {', '.join(MAPPING_MATCHERS)}, not {m.mapping!r}")
     if p.rule not in PAIR_RULES:
@@ -175,6 +177,10 @@ def build_reference_models(datasets: Sequence[PosedDataset], work: WorkDir, cfg:
     (default: in this process; features.h5 and matches.h5 are written here as results arrive), the
     pairs and the reconstruction here. WORK/sfm is replaced only on success."""
     check_mapping_options(cfg)
+    posed = [ds.name for ds in datasets if ds.has_mapping_poses]
+    if cfg.sfm.mapper != "incremental" and posed:
+        logger.warning("sfm.mapper=%s is for images without poses; %s (known poses) are triangulated "
+                       "(--sfm maps them as if they had none)", cfg.sfm.mapper, ", ".join(posed[:3]))
     work.root.mkdir(parents=True, exist_ok=True)
     engine = local_engine(engine)
     timings: dict[str, float] = {}
@@ -257,7 +263,7 @@ def build_reference_models(datasets: Sequence[PosedDataset], work: WorkDir, cfg:
             if ds.name in pair_stats:
                 s["overlap_pairs"] = pair_stats[ds.name]
             s["matcher"] = matcher_names[ds.name]
-            s["method"] = "triangulation (known poses)" if ds.has_mapping_poses else "incremental SfM"
+            s["method"] = "triangulation (known poses)" if ds.has_mapping_poses else f"{s['mapper']} SfM"
             summaries[ds.name] = s
     timings["reconstruction"] = time.perf_counter() - t0
     for final, path in ((work.features, features_path), (work.matches, matches_path)):

@@ -1,6 +1,7 @@
 """Structure from motion for mapping images without poses: pairs from global retrieval plus sequential
-neighbours, two-view verification, pycolmap's incremental mapper on the project's own features and
-matches. The largest model is kept; the others are reported."""
+neighbours, two-view verification, then pycolmap's incremental mapper or its global one (GLOMAP;
+SfmConfig.mapper, `pram map --mapper`) on the project's own features and matches. The largest model is
+kept; the others are reported."""
 from __future__ import annotations
 
 import logging
@@ -28,6 +29,7 @@ logger = logging.getLogger("pram")
 
 INTRINSICS_GIVEN = "given (--camera / dataset intrinsics), kept fixed"
 INTRINSICS_DEFAULT = "unknown: focal length {f:.0f} px (= {k:g} x max(W, H)), refined by the mapper"
+MAPPERS = ("incremental", "global")  # SfmConfig.mapper
 
 
 # pairs ---------------------------------------------------------------------------------------
@@ -99,6 +101,13 @@ def choose_intrinsics(names: Sequence[str], cameras: dict[str, Camera], features
 
 
 # verification + mapping ----------------------------------------------------------------------
+def check_mapper(mapper: str) -> str:
+    """SfmConfig.mapper (`--mapper`) is one of MAPPERS; a one-line PramError otherwise."""
+    if mapper not in MAPPERS:
+        raise PramError(f"sfm.mapper (--mapper) must be one of {', '.join(MAPPERS)}, not {mapper!r}")
+    return mapper
+
+
 def verify_two_view(cam0: pycolmap.Camera, kp0: np.ndarray, cam1: pycolmap.Camera, kp1: np.ndarray,
                     matches: np.ndarray, max_error_px: float) -> pycolmap.TwoViewGeometry:
     """Essential (calibrated) or fundamental matrix RANSAC on the raw matches (keypoints in OpenCV
@@ -110,13 +119,53 @@ def verify_two_view(cam0: pycolmap.Camera, kp0: np.ndarray, cam1: pycolmap.Camer
         np.ascontiguousarray(matches, np.uint32), opts)
 
 
+def _incremental_models(database: Path, image_root: Path, out: Path, rc: ReconstructionConfig,
+                        refine: bool) -> dict[int, pycolmap.Reconstruction]:
+    opts = _triangulation_options(rc)
+    opts.ba_refine_focal_length = refine
+    opts.ba_refine_extra_params = refine
+    opts.ba_refine_principal_point = False
+    return pycolmap.incremental_mapping(str(database), str(image_root), str(out), opts)
+
+
+def _global_options(rc: ReconstructionConfig, sc: SfmConfig, refine: bool,
+                    focal_px: float) -> pycolmap.GlobalPipelineOptions:
+    """The global mapper's options: the incremental path's match count, triangulation angle, intrinsics
+    refinement and reprojection limit (GLOMAP's is on the normalized image plane: px / focal_px, the
+    focal length before refinement); the rest GLOMAP's defaults."""
+    opts = pycolmap.GlobalPipelineOptions()
+    opts.min_num_matches = rc.min_matches
+    opts.random_seed = sc.global_seed
+    opts.mapper.random_seed = sc.global_seed
+    opts.mapper.min_tri_angle_deg = rc.min_triangulation_angle_deg
+    opts.mapper.max_normalized_reproj_error = rc.max_reprojection_error_px / focal_px
+    ba = opts.mapper.bundle_adjustment
+    ba.refine_focal_length = refine
+    ba.refine_extra_params = refine
+    ba.refine_principal_point = False
+    return opts
+
+
+def _global_models(database: Path, image_root: Path, out: Path, rc: ReconstructionConfig, sc: SfmConfig,
+                   refine: bool, focal_px: float) -> dict[int, pycolmap.Reconstruction]:
+    opts = _global_options(rc, sc, refine, focal_px)
+    out.mkdir(parents=True, exist_ok=True)
+    try:
+        return pycolmap.global_mapping(str(database), str(image_root), str(out), opts)
+    except (RuntimeError, ValueError) as e:
+        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise PramError(f"the global mapper failed: {first}") from None
+
+
 def reconstruct_unposed(names: Sequence[str], cameras: dict[str, Camera], features: dict[str, Features],
                         matches_path: Path, pairs: Sequence[tuple[str, str]], out_dir: Path, cfg: PramConfig,
                         image_paths: dict[str, Path] | None = None) -> tuple[pycolmap.Reconstruction, dict]:
-    """Verify the matches, run the incremental mapper, write the largest model to out_dir.
-    Returns (model, summary: intrinsics used, verified pairs, sizes of the models left out)."""
+    """Verify the matches, run the mapper of SfmConfig.mapper (incremental or global), write the
+    largest model to out_dir. Returns (model, summary: mapper, intrinsics used, verified pairs, sizes of
+    the models left out)."""
     rc: ReconstructionConfig = cfg.reconstruction
     sc: SfmConfig = cfg.sfm
+    mapper = check_mapper(sc.mapper)
     names = list(names)
     cams, intrinsics = choose_intrinsics(names, cameras, features, sc)
     with tempfile.TemporaryDirectory(prefix="pram-sfm-") as tmp:
@@ -149,18 +198,22 @@ def reconstruct_unposed(names: Sequence[str], cameras: dict[str, Camera], featur
         if verified == 0:
             raise PramError(f"the images do not overlap: none of the {len(pairs)} image pairs has "
                             f"{rc.min_matches} geometrically verified matches")
-        opts = _triangulation_options(rc)
         refine = intrinsics != INTRINSICS_GIVEN or sc.refine_known_intrinsics
-        opts.ba_refine_focal_length = refine
-        opts.ba_refine_extra_params = refine
-        opts.ba_refine_principal_point = False
         image_root = _link_images(tmp, image_paths or {})
-        models = pycolmap.incremental_mapping(str(tmp / "database.db"), str(image_root), str(tmp / "sparse"), opts)
+        logger.info("SfM of %d images with the %s mapper (%d verified pairs)", len(names), mapper, verified)
+        if mapper == "global":
+            focal = float(np.median([c.mean_focal_length() for c in cams.values()]))
+            models = _global_models(tmp / "database.db", image_root, tmp / "sparse", rc, sc, refine, focal)
+        else:
+            models = _incremental_models(tmp / "database.db", image_root, tmp / "sparse", rc, refine)
         sizes = sorted((int(r.num_reg_images()) for r in models.values()), reverse=True)
+        if not sizes:
+            raise PramError(f"the images do not overlap enough: the {mapper} mapper made no model "
+                            f"({verified} of {len(pairs)} pairs verified)")
         need = max(sc.min_registered_images, int(np.ceil(sc.min_registered_share * len(names))))
-        if not sizes or sizes[0] < min(need, len(names)):
-            raise PramError(f"the images do not overlap enough: the largest model registers "
-                            f"{sizes[0] if sizes else 0} of {len(names)} images "
+        if sizes[0] < min(need, len(names)):
+            raise PramError(f"the images do not overlap enough: the largest model of the {mapper} mapper "
+                            f"registers {sizes[0]} of {len(names)} images "
                             f"({verified} of {len(pairs)} pairs verified)")
         best = max(models.values(), key=lambda r: r.num_reg_images())
         out_dir.mkdir(parents=True, exist_ok=True)
@@ -169,7 +222,7 @@ def reconstruct_unposed(names: Sequence[str], cameras: dict[str, Camera], featur
     if len(sizes) > 1:
         logger.warning("SfM made %d models; kept the largest (%d images), left out models of %s images",
                        len(sizes), sizes[0], sizes[1:])
-    summary = {"intrinsics": intrinsics, "pairs_verified": verified, "models": len(sizes),
+    summary = {"mapper": mapper, "intrinsics": intrinsics, "pairs_verified": verified, "models": len(sizes),
                "other_models_images": sizes[1:], "unregistered": sorted(set(names) - registered),
                "metric": False}
     if intrinsics != INTRINSICS_GIVEN:
