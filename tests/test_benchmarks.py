@@ -1,5 +1,5 @@
 """benchmarks/compare.py, ablation.py, labelling.py, misses.py, latency.py, descriptors.py and
-mapping_options.py end to end on a tiny generated scene."""
+mapping_options.py end to end on a tiny generated scene; cost_model.py on synthetic scale.json files."""
 from __future__ import annotations
 
 import importlib.util
@@ -338,3 +338,140 @@ def test_mapping_options_bad_input_is_one_line_before_any_work(tiny_scene, tmp_p
     text = str(e.value.code)
     assert text.startswith("mapping_options.py: error: ") and message in text and "\n" not in text
     assert not (tmp_path / "runs").exists()
+
+
+# benchmarks/cost_model.py on synthetic scale.json files -------------------------------------------
+def _cost_row(n: int, engine: dict | None = None, features_per_image: float = 0.5, recon=(2e-3, 1.5),
+              step_s: float = 0.1, steps: int = 1000) -> dict:
+    """A row of benchmarks/scale.py as size_row writes it (only what the cost model reads, and a bit more):
+    parallel stages linear in N, reconstruction a * N^b, the other serial stages small power laws."""
+    pairs = 10 * n
+    stages = {"features": features_per_image * n, "pairs": 1e-3 * n ** 1.2, "matching": 0.02 * pairs,
+              "reconstruction": recon[0] * n ** recon[1], "landmarks": 0.01 * n ** 1.1}
+    return {"mapping_images": n, "map_seconds": sum(stages.values()) + 5.0, "map_seconds_per_stage": stages,
+            "map_counts": {"pairs": pairs}, "seconds_per_pair": 0.02, "train_steps": steps,
+            "train_minutes": steps * step_s / 60, "train_data_seconds": 0.05 * n, "ms_per_query": 120.0,
+            "engine": engine or {"engine": "local"}, "phase_wall_seconds": {"map": 1.0}}
+
+
+def _cost_file(path, rows, machine="x86_64, 2 cores, Python 3.11.7, no GPU", engine=None) -> str:
+    path.write_text(json.dumps({"command": "python benchmarks/scale.py", "machine": machine,
+                                "engine": engine or {"name": "local"}, "sizes": rows}))
+    return str(path)
+
+
+def test_cost_model_fits_the_serial_growth_and_its_serial_share_grows_with_machines(tmp_path, capsys):
+    cost = _script("cost_model")
+    local = _cost_file(tmp_path / "scale.json", [_cost_row(n) for n in (100, 400, 1600)])
+    out = tmp_path / "cost.json"
+    cost.main(["--local", local, "--sizes", "2000,6697", "--machines", "1,4,16", "--json", str(out)])
+    r = json.loads(out.read_text())
+    rec = r["serial_fits"]["reconstruction"]
+    assert rec["b"] == pytest.approx(1.5, abs=1e-9) and rec["a"] == pytest.approx(2e-3, rel=1e-9)
+    assert rec["sizes"] == [100, 400, 1600]
+    assert r["serial_fits"]["other"]["b"] == pytest.approx(0.0, abs=1e-9)  # 5 s at every size
+    assert r["per_unit"] == pytest.approx({"extraction_seconds_per_image": 0.5, "pairs_per_image": 10.0,
+                                           "matching_seconds_per_pair": 0.02})
+    assert r["train_step_fit"]["b"] == pytest.approx(0.0, abs=1e-9) and r["train_steps"] == 1000
+    assert r["ray_overhead"] is None and not r["ddp_overhead_measured"]
+    preds = {(p["mapping_images"], p["machines"]): p for p in r["predictions"]}
+    assert len(preds) == 6
+    n = 6697
+    serial = 1e-3 * n ** 1.2 + 2e-3 * n ** 1.5 + 0.01 * n ** 1.1 + 5.0
+    parallel = 0.5 * n + 10 * n * 0.02
+    for k in (1, 4, 16):
+        p = preds[(n, k)]
+        assert p["map_hours"] == pytest.approx((serial + parallel / k) / 3600, rel=1e-6)
+        assert p["train_hours"] == pytest.approx((0.05 * n + 1000 * 0.1 / k) / 3600, rel=1e-6)
+        assert p["total_hours"] == pytest.approx(p["map_hours"] + p["train_hours"])
+        assert p["ms_per_query"] == pytest.approx(120.0) and p["queries_per_second"] == pytest.approx(k * 1000 / 120)
+    for size in (2000, n):  # Amdahl: the serial share grows with K
+        shares = [preds[(size, k)]["serial_share"] for k in (1, 4, 16)]
+        assert shares == sorted(shares) and shares[0] < shares[-1] < 1
+    printed = capsys.readouterr().out
+    assert "| 6,697 | 16 |" in printed and "assumed (no --ray row)" in printed
+    assert "least squares in log-log" in printed and "| mapping images | machines |" in out.with_suffix(".md").read_text()
+    # one size: b = 1, and the table says so
+    one = _cost_file(tmp_path / "one.json", [_cost_row(400)])
+    cost.main(["--local", one, "--json", str(out)])
+    r = json.loads(out.read_text())
+    assert r["serial_fits"]["reconstruction"]["b"] == 1.0 and "b = 1 assumed" in capsys.readouterr().out
+    assert r["predictions"][0]["measured_local_map_hours"] == pytest.approx(_cost_row(400)["map_seconds"] / 3600)
+
+
+def test_cost_model_applies_the_ray_overhead_to_the_parallel_stages(tmp_path, capsys):
+    cost = _script("cost_model")
+    local = _cost_file(tmp_path / "scale.json", [_cost_row(n) for n in (100, 400)])
+    ray_engine = {"engine": "ray", "nodes": 1, "cpus": 2.0, "workers": 2}
+    # features 20 % slower on Ray, matching as local, reconstruction 50 % slower (serial: not applied);
+    # training on 2 DDP workers 30 % slower per step
+    ray_row = _cost_row(400, ray_engine, features_per_image=0.6, recon=(3e-3, 1.5), step_s=0.13, steps=500)
+    ray = _cost_file(tmp_path / "scale-ray.json", [ray_row], engine={"name": "ray", "address": None, "workers": 2})
+    out = tmp_path / "cost.json"
+    cost.main(["--local", local, "--ray", ray, "--sizes", "1000", "--machines", "1,8", "--json", str(out)])
+    r = json.loads(out.read_text())
+    o = r["ray_overhead"]
+    assert o["size"] == 400 and o["train_workers"] == 2
+    assert o["stages"]["features"] == pytest.approx(0.2) and o["stages"]["matching"] == pytest.approx(0.0)
+    assert o["stages"]["reconstruction"] == pytest.approx(0.5)
+    assert r["overhead_applied"] == pytest.approx({"features": 0.2, "matching": 0.0})
+    assert r["ddp_overhead_measured"] and r["ddp_overhead"] == pytest.approx(0.3)
+    n = 1000
+    serial = 1e-3 * n ** 1.2 + 2e-3 * n ** 1.5 + 0.01 * n ** 1.1 + 5.0
+    for p in r["predictions"]:
+        k = p["machines"]
+        assert p["map_hours"] == pytest.approx((serial + (1.2 * 0.5 * n + 10 * n * 0.02) / k) / 3600, rel=1e-6)
+        assert p["train_hours"] == pytest.approx((0.05 * n + 1000 * 0.1 * 1.3 / k) / 3600, rel=1e-6)
+    printed = capsys.readouterr().out
+    assert "+20.0 %" in printed and "2 DDP workers" in printed
+    # a Ray run with one training worker: the DDP overhead stays assumed
+    one = _cost_file(tmp_path / "ray1.json", [ray_row], engine={"name": "ray", "address": None, "workers": None})
+    cost.main(["--local", local, "--ray", one, "--json", str(out)])
+    r = json.loads(out.read_text())
+    assert not r["ddp_overhead_measured"] and r["ddp_overhead"] == 0.0
+    assert r["overhead_applied"]["features"] == pytest.approx(0.2)
+
+
+@pytest.mark.parametrize("case, message", [
+    ("missing", "--local {d}/nope.json: no such file"),
+    ("no_sizes", "has no `sizes`"),
+    ("not_json", "not JSON"),
+    ("no_rows", "`sizes` has no row"),
+    ("bad_row", "a row without 'train_steps'"),
+    ("ray_engine_local", "size 400 was mapped on the local engine, not ray"),
+    ("ray_other_size", "no size of it is measured locally"),
+    ("ray_other_cpus", "ran on 4 CPUs, the local rows on 2 cores"),
+    ("machines", "--machines takes numbers >= 1"),
+])
+def test_cost_model_bad_input_is_one_line(tmp_path, case, message):
+    cost = _script("cost_model")
+    local = _cost_file(tmp_path / "scale.json", [_cost_row(100), _cost_row(400)])
+    ray_row = _cost_row(400, {"engine": "ray", "cpus": 2.0})
+    argv = ["--local", local]
+    if case == "missing":
+        argv = ["--local", str(tmp_path / "nope.json")]
+    elif case == "no_sizes":
+        (tmp_path / "x.json").write_text(json.dumps({"command": "x", "rows": []}))
+        argv = ["--local", str(tmp_path / "x.json")]
+    elif case == "not_json":
+        (tmp_path / "x.json").write_text("{ not json")
+        argv = ["--local", str(tmp_path / "x.json")]
+    elif case == "no_rows":
+        argv = ["--local", _cost_file(tmp_path / "x.json", [])]
+    elif case == "bad_row":
+        row = _cost_row(100)
+        del row["train_steps"]
+        argv = ["--local", _cost_file(tmp_path / "x.json", [row])]
+    elif case == "ray_engine_local":
+        argv += ["--ray", _cost_file(tmp_path / "r.json", [_cost_row(400)])]
+    elif case == "ray_other_size":
+        argv += ["--ray", _cost_file(tmp_path / "r.json", [_cost_row(800, {"engine": "ray", "cpus": 2.0})])]
+    elif case == "ray_other_cpus":
+        argv += ["--ray", _cost_file(tmp_path / "r.json", [{**ray_row, "engine": {"engine": "ray", "cpus": 4.0}}])]
+    elif case == "machines":
+        argv += ["--machines", "0,2"]
+    with pytest.raises(SystemExit) as e:
+        cost.main([*argv, "--json", str(tmp_path / "out.json")])
+    text = str(e.value.code)
+    assert text.startswith("cost_model.py: error: ") and message.format(d=tmp_path) in text and "\n" not in text
+    assert not (tmp_path / "out.json").exists()
