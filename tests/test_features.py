@@ -6,7 +6,7 @@ import pytest
 from pram import PramError
 from pram.config import FeatureConfig, MatcherConfig
 from pram.features import get_extractor, get_matcher
-from pram.features.base import Features
+from pram.features.base import Features, float_tensor
 from pram.features.io import extract_images, list_feature_names, read_features
 
 
@@ -151,3 +151,19 @@ def test_xfeat_cpu_local_maxima_match_the_package_nms():
     theirs = ex.extract(image)
     assert np.array_equal(ours.keypoints, theirs.keypoints)
     assert np.array_equal(ours.descriptors, theirs.descriptors)
+
+
+def test_read_only_descriptors_match_without_a_warning(recwarn):
+    """Features fetched from Ray's object store are read-only arrays: the matchers copy them instead of
+    sharing memory torch may not write (a UserWarning per worker otherwise)."""
+    rng = np.random.default_rng(0)
+    d = rng.standard_normal((50, 128)).astype(np.float32)
+    kp = rng.uniform(0, 300, (50, 2)).astype(np.float32)
+    for a in (d, kp):
+        a.flags.writeable = False
+    t = float_tensor(d, "cpu")
+    assert t.dtype.is_floating_point and np.array_equal(t.numpy(), d)
+    f = Features(kp, np.ones(50, np.float32), d, (320, 240))
+    m = get_matcher("sift", MatcherConfig()).match(f, f)
+    assert len(m) > 40
+    assert not [w for w in recwarn if "not writable" in str(w.message)]

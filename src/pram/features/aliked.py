@@ -5,7 +5,8 @@ import numpy as np
 import torch
 
 from .base import (
-    Extractor, Features, Matcher, Matches, default_device, empty_matches, inside_image, resize_for_extraction,
+    Extractor, Features, Matcher, Matches, default_device, empty_matches, float_tensor, inside_image,
+    resize_for_extraction,
 )
 
 
@@ -60,7 +61,7 @@ class LightGlueMatcher(Matcher):
 
         def pack(f: Features) -> dict:
             return {"keypoints": torch.from_numpy(inside_image(f)).float()[None].to(d),
-                    "descriptors": torch.from_numpy(f.descriptors).float()[None].to(d),
+                    "descriptors": float_tensor(f.descriptors, d)[None],
                     "image_size": torch.tensor(f.image_size, dtype=torch.float32)[None].to(d)}
 
         out = self.model({"image0": pack(f0), "image1": pack(f1)})

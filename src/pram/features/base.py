@@ -89,6 +89,14 @@ def inside_image(f: Features) -> np.ndarray:
     return np.clip(f.keypoints, 0, [w - 1, h - 1]).astype(np.float32)
 
 
+def float_tensor(a: np.ndarray, device: torch.device | str) -> torch.Tensor:
+    """a as a float32 tensor on device; a read-only array (features fetched from Ray's object store) is
+    copied, since torch cannot share memory it may not write."""
+    if not a.flags.writeable:
+        a = np.array(a)
+    return torch.from_numpy(a).float().to(device)
+
+
 def empty_features(dim: int, image_size: tuple[int, int]) -> Features:
     return Features(np.zeros((0, 2), np.float32), np.zeros(0, np.float32), np.zeros((0, dim), np.float32),
                     image_size)

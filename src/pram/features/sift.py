@@ -5,7 +5,9 @@ import cv2
 import numpy as np
 import torch
 
-from .base import Extractor, Features, Matcher, Matches, default_device, empty_matches, resize_for_extraction
+from .base import (
+    Extractor, Features, Matcher, Matches, default_device, empty_matches, float_tensor, resize_for_extraction,
+)
 
 
 class SiftExtractor(Extractor):
@@ -76,7 +78,7 @@ class NearestNeighborMatcher(Matcher):
     def match(self, f0: Features, f1: Features) -> Matches:
         if len(f0) == 0 or len(f1) == 0:
             return empty_matches()
-        d0 = torch.nn.functional.normalize(torch.from_numpy(f0.descriptors).float().to(self.device), dim=1)
-        d1 = torch.nn.functional.normalize(torch.from_numpy(f1.descriptors).float().to(self.device), dim=1)
+        d0 = torch.nn.functional.normalize(float_tensor(f0.descriptors, self.device), dim=1)
+        d1 = torch.nn.functional.normalize(float_tensor(f1.descriptors, self.device), dim=1)
         idx, scores = mutual_nn(d0, d1, self.ratio, self.mutual)
         return Matches(idx, scores)

@@ -9,7 +9,8 @@ import numpy as np
 import torch
 
 from .base import (
-    Extractor, Features, Matcher, Matches, default_device, empty_matches, inside_image, resize_for_extraction,
+    Extractor, Features, Matcher, Matches, default_device, empty_matches, float_tensor, inside_image,
+    resize_for_extraction,
 )
 
 
@@ -89,8 +90,8 @@ class LighterGlueMatcher(Matcher):
         data = {
             "keypoints0": torch.from_numpy(inside_image(f0)).float()[None].to(d),
             "keypoints1": torch.from_numpy(inside_image(f1)).float()[None].to(d),
-            "descriptors0": torch.from_numpy(f0.descriptors).float()[None].to(d),
-            "descriptors1": torch.from_numpy(f1.descriptors).float()[None].to(d),
+            "descriptors0": float_tensor(f0.descriptors, d)[None],
+            "descriptors1": float_tensor(f1.descriptors, d)[None],
             "image_size0": torch.tensor(f0.image_size, dtype=torch.float32)[None].to(d),
             "image_size1": torch.tensor(f1.image_size, dtype=torch.float32)[None].to(d),
         }
