@@ -38,6 +38,20 @@ def one_line_errors(script: str, interrupted: str) -> Iterator[None]:
         sys.exit(f"{script}: interrupted ({interrupted})")
 
 
+def comma_separated_ints(text: str, flag: str, what: str = "numbers") -> list[int]:
+    """The distinct numbers of 'a,b,c', sorted; BenchError if one is not a number, none is given or one
+    is < 1."""
+    try:
+        values = sorted({int(s) for s in text.split(",") if s.strip()})
+    except ValueError:
+        raise BenchError(f"{flag} takes comma-separated {what}, not {text!r}") from None
+    if not values:
+        raise BenchError(f"{flag} names no number")
+    if values[0] < 1:
+        raise BenchError(f"{flag} takes numbers >= 1, not {text!r}")
+    return values
+
+
 def machine() -> str:
     """'x86_64, 2 cores, Python 3.11.2, no GPU' ('CUDA' when torch sees a GPU)."""
     try:

@@ -41,7 +41,7 @@ from typing import NamedTuple
 ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT / "benchmarks") not in sys.path:  # benchmarks/_common.py, also when the tests load this file
     sys.path.insert(0, str(ROOT / "benchmarks"))
-from _common import BenchError, one_line_errors, write_results  # noqa: E402
+from _common import BenchError, comma_separated_ints, one_line_errors, write_results  # noqa: E402
 
 STAGES = ("features", "pairs", "matching", "reconstruction", "landmarks")
 PARALLEL = ("features", "matching")
@@ -116,16 +116,6 @@ def machine_cores(record: dict) -> int | None:
     """The core count of the machine line write_results records ('x86_64, 2 cores, ...')."""
     m = re.search(r"(\d+) cores", str(record.get("machine", "")))
     return int(m.group(1)) if m else None
-
-
-def positive_ints(text: str, flag: str) -> list[int]:
-    try:
-        values = sorted({int(s) for s in text.split(",") if s.strip()})
-    except ValueError:
-        raise BenchError(f"{flag} takes comma-separated numbers, not {text!r}") from None
-    if not values or values[0] < 1:
-        raise BenchError(f"{flag} takes numbers >= 1, not {text!r}")
-    return values
 
 
 # the model -----------------------------------------------------------------------------------
@@ -264,9 +254,9 @@ def main(argv: list[str] | None = None) -> None:
     argv = sys.argv[1:] if argv is None else argv
     args = parse_args(argv)
     with one_line_errors("cost_model.py", "nothing written"):
-        machines = positive_ints(args.machines, "--machines")
+        machines = comma_separated_ints(args.machines, "--machines")
         local_record, local = load_rows(args.local, "--local", "local")
-        sizes = positive_ints(args.sizes, "--sizes") if args.sizes else [r["n"] for r in local]
+        sizes = comma_separated_ints(args.sizes, "--sizes") if args.sizes else [r["n"] for r in local]
         cores = machine_cores(local_record)
         overhead = None
         if args.ray:

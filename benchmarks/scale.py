@@ -42,7 +42,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT / "benchmarks") not in sys.path:  # benchmarks/_common.py, also when the tests load this file
     sys.path.insert(0, str(ROOT / "benchmarks"))
-from _common import BenchError, child_main, one_line_errors, run_child, write_results  # noqa: E402
+from _common import (  # noqa: E402
+    BenchError, child_main, comma_separated_ints, one_line_errors, run_child, write_results,
+)
 
 PHASES = ("dataset", "map", "train", "localize", "hm")
 STAGES = ("features", "pairs", "matching", "reconstruction", "landmarks")
@@ -275,12 +277,7 @@ def check(args: argparse.Namespace) -> tuple[list[int], dict[int, dict]]:
     from pram import PramError
     from pram.demo.common import TEXELS_PER_METRE
     from pram.demo.building_dataset import check_size, dataset_settings
-    try:
-        sizes = sorted({int(s) for s in args.sizes.split(",") if s.strip()})
-    except ValueError:
-        raise BenchError(f"--sizes takes comma-separated numbers of mapping images, not {args.sizes!r}") from None
-    if not sizes:
-        raise BenchError("--sizes names no size")
+    sizes = comma_separated_ints(args.sizes, "--sizes", "numbers of mapping images")
     from pram.config import parse_overrides
     try:
         parse_overrides(args.set)

@@ -178,6 +178,17 @@ class Pose:
         return cls(m[:, :3].copy(), m[:, 3].copy())
 
 
+def model_cameras_poses(rec) -> tuple[dict[str, Camera], dict[str, Pose]]:
+    """Camera and world->camera pose of every registered image of a pycolmap Reconstruction, by name,
+    in the model's image id order."""
+    cams, poses = {}, {}
+    for image_id in sorted(rec.reg_image_ids()):
+        im = rec.images[image_id]
+        cams[im.name] = Camera.from_pycolmap(rec.cameras[im.camera_id])
+        poses[im.name] = Pose.from_rigid3d(im.cam_from_world())
+    return cams, poses
+
+
 def parse_camera(text: str) -> Camera:
     """A camera from "MODEL W H PARAMS..." (a queries_with_intrinsics line without its name)."""
     parts = str(text).split()

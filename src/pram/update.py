@@ -388,8 +388,9 @@ def add_datasets(work: WorkDir | Path | str, dataset_paths: Sequence[Path | str]
     from .features import get_extractor, get_matcher
     from .features.io import extract_images, read_features
     from .mapping.reconstruction import match_pairs, pairs_from_poses, triangulate_known_poses
-    from .mapping.update import (add_posed_images, copy_features, copy_matches, model_cameras_poses,
-                                 new_image_pairs, renamed_model, triangulate_new_images)
+    from .geometry import model_cameras_poses
+    from .mapping.update import (add_posed_images, copy_features, copy_matches, new_image_pairs, renamed_model,
+                                 triangulate_new_images)
     from .validation import validate_datasets
     work = WorkDir.of(work)
     recover_update(work)

@@ -14,7 +14,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from .. import PramError
-from ..geometry import Camera, Pose, parse_camera
+from ..geometry import Camera, Pose, model_cameras_poses, parse_camera
 from ..io_utils import atomic_dir
 from ..work import WorkDir
 from .layout import (
@@ -102,12 +102,7 @@ def read_colmap_model(model_dir: Path | str) -> tuple[dict[str, Camera], dict[st
     except Exception as e:  # noqa: BLE001 - pycolmap raises plain RuntimeErrors for damaged files
         raise PramError(f"cannot read the COLMAP model in {d} ({type(e).__name__}: {str(e).splitlines()[0][:120]})") \
             from None
-    cameras: dict[str, Camera] = {}
-    poses: dict[str, Pose] = {}
-    for image_id in sorted(rec.reg_image_ids()):  # the model's order, so pairs and matches are the same
-        img = rec.images[image_id]
-        cameras[img.name] = Camera.from_pycolmap(rec.cameras[img.camera_id])
-        poses[img.name] = Pose.from_rigid3d(img.cam_from_world())
+    cameras, poses = model_cameras_poses(rec)  # the model's order, so pairs and matches are the same
     if len(poses) < 2:
         raise PramError(f"the COLMAP model in {d} has {len(poses)} registered image(s); at least 2 are needed")
     return cameras, poses

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import PramError
-from ..geometry import Pose, rotation_angle_deg
+from ..geometry import Pose, model_cameras_poses, rotation_angle_deg
 from ..posefile import read_poses
 from ..work import WorkDir
 from .metrics import load_gt_poses, pose_errors, pose_metrics, read_query_list
@@ -92,9 +92,7 @@ def work_camera_poses(work: WorkDir) -> dict[str, Pose]:
     """Image name -> pose of every registered image of WORK's reference model(s)."""
     out = {}
     for rec in work.load_scene_models().values():
-        for image_id in rec.reg_image_ids():
-            img = rec.images[image_id]
-            out[img.name] = Pose.from_rigid3d(img.cam_from_world())
+        out.update(model_cameras_poses(rec)[1])
     if not out:
         raise PramError(f"no registered images in the reference model of {work.root}")
     return out

@@ -24,7 +24,7 @@ from .. import PramError
 from ..config import PairsConfig, ReconstructionConfig
 from ..features.base import Features
 from ..features.io import copy_groups, list_feature_names, read_features_group
-from ..geometry import Camera, Pose
+from ..geometry import Camera, Pose, model_cameras_poses
 from .reconstruction import _link_images, pair_key, pairs_from_poses, triangulate_into
 
 logger = logging.getLogger("pram")
@@ -38,16 +38,6 @@ def _same(name: str) -> str:
 
 # ---------------------------------------------------------------------------------------------
 # the models
-
-
-def model_cameras_poses(rec: pycolmap.Reconstruction) -> tuple[dict[str, Camera], dict[str, Pose]]:
-    """Camera and world->camera pose of every registered image of a model, by name."""
-    cams, poses = {}, {}
-    for iid in rec.reg_image_ids():
-        im = rec.image(iid)
-        cams[im.name] = Camera.from_pycolmap(rec.camera(im.camera_id))
-        poses[im.name] = Pose.from_rigid3d(im.cam_from_world())
-    return cams, poses
 
 
 def _copy_image(src: pycolmap.Reconstruction, out: pycolmap.Reconstruction, im: pycolmap.Image, name: str) -> None:
