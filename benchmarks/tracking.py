@@ -252,7 +252,7 @@ def seed_means(summaries: list[tuple[str, dict]], seeds: list[int]) -> list[tupl
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--work7", default=None, help="WORK of 7scenes-redkitchen-a (e.g. /work/fixtures/w7)")
+    ap.add_argument("--work7", default=None, help="WORK of 7scenes-redkitchen-a (e.g. runs/fixtures/w7)")
     ap.add_argument("--data7", default=str(ROOT.parent / "shared" / "data" / "7scenes-redkitchen-a"))
     ap.add_argument("--demo", default=None, help="WORK of `pram demo` (its scene in DEMO/scene)")
     ap.add_argument("--demo-frames", type=int, default=60)

@@ -7,8 +7,8 @@ ray`) runs under `ip netns exec NS`: `RayCluster` starts `ray start --head --blo
 with only loopback, or (veth=True) the head and each worker in a namespace of its own, joined by a veth
 pair with addresses the test gives them, so that what crosses between nodes goes through a network
 interface. `close` ends the processes it started by their ids, then any process still in its namespaces
-(only this cluster's run there), and deletes the namespaces. Nothing here ever runs `ray stop` or kills
-by name. Ports: the head's GCS port is HEAD_PORT (outside 10002-19999, Ray's worker port range); the
+(only this cluster's run there), and deletes the namespaces: every process is ended by its own process id, never
+by its name. Ports: the head's GCS port is HEAD_PORT (outside 10002-19999, Ray's worker port range); the
 others are Ray's choice inside the namespaces.
 """
 from __future__ import annotations
