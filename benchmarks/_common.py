@@ -141,3 +141,36 @@ def run_child(script: str | Path, kind: str, args: list[str], result: Path, log:
     r["wall_seconds"] = time.perf_counter() - t0
     r["rusage_maxrss_mb"] = usage.ru_maxrss / 1024
     return r
+
+
+def frame_number(name: str) -> int | None:
+    """The last number in an image's file name (frame-000123.color.jpg: 123), None without one."""
+    import re
+    digits = re.findall(r"\d+", Path(name).name)
+    return int(digits[-1]) if digits else None
+
+
+def query_block_frames(ds, block: int) -> list[str]:
+    """Every frame with a GT pose and camera of the dataset's query blocks (frame number // block equal
+    to a listed query's), mapping images left out, in frame order: the queries of `--query-blocks`."""
+    blocks = {frame_number(q) // block for q in ds.queries if frame_number(q) is not None}
+    mapping = set(ds.mapping)
+    return sorted((n for n in ds.poses if n not in mapping and n in ds.cameras
+                   and frame_number(n) is not None and frame_number(n) // block in blocks),
+                  key=lambda n: (frame_number(n), n))
+
+
+def query_block_datasets(datasets, block: int, work: Path | None = None):
+    """The datasets with every frame of their query blocks as queries (query_block_frames); with `work`
+    the list is written to WORK/query_blocks.txt (prefixed names) and WORK/query_blocks_with_intrinsics.txt."""
+    import dataclasses
+    out, lines, lines_k = [], [], []
+    for ds in datasets:
+        frames = query_block_frames(ds, block)
+        out.append(dataclasses.replace(ds, queries=frames))
+        lines += [ds.prefix + n for n in frames]
+        lines_k += [f"{ds.prefix}{n} {ds.cameras[n].line()}" for n in frames]
+    if work is not None:
+        (work / "query_blocks.txt").write_text("\n".join(lines) + "\n")
+        (work / "query_blocks_with_intrinsics.txt").write_text("\n".join(lines_k) + "\n")
+    return out

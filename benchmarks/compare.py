@@ -32,7 +32,7 @@ ROOT = Path(__file__).resolve().parents[1]
 SHARED = ROOT.parent / "shared" / "data"
 if str(ROOT / "benchmarks") not in sys.path:  # benchmarks/_common.py, also when the tests load this file
     sys.path.insert(0, str(ROOT / "benchmarks"))
-from _common import machine  # noqa: E402
+from _common import machine, query_block_datasets  # noqa: E402
 
 
 def default_groups() -> list[list[Path]]:
@@ -65,31 +65,6 @@ def relocalize_pram(datasets, work: Path) -> dict:
                     previous.get("training_s", 60 * train["train_minutes"]))
     metrics["reused_map_and_recognizer"] = True
     return metrics
-
-
-def frame_number(name: str) -> int | None:
-    import re
-    digits = re.findall(r"\d+", Path(name).name)
-    return int(digits[-1]) if digits else None
-
-
-def query_block_datasets(datasets, block: int, work: Path):
-    """The datasets with every GT frame of their query blocks as queries (see --query-blocks); the list is
-    written to WORK/query_blocks.txt (prefixed names) and WORK/query_blocks_with_intrinsics.txt."""
-    import dataclasses
-    out, lines, lines_k = [], [], []
-    for ds in datasets:
-        blocks = {frame_number(q) // block for q in ds.queries if frame_number(q) is not None}
-        mapping = set(ds.mapping)
-        frames = sorted((n for n in ds.poses if n not in mapping and n in ds.cameras
-                         and frame_number(n) is not None and frame_number(n) // block in blocks),
-                        key=lambda n: (frame_number(n), n))
-        out.append(dataclasses.replace(ds, queries=frames))
-        lines += [ds.prefix + n for n in frames]
-        lines_k += [f"{ds.prefix}{n} {ds.cameras[n].line()}" for n in frames]
-    (work / "query_blocks.txt").write_text("\n".join(lines) + "\n")
-    (work / "query_blocks_with_intrinsics.txt").write_text("\n".join(lines_k) + "\n")
-    return out
 
 
 def run_query_blocks(group: list[Path], work: Path, block: int, hm: bool = True) -> dict:

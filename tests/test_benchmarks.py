@@ -178,8 +178,12 @@ def test_latency_times_every_stage_against_the_floor(tiny_scene, tiny_work, tmp_
     latency = _script("latency")
     out, js = tmp_path / "lat.md", tmp_path / "lat.json"
     latency.main([str(tiny_work), str(tiny_scene), "--max-queries", "2", "--threads", "1", "--out", str(out),
-                  "--json", str(js)])
-    (r,) = json.loads(js.read_text())
+                  "--json", str(js), "--variant", "one-pass:localizer.refine_passes=1;localizer.match_nn_first=true"])
+    r, v = json.loads(js.read_text())
+    assert r["variant"] == "as built" and r["sets"] == [] and v["variant"] == "one-pass"
+    assert v["sets"] == ["localizer.refine_passes=1", "localizer.match_nn_first=true"]
+    assert set(v["refine_passes_histogram"]) <= {"0", "1"}  # one pass at most (0: not refined)
+    assert v["p90_total_ms"] >= v["median_ms"]["total"] > 0
     assert r["queries"] == 2 and len(r["per_query"]) == 2  # the warm-up query is not counted
     assert r["torch_threads"] == 1 and r["peak_rss_mb"] >= r["rss_after_load_mb"] > 0
     med = r["median_ms"]
@@ -190,10 +194,15 @@ def test_latency_times_every_stage_against_the_floor(tiny_scene, tiny_work, tmp_
     assert abs(r["ratio_total_floor"] - med["total"] / med["floor"]) < 1e-9
     text = out.read_text()
     assert "Latency per stage" in text and "| scene | " in text and "python benchmarks/latency.py" in text
-    row = [ln for ln in text.splitlines() if ln.startswith("| scene")][0]
+    row = [ln for ln in text.splitlines() if ln.startswith("| scene") and "| as built |" in ln][0]
     assert f"{r['ratio_total_floor']:.2f}x" in row
+    vrow = [ln for ln in text.splitlines() if "| one-pass |" in ln][0]
+    assert f"{v['ratio_total_floor']:.2f}x" in vrow and ("NN " in vrow) == (v["localized"] > 0)
     with pytest.raises(SystemExit):
         latency.main([str(tiny_work)])  # not a pair
+    for bad in ("no-colon", "x:localizer.no_such_key=1", "x:"):
+        with pytest.raises(SystemExit, match="--variant"):
+            latency.main([str(tiny_work), str(tiny_scene), "--variant", bad])
 
 
 def test_descriptor_encodings_share_the_recognizer_and_shrink_the_map(tiny_scene, tiny_work, tmp_path):

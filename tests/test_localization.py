@@ -619,3 +619,49 @@ def test_pooled_pose_adds_the_matches_of_covisible_landmarks(scene):
     alone = make_localizer(m, feats, prob, refine_pooled_landmarks=1)
     alone.covisible = {lab: np.array([lab]) for lab in alone.covisible}
     assert alone.pooled_pose(feats, CAM, cand, verified) is verified.pose
+
+
+class CountingMatcher(NearestNeighborMatcher):
+    """The test's stand-in for a learned matcher: mutual nearest neighbours with a looser ratio test
+    than LocalizerConfig.nn_ratio_test, and a count of its calls."""
+
+    def __init__(self):
+        super().__init__(ratio_test=1.0)
+        self.calls = 0
+
+    def match(self, f0, f1):
+        self.calls += 1
+        return super().match(f0, f1)
+
+
+def test_nearest_neighbours_first_skip_the_matcher_when_they_verify(scene):
+    m, R, t, feats, labels = scene
+    prob = one_hot_probs(labels, m.num_landmarks)
+    matcher = CountingMatcher()
+    loc = Localizer(m, FakeRecognizer(feats.keypoints, prob), None, matcher, LocalizerConfig(match_nn_first=True))
+    r = loc.localize_features(feats, CAM)
+    assert r.success and r.verified_by_nearest and matcher.calls == 0
+    assert r.attempts[0].matching == "nearest" and r.attempts[0].num_inliers >= 64
+    dt, dr = pose_error(r.R, r.t, R, t)
+    assert dt < 0.01 and dr < 0.1
+    assert r.refine_passes_run >= 1
+    # the same query without the option: the matcher verifies, the pose is as good
+    plain = Localizer(m, FakeRecognizer(feats.keypoints, prob), None, CountingMatcher(), LocalizerConfig())
+    p = plain.localize_features(feats, CAM)
+    assert p.success and not p.verified_by_nearest and p.attempts[0].matching == "matcher"
+    assert abs(pose_error(p.R, p.t, R, t)[0] - dt) < 0.005
+
+
+def test_nearest_neighbours_that_fail_fall_back_to_the_matcher(scene):
+    m, R, t, feats, labels = scene
+    prob = one_hot_probs(labels, m.num_landmarks)
+    # a strict ratio test leaves too few nearest-neighbour matches for lambda_i: the learned matcher
+    # (here a ratio test of 1.0) runs for that candidate and verifies it
+    matcher = CountingMatcher()
+    loc = Localizer(m, FakeRecognizer(feats.keypoints, prob), None, matcher,
+                    LocalizerConfig(match_nn_first=True, nn_ratio_test=0.05))
+    r = loc.localize_features(feats, CAM)
+    assert r.success and not r.verified_by_nearest and matcher.calls >= 1
+    assert r.attempts[-1].matching == "matcher" and r.attempts[-1].num_inliers >= 64
+    dt, dr = pose_error(r.R, r.t, R, t)
+    assert dt < 0.01 and dr < 0.1

@@ -272,8 +272,12 @@ class LocalizerConfig:
     ransac: RansacConfig = field(default_factory=RansacConfig)
     pose_backend: str = "pycolmap"  # pycolmap | pycolmap-lm | poselib (localization.pose)
     min_matches: int = 8
-    # Nearest-neighbour fallback when the map's descriptors are truncated (ablation), on the kept dims
+    # Nearest-neighbour fallback when the map's descriptors are truncated (ablation), on the kept dims;
+    # also the ratio test of match_nn_first
     nn_ratio_test: float = 0.9
+    # Each candidate is matched first by mutual nearest neighbours (a fraction of the learned matcher's
+    # time); only when these matches do not give lambda_i inliers does the learned matcher run.
+    match_nn_first: bool = False
     refine: bool = True
     # Before the match-by-projection rounds, the query keypoints predicted as this many more co-visible
     # landmarks (those with the most keypoints) are matched with their VRFs too, and the pose from all

@@ -42,6 +42,7 @@ class CandidateAttempt:
     num_keypoints: int  # query keypoints assigned to it
     num_matches: int = 0  # landmark-wise 2D-3D matches
     num_inliers: int = 0  # of the RANSAC pose from them (0: no pose)
+    matching: str = "matcher"  # how the matches came: the learned matcher, or "nearest" neighbours
 
 
 @dataclass
@@ -62,6 +63,8 @@ class LocalizationResult:
     initial_inliers: int = 0  # of the verified pose, before the refinement
     refined: bool = False  # the refined pose replaced the initial one
     verified_by_covisible: bool = False  # accepted by the co-visible check (LocalizerConfig.covisible_verification_ratio)
+    verified_by_nearest: bool = False  # the verified landmark's matches were mutual nearest neighbours (match_nn_first)
+    refine_passes_run: int = 0  # passes of matching by projection the refinement ran
     # In [0, 1], for a caller to threshold: 0 on failure; min(1, inliers / (2 lambda_i)) times the
     # inlier ratio of the final matches (a pose with twice the inliers verification asks for, all of
     # its matches inliers, scores 1).

@@ -155,12 +155,14 @@ class Localizer(BaseLocalizer):
         members = self.covisible_with(label) if self.cfg.match_covisible_keypoints else np.array([label])
         return np.nonzero(np.isin(labels, members))[0]
 
-    def match_landmark(self, query: Features, label: int, keypoints: np.ndarray) -> np.ndarray:
+    def match_landmark(self, query: Features, label: int, keypoints: np.ndarray, nearest: bool = False) -> np.ndarray:
         """Landmark-wise matching: the query keypoints `keypoints` (indices) against landmark `label`'s
-        VRF by the map's matcher. (M, 2) rows of query keypoint index, map point index."""
+        VRF by the map's matcher (nearest: by mutual nearest neighbours). (M, 2) rows of query keypoint
+        index, map point index."""
         matcher = self.landmark_matcher(query.descriptors.shape[1])
         view = self.views[label]
-        m = matcher.match(query.subset(keypoints), view)
+        sub = query.subset(keypoints)
+        m = matcher.match_nearest(sub, view) if nearest else matcher.match(sub, view)
         return np.stack([keypoints[m.indices[:, 0]], view.point_ids[m.indices[:, 1]]], 1).astype(np.int64)
 
     def pose_from_matches(self, points2d: np.ndarray, point_ids: np.ndarray, camera: Camera) -> PoseEstimate | None:
@@ -272,30 +274,35 @@ class Localizer(BaseLocalizer):
         with >= lambda_i inliers. Returns (it or None, the failed candidate with most inliers or None)."""
         cfg, tm = self.cfg, res.timings_ms
         best: Verified | None = None
+        # mutual nearest neighbours first: when they verify a landmark, its learned matching is saved
+        nearest_first = cfg.match_nn_first and self.landmark_matcher(query.descriptors.shape[1]).mode == "matcher"
         for lab, conf, _ in cand.ranked:
             q_idx = query_sets[lab]
             attempt = CandidateAttempt(lab, conf, len(q_idx))
             res.attempts.append(attempt)
             res.candidates_tried += 1
-            t0 = time.perf_counter()
-            pairs = self.match_landmark(query, lab, q_idx)
-            tm["matching"] += (time.perf_counter() - t0) * 1000
-            attempt.num_matches = len(pairs)
-            if len(pairs) < max(cfg.min_matches, 4):
-                continue
-            t0 = time.perf_counter()
-            est = self.pose_from_matches(query.keypoints[pairs[:, 0]], pairs[:, 1], camera)
-            tm["pose"] += (time.perf_counter() - t0) * 1000
-            attempt.num_inliers = est.num_inliers if est is not None else 0
-            logger.debug("landmark %d: %d keypoints, %d matches, %d inliers", lab, len(q_idx), len(pairs),
-                         attempt.num_inliers)
-            if est is None:
-                continue
-            if est.num_inliers >= cfg.min_inliers:
-                res.verification_matches, res.verification_inliers = pairs, est.inliers
-                return Verified(lab, est, pairs), best
-            if best is None or est.num_inliers > best.pose.num_inliers:
-                best = Verified(lab, est, pairs)
+            ways = ("nearest", "matcher") if nearest_first else ("matcher",)
+            for way in ways:
+                t0 = time.perf_counter()
+                pairs = self.match_landmark(query, lab, q_idx, nearest=way == "nearest")
+                tm["matching"] += (time.perf_counter() - t0) * 1000
+                attempt.num_matches, attempt.matching = len(pairs), way
+                if len(pairs) < max(cfg.min_matches, 4):
+                    continue
+                t0 = time.perf_counter()
+                est = self.pose_from_matches(query.keypoints[pairs[:, 0]], pairs[:, 1], camera)
+                tm["pose"] += (time.perf_counter() - t0) * 1000
+                attempt.num_inliers = est.num_inliers if est is not None else 0
+                logger.debug("landmark %d (%s): %d keypoints, %d matches, %d inliers", lab, way, len(q_idx),
+                             len(pairs), attempt.num_inliers)
+                if est is None:
+                    continue
+                if est.num_inliers >= cfg.min_inliers:
+                    res.verification_matches, res.verification_inliers = pairs, est.inliers
+                    res.verified_by_nearest = way == "nearest"
+                    return Verified(lab, est, pairs), best
+                if way == "matcher" and (best is None or est.num_inliers > best.pose.num_inliers):
+                    best = Verified(lab, est, pairs)
         return None, best
 
     def pooled_pose(self, query: Features, camera: Camera, cand: Candidates, verified: Verified) -> PoseEstimate:
@@ -338,6 +345,7 @@ class Localizer(BaseLocalizer):
                                                 pts, start, camera, passes=cfg.refine_passes)
                 kp_ids = ref_kp[ref.keypoint_ids]
             res.timings_ms["refinement"] = (time.perf_counter() - t0) * 1000
+            res.refine_passes_run = ref.passes
             if ref.pose is not None and ref.pose.num_inliers >= est.num_inliers:
                 final = ref.pose
                 final_matches = np.stack([kp_ids, pts[ref.point_ids]], 1).astype(np.int64)

@@ -89,6 +89,19 @@ class LandmarkMatcher:
             logger.info("landmark matching: %s (map descriptors %d-d, query %d-d)", self.mode, self.map_dim,
                         self.query_dim)
 
+    def match_nearest(self, query: Features, view: LandmarkView) -> Matches:
+        """Mutual nearest neighbours (cosine, ratio test) on the descriptor dimensions both sides share:
+        no learned matcher, a fraction of its time (LocalizerConfig.match_nn_first)."""
+        if len(query) == 0 or len(view) == 0:
+            return empty_matches()
+        dim = self.map_dim
+        d0 = torch.nn.functional.normalize(torch.from_numpy(
+            np.ascontiguousarray(query.descriptors[:, :dim], np.float32)), dim=1)
+        d1 = torch.nn.functional.normalize(torch.from_numpy(
+            np.ascontiguousarray(view.features.descriptors, np.float32)), dim=1)
+        idx, scores = mutual_nn(d0, d1, ratio=self.ratio_test, mutual=True)
+        return Matches(idx, scores)
+
     def match(self, query: Features, view: LandmarkView) -> Matches:
         """Matches (index into `query`, index into the view's keypoints)."""
         if len(query) == 0 or len(view) == 0:
@@ -101,8 +114,4 @@ class LandmarkMatcher:
             return self.matcher.match(Features(query.keypoints, query.scores, z0, query.image_size),
                                       Features(view.features.keypoints, view.features.scores, z1,
                                                view.features.image_size))
-        d0 = torch.nn.functional.normalize(torch.from_numpy(
-            np.ascontiguousarray(query.descriptors[:, :self.map_dim])).float(), dim=1)
-        d1 = torch.nn.functional.normalize(torch.from_numpy(view.features.descriptors).float(), dim=1)
-        idx, scores = mutual_nn(d0, d1, ratio=self.ratio_test, mutual=True)
-        return Matches(idx, scores)
+        return self.match_nearest(query, view)

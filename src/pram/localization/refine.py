@@ -75,6 +75,7 @@ class Refinement:
     num_matches: int
     keypoint_ids: np.ndarray  # the 2D-3D matches used (indices into the given keypoints / points)
     point_ids: np.ndarray
+    passes: int = 1  # passes run (the last one may have stopped early)
 
 
 def refine_with_covisible(keypoints: np.ndarray, descriptors: np.ndarray, xyz: np.ndarray,
@@ -121,13 +122,16 @@ def refine_with_covisible(keypoints: np.ndarray, descriptors: np.ndarray, xyz: n
         return Refinement(pose, len(kp), kp, pt)
 
     result = one_pass(initial)
+    run = 1
     for _ in range(max(1, int(passes)) - 1):
         if result.pose is None:
             break
         again = one_pass(result.pose, again=True)
+        run += 1
         if again is None or again.pose is None or again.pose.num_inliers <= result.pose.num_inliers:
             break
         result = again
+    result.passes = run
     return result
 
 
