@@ -307,6 +307,67 @@ def test_a_pass_that_stays_put_ends_after_its_widest_round(scene, monkeypatch):
     assert pose_error(full.pose.R, full.pose.t, one.pose.R, one.pose.t)[0] < 0.01
 
 
+def test_a_close_start_takes_one_pass_a_far_one_more(scene, monkeypatch):
+    """refine_again_shift_px: from the true pose the first pass moves the inliers' projections by well
+    under a pixel, so no second pass runs; from a start ~25 px off the first pass moves them by more,
+    and the passes go on as without the option."""
+    from pram.localization import refine
+    from pram.localization.pose import PoseEstimate
+    m, R, t, feats, labels = scene
+    desc = np.asarray(m.descriptors, np.float32)
+    a = np.radians(2.0)
+    Ry = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+    off = PoseEstimate(Ry @ R, Ry @ t + np.array([0.05, 0.0, 0.0]), np.ones(1, bool))
+    true = PoseEstimate(R, t, np.ones(1, bool))
+
+    def run(start, again_px):
+        cfg = LocalizerConfig(min_matches=8, refine_still_px=0.0, refine_again_shift_px=again_px)
+        return refine.refine_with_covisible(feats.keypoints, feats.descriptors, m.xyz, desc, start, CAM, cfg,
+                                            25.0, passes=4)
+
+    close = run(true, 3.0)
+    assert close.passes == 1 and close.shift_px is not None and close.shift_px < 1.0
+    assert run(true, 0.0).passes >= 2  # without the option a second pass runs
+    far, far_plain = run(off, 3.0), run(off, 0.0)
+    assert far.shift_px > 3.0 and far.passes == far_plain.passes >= 2
+    assert far.pose.num_inliers == far_plain.pose.num_inliers
+
+
+def test_the_widest_round_on_a_subset_of_points_ends_at_the_same_pose(scene, monkeypatch):
+    """refine_wide_round_max_points: the widest round matches only that many points (spread over all),
+    the narrower rounds every point; from a start ~40 px off the result is as good as with every point."""
+    from pram.localization import refine
+    from pram.localization.pose import PoseEstimate
+    m, R, t, feats, labels = scene
+    desc = np.asarray(m.descriptors, np.float32)
+    a = np.radians(4.5)
+    Ry = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+    off = PoseEstimate(Ry @ R, Ry @ t, np.ones(1, bool))
+    seen = []
+    real = refine.match_by_projection
+    monkeypatch.setattr(refine, "match_by_projection", lambda kp, d, xyz, *a, **k: seen.append(len(xyz)) or
+                        real(kp, d, xyz, *a, **k))
+
+    def run(max_points):
+        seen.clear()
+        cfg = LocalizerConfig(min_matches=8, refine_wide_round_max_points=max_points)
+        return refine.refine_with_covisible(feats.keypoints, feats.descriptors, m.xyz, desc, off, CAM, cfg,
+                                            (60.0, 30.0, 15.0), passes=1).pose, list(seen)
+
+    full, n_full = run(0)
+    sub, n_sub = run(400)
+    assert n_full == [len(m.xyz)] * 3 and n_sub == [400, len(m.xyz), len(m.xyz)]
+    for pose in (full, sub):
+        dt, dr = pose_error(pose.R, pose.t, R, t)
+        assert dt < 0.05 and dr < 0.5
+    assert sub.num_inliers >= 0.95 * full.num_inliers
+    # one round only: nothing narrower follows, so it keeps every point
+    seen.clear()
+    refine.refine_with_covisible(feats.keypoints, feats.descriptors, m.xyz, desc, off, CAM,
+                                 LocalizerConfig(min_matches=8, refine_wide_round_max_points=400), 60.0)
+    assert seen == [len(m.xyz)]
+
+
 def test_match_by_projection_finds_true_pairs(scene):
     m, R, t, feats, labels = scene
     kp, pt = match_by_projection(feats.keypoints, feats.descriptors, m.xyz, np.asarray(m.descriptors, np.float32),

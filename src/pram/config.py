@@ -297,12 +297,19 @@ class LocalizerConfig:
     # shared / held-out queries: 1 pass 0.80 / 0.90, 0.82 / 0.88; 4 passes 0.90 / 0.96, 0.88 / 0.96,
     # ~300 ms more per query (docs/benchmarks.md, "Refinement passes").
     refine_passes: int = 4
+    # ... but only when the first pass moved the inliers' projections by more than this many pixels
+    # (median) from the verified pose: a start that was close already gains nothing from more passes.
+    # 0: the passes run whatever the first one did.
+    refine_again_shift_px: float = 0.0
     # A pass after the first ends at its widest round when that round's pose projects the inliers
     # within this many pixels (median) of where the last pass's pose did: the narrower rounds would
     # only return to the same pose. 7Scenes over 3 RANSAC seeds x 2 query sets: the same recall with
     # 0.5 px (0.897 / 0.977), 13 % less time per query; 1 px 18 % and one localization fewer
     # (docs/benchmarks.md, 2026-12-18 evening). 0: every pass runs all its rounds.
     refine_still_px: float = 0.5
+    # The widest round of a pass matches at most this many of the points (evenly spread over them):
+    # its pose is only the start of the narrower rounds, which use every point. 0: every point.
+    refine_wide_round_max_points: int = 0
     refine_descriptor_min_sim: float = 0.5
     # All query keypoints take part in the refinement, not only those kept by the outlier removal: a
     # keypoint the recognizer missed can still match a co-visible point (7Scenes: recall 0.46 -> 0.52).

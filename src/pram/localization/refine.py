@@ -76,6 +76,7 @@ class Refinement:
     keypoint_ids: np.ndarray  # the 2D-3D matches used (indices into the given keypoints / points)
     point_ids: np.ndarray
     passes: int = 1  # passes run (the last one may have stopped early)
+    shift_px: float | None = None  # how far the first pass moved the inliers' projections (refine_again_shift_px)
 
 
 def refine_with_covisible(keypoints: np.ndarray, descriptors: np.ndarray, xyz: np.ndarray,
@@ -93,7 +94,10 @@ def refine_with_covisible(keypoints: np.ndarray, descriptors: np.ndarray, xyz: n
     long as each pass ends with more inliers than the one before (the first pass from a pose far off
     often stops halfway; a start that is already right gains nothing and ends it after one more). A
     pass after the first stops after its widest round when that round's pose moves the inliers'
-    projections by less than cfg.refine_still_px (median) from where the last pass ended."""
+    projections by less than cfg.refine_still_px (median) from where the last pass ended; and no pass
+    after the first runs when the first moved them by at most cfg.refine_again_shift_px from `initial`
+    (a start that was close already). The widest round of each pass matches at most
+    cfg.refine_wide_round_max_points of the points."""
     radii = [float(r) for r in np.atleast_1d(cfg.refine_radius_px if radius is None else radius)]
     if not normalized:  # once for all rounds, not per round
         descriptors = query_unit_rows(descriptors, point_descriptors)
@@ -102,14 +106,29 @@ def refine_with_covisible(keypoints: np.ndarray, descriptors: np.ndarray, xyz: n
     keypoints = np.asarray(keypoints)
 
     still_px = float(cfg.refine_still_px)
+    # the widest round of a pass only moves the pose closer for the narrower ones: a subset of the
+    # points, spread evenly over them, does that for a fraction of its cost (the widest is the dearest)
+    wide_max = int(cfg.refine_wide_round_max_points or 0)
+    wide = None
+    if len(radii) > 1 and 0 < wide_max < len(xyz):
+        wide = np.unique(np.linspace(0, len(xyz) - 1, wide_max).astype(np.int64))
+        wide_xyz = xyz[wide]
+        wide_desc = point_descriptors[wide] if np.ndim(point_descriptors) == 2 else point_descriptors
+
+    def round_matches(i: int, radius_i: float, current: PoseEstimate) -> tuple[np.ndarray, np.ndarray]:
+        if i == 0 and wide is not None:
+            kp_i, pt_i = match_by_projection(keypoints, descriptors, wide_xyz, wide_desc, current.R, current.t,
+                                             camera, radius_i, cfg.refine_descriptor_min_sim, normalized=True)
+            return kp_i, wide[pt_i]
+        return match_by_projection(keypoints, descriptors, xyz, point_descriptors, current.R, current.t,
+                                   camera, radius_i, cfg.refine_descriptor_min_sim, normalized=True)
 
     def one_pass(start: PoseEstimate, again: bool = False) -> Refinement | None:
         pose: PoseEstimate | None = None
         current = start
         kp = pt = np.zeros(0, np.int64)
         for i, radius_i in enumerate(radii):
-            kp_i, pt_i = match_by_projection(keypoints, descriptors, xyz, point_descriptors, current.R, current.t,
-                                             camera, radius_i, cfg.refine_descriptor_min_sim, normalized=True)
+            kp_i, pt_i = round_matches(i, radius_i, current)
             est = estimate_pose(keypoints[kp_i], xyz[pt_i], camera, cfg.ransac, cfg.min_matches, cfg.pose_backend)
             if est is None:
                 if pose is None:  # report what the failed first attempt had
@@ -123,6 +142,13 @@ def refine_with_covisible(keypoints: np.ndarray, descriptors: np.ndarray, xyz: n
 
     result = one_pass(initial)
     run = 1
+    again_px = float(cfg.refine_again_shift_px)
+    shift = None
+    if result.pose is not None and again_px > 0 and int(passes) > 1:
+        # a start close to the pose the first pass ended in needs no second pass
+        shift = projection_shift_px(xyz[result.point_ids[result.pose.inliers]], initial, result.pose, camera)
+        if shift <= again_px:
+            passes = 1
     for _ in range(max(1, int(passes)) - 1):
         if result.pose is None:
             break
@@ -131,7 +157,7 @@ def refine_with_covisible(keypoints: np.ndarray, descriptors: np.ndarray, xyz: n
         if again is None or again.pose is None or again.pose.num_inliers <= result.pose.num_inliers:
             break
         result = again
-    result.passes = run
+    result.passes, result.shift_px = run, shift
     return result
 
 
