@@ -15,9 +15,9 @@ Prints a markdown table (times are medians over the queries, in ms; p90 of the t
 and appends it, with the command, machine and date, to --out.
 
 --variant NAME:KEY=VALUE;KEY=VALUE runs every pair again with these `--set` values on top of the WORK's
-own configuration ("as built", always the first row of a pair), e.g.
-`--variant 'lm:localizer.pose_backend=pycolmap-lm'`; each variant row also shows how its recall differs
-from the as-built row's, and the share of queries on each path: verified by nearest neighbours
+own configuration ("as built", the first row of a pair unless --variants-only), e.g.
+`--variant 'lm:localizer.pose_backend=pycolmap-lm'`; each further row of a pair also shows how its recall
+differs from the pair's first row, and the share of queries on each path: verified by nearest neighbours
 (localizer.match_nn_first) and the refinement's passes. --query-blocks B: the queries are every frame of
 the dataset's query blocks of B frames (as benchmarks/compare.py --query-blocks), not queries.txt.
 """
@@ -90,14 +90,18 @@ def measure(work: Path, dataset: Path, max_queries: int | None = None, threads: 
     from pram.geometry import Pose
     from pram.io_utils import read_image
     from pram.localization.localizer import Localizer
+    from pram.recognition.labels import labelled_points
+    from pram.recognition.precision import recognition_precision
     from pram.work import WorkDir
 
     if threads:
         torch.set_num_threads(int(threads))
     rss_start = peak_rss_mb()
     t0 = time.perf_counter()
-    cfg = WorkDir(work).config().updated(parse_overrides(sets, config_sections())) if sets else None
-    loc = Localizer.from_work(work, cfg)
+    loc_cfg = WorkDir(work).config()
+    if sets:
+        loc_cfg = loc_cfg.updated(parse_overrides(sets, config_sections()))
+    loc = Localizer.from_work(work, loc_cfg)
     load_s = time.perf_counter() - t0
     rss_loaded = peak_rss_mb()
     ds = load_datasets([dataset])[0]
@@ -107,6 +111,9 @@ def measure(work: Path, dataset: Path, max_queries: int | None = None, threads: 
     if not queries:
         raise SystemExit(f"{dataset} lists no queries")
     rows, estimates = [], {}
+    points = labelled_points(WorkDir(work))  # precision@1 of every query's labels (outside the timings)
+    ecfg = loc_cfg.evaluation
+    correct = labelled = 0
     for i, name in enumerate(queries):
         t0 = time.perf_counter()
         image = read_image(ds.image_path(name))
@@ -117,12 +124,24 @@ def measure(work: Path, dataset: Path, max_queries: int | None = None, threads: 
         res = loc.localize(image, ds.cameras[name])
         if i == 0:
             continue  # warm-up
+        if name in ds.poses and res.features is not None:
+            gt = ds.poses[name]
+            p = recognition_precision(loc.recognizer, points, res.features, ds.cameras[name].K, gt.R, gt.t,
+                                      scene=ds.name if len(loc.map.scene_names) > 1 else None, radius_px=ecfg.recognition_radius_px,
+                                      visibility_neighbors=ecfg.recognition_visibility_neighbors,
+                                      max_tokens=loc.cfg.recognition_max_keypoints)
+            correct, labelled = correct + p["correct"], labelled + p["keypoints"]
+        nver = len(res.verification_matches) if res.verification_matches is not None else 0
         rows.append({"name": name, "decode": decode_ms, "floor": floor_ms, **res.timings_ms, "success": res.success,
-                     "nearest": res.verified_by_nearest, "passes": res.refine_passes_run})
+                     "nearest": res.verified_by_nearest, "passes": res.refine_passes_run,
+                     "initial_inliers": res.initial_inliers, "initial_ratio": res.initial_inliers / nver if nver else 0.0})
         if res.success:
             estimates[name] = Pose(res.R, res.t)
     counted = [r["name"] for r in rows]
-    metrics = pose_metrics(pose_errors(estimates, ds.poses, counted)) if counted else {}
+    errors = pose_errors(estimates, ds.poses, counted) if counted else {}
+    metrics = pose_metrics(errors) if counted else {}
+    for r in rows:
+        r["error_m"], r["error_deg"] = (float(e) for e in errors[r["name"]])
     med = {k: float(np.median([r.get(k, 0.0) for r in rows])) for k, _ in STAGE_COLUMNS + (("floor", ""),)}
     done = [r for r in rows if r["success"]]
     passes = np.bincount([r["passes"] for r in done], minlength=2) if done else np.zeros(2, int)
@@ -132,7 +151,9 @@ def measure(work: Path, dataset: Path, max_queries: int | None = None, threads: 
         "p90_total_ms": float(np.percentile([r["total"] for r in rows], 90)) if rows else None,
         "share_verified_by_nearest": float(np.mean([r["nearest"] for r in done])) if done else None,
         "refine_passes_histogram": {int(k): int(v) for k, v in enumerate(passes) if v},
+        "first_pose_support": first_pose_support(done),
         "localized": int(sum(r["success"] for r in rows)), "recall": metrics.get("recall", {}),
+        "recognition_precision_at_1": correct / labelled if labelled else None,
         "median_ms": med, "ratio_total_floor": med["total"] / med["floor"] if med["floor"] > 0 else None,
         "ratio_median_per_query": float(np.median([r["total"] / r["floor"] for r in rows])) if rows else None,
         "load_s": load_s, "peak_rss_mb": peak_rss_mb(), "rss_before_load_mb": rss_start,
@@ -140,6 +161,22 @@ def measure(work: Path, dataset: Path, max_queries: int | None = None, threads: 
         "points3d_stored": loc.map.num_points, "points3d_kept": loc.map.num_points_kept, "descriptor_encoding": getattr(loc.map, "descriptor_encoding", "float16"),
         "per_query": rows,
     }
+
+
+def first_pose_support(rows: list[dict], right: tuple[float, float] = (0.05, 5.0)) -> dict:
+    """The verified (first) pose's inlier count and inlier ratio, median and 10th percentile, over the
+    localized queries whose final pose is right (within `right`: metres, degrees) and those it is not:
+    what an adaptive refinement could decide on."""
+    out = {}
+    for kind in ("right", "wrong"):
+        sel = [r for r in rows if (r["error_m"] <= right[0] and r["error_deg"] <= right[1]) == (kind == "right")]
+        inl = [r["initial_inliers"] for r in sel]
+        ratio = [r["initial_ratio"] for r in sel]
+        out[kind] = {"queries": len(sel),
+                     **({"inliers_median": float(np.median(inl)), "inliers_p10": float(np.percentile(inl, 10)),
+                         "ratio_median": float(np.median(ratio)), "ratio_p10": float(np.percentile(ratio, 10))}
+                        if sel else {})}
+    return out
 
 
 def run_child(work: Path, dataset: Path, max_queries: int | None, threads: int | None,
@@ -182,15 +219,14 @@ def table(results: list[dict]) -> str:
     keys = ("0.01m_1deg", "0.02m_2deg", "0.05m_5deg")
     head = (["dataset", "WORK (descriptors)", "variant", "queries"] + [c for _, c in STAGE_COLUMNS]
             + ["p90 total", "floor (extraction alone)", "total / floor", "recall 1cm,1° / 2cm,2° / 5cm,5°",
-               "recall - as built", "paths", "peak RSS (anon at end)"])
+               "recall - first row", "precision@1", "paths", "peak RSS (anon at end)"])
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     built: dict[tuple[str, str], dict] = {}
     for r in results:
         m = r["median_ms"]
         rec = "/".join(f"{r['recall'][k]:.2f}" if k in r["recall"] else "-" for k in keys)
         key = (r["work"], r["dataset"])
-        if r.get("variant", "as built") == "as built":
-            built[key] = r
+        built.setdefault(key, r)  # the pair's first row: as built, or the first variant
         ref = built.get(key)
         delta = "-" if ref is None or ref is r else "/".join(
             f"{r['recall'].get(k, 0) - ref['recall'].get(k, 0):+.3f}" for k in keys)
@@ -200,7 +236,24 @@ def table(results: list[dict]) -> str:
         cells = ([r["dataset_name"], f"{Path(r['work']).name} ({r['descriptor_encoding']})", r.get("variant", "as built"),
                   f"{r['localized']}/{r['queries']}"] + [f"{m[k]:.0f}" for k, _ in STAGE_COLUMNS]
                  + [f"{p90:.0f}" if p90 is not None else "-", f"{m['floor']:.0f}", f"{ratio:.2f}x" if ratio else "-",
-                    rec, delta, paths(r), f"{r['peak_rss_mb']:.0f} MB ({anon:.0f})"])
+                    rec, delta, f"{r['recognition_precision_at_1']:.3f}" if r.get("recognition_precision_at_1") is not None
+                    else "-", paths(r), f"{r['peak_rss_mb']:.0f} MB ({anon:.0f})"])
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def support_table(results: list[dict]) -> str:
+    """The verified pose's support (first_pose_support) per row: right poses against wrong ones."""
+    head = ["dataset", "variant", "right: queries", "inliers median / p10", "inlier ratio median / p10",
+            "wrong: queries", "inliers median / p10", "inlier ratio median / p10"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in results:
+        cells = [r["dataset_name"], r.get("variant", "as built")]
+        for kind in ("right", "wrong"):
+            s = (r.get("first_pose_support") or {}).get(kind, {"queries": 0})
+            cells += [str(s["queries"])] + ([f"{s['inliers_median']:.0f} / {s['inliers_p10']:.0f}",
+                                             f"{s['ratio_median']:.2f} / {s['ratio_p10']:.2f}"]
+                                            if s["queries"] else ["-", "-"])
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -214,6 +267,8 @@ def main(argv: list[str] | None = None) -> None:
                     help="every frame of the query blocks of B frames as queries (see benchmarks/compare.py)")
     ap.add_argument("--variant", action="append", default=[], metavar="NAME:KEY=VALUE;...",
                     help="also run every pair with these --set values (repeatable)")
+    ap.add_argument("--variants-only", action="store_true",
+                    help="run only the variants (recall changes then against the first variant)")
     ap.add_argument("--json", default=None, help="write every measurement (per query too) here")
     ap.add_argument("--out", default=None, help="markdown file to append the table to")
     ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
@@ -234,9 +289,12 @@ def main(argv: list[str] | None = None) -> None:
             ap.error(f"{work} has no map.h5")
         if not (ds / "queries.txt").is_file():
             ap.error(f"{ds} is not a dataset (no queries.txt)")
-    results = [run_child(w, d, args.max_queries, args.threads, v, args.query_blocks)
-               for w, d in pairs for v in [None, *variants]]
-    text = table(results)
+    if args.variants_only and not variants:
+        ap.error("--variants-only needs at least one --variant")
+    runs = variants if args.variants_only else [None, *variants]
+    results = [run_child(w, d, args.max_queries, args.threads, v, args.query_blocks) for w, d in pairs for v in runs]
+    text = table(results) + "\n\nThe verified pose's support, for final poses right (within 5 cm, 5°) and wrong:\n\n" \
+        + support_table(results)
     print(text)
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=1))

@@ -184,6 +184,9 @@ def test_latency_times_every_stage_against_the_floor(tiny_scene, tiny_work, tmp_
     assert v["sets"] == ["localizer.refine_passes=1", "localizer.match_nn_first=true"]
     assert set(v["refine_passes_histogram"]) <= {"0", "1"}  # one pass at most (0: not refined)
     assert v["p90_total_ms"] >= v["median_ms"]["total"] > 0
+    assert 0.0 <= r["recognition_precision_at_1"] <= 1.0 and 0.0 <= v["recognition_precision_at_1"] <= 1.0
+    support = v["first_pose_support"]
+    assert support["right"]["queries"] + support["wrong"]["queries"] == v["localized"]
     assert r["queries"] == 2 and len(r["per_query"]) == 2  # the warm-up query is not counted
     assert r["torch_threads"] == 1 and r["peak_rss_mb"] >= r["rss_after_load_mb"] > 0
     med = r["median_ms"]
@@ -194,6 +197,7 @@ def test_latency_times_every_stage_against_the_floor(tiny_scene, tiny_work, tmp_
     assert abs(r["ratio_total_floor"] - med["total"] / med["floor"]) < 1e-9
     text = out.read_text()
     assert "Latency per stage" in text and "| scene | " in text and "python benchmarks/latency.py" in text
+    assert "The verified pose's support" in text
     row = [ln for ln in text.splitlines() if ln.startswith("| scene") and "| as built |" in ln][0]
     assert f"{r['ratio_total_floor']:.2f}x" in row
     vrow = [ln for ln in text.splitlines() if "| one-pass |" in ln][0]

@@ -589,6 +589,18 @@ def test_from_work_loads_everything(tmp_path):
     assert loc.map.map_id == m.map_id and loc.extractor.name == "sift" and loc.matcher.name == "nn"
     r = loc.localize(np.zeros((H, W, 3), np.uint8), CAM)
     assert not r.success and r.reason
+    # recognition_int8: the linear layers quantized, probabilities close to the float model's
+    from pram.config import PramConfig
+    cfg = PramConfig()
+    cfg.localizer.recognition_int8 = True
+    q = Localizer.from_work(tmp_path, cfg, device="cpu")
+    assert not any(isinstance(mod, torch.nn.Linear) for mod in q.recognizer.modules())
+    rng = np.random.default_rng(0)
+    kp = rng.uniform(0, 600, (300, 2)).astype(np.float32)
+    d = rng.normal(size=(300, 128)).astype(np.float32)
+    p_float, p_int8 = (x.recognizer.predict(kp, d, (W, H)) for x in (loc, q))
+    assert p_int8.shape == p_float.shape and np.abs(p_int8 - p_float).max() < 0.1
+    assert any(isinstance(mod, torch.nn.Linear) for mod in loc.recognizer.modules())  # the float one untouched
     save_recognizer(tmp_path / "recognizer.pt", model, "another-map")
     with pytest.raises(PramError, match="trained for map"):
         Localizer.from_work(tmp_path, device="cpu")

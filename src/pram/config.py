@@ -252,6 +252,9 @@ class LocalizerConfig:
     # set size: 7Scenes (2048 keypoints) recognition 337 -> 125 ms, precision@1 0.611 -> 0.609, recall
     # the same within the RANSAC-seed spread (docs/benchmarks.md, "Hot path"). None: all at once.
     recognition_max_keypoints: int | None = 512
+    # The recognizer's linear layers run in int8 (torch dynamic quantization, CPU only): less time in the
+    # matrix products, slightly other probabilities (benchmarks/latency.py reports both).
+    recognition_int8: bool = False
     min_inliers: int = 64  # lambda_i
     # When no candidate reaches lambda_i inliers, the best one with at least this share of lambda_i is
     # refined with its co-visible landmarks and accepted if the refined pose has lambda_i inliers

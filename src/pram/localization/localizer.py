@@ -65,6 +65,20 @@ def rank_landmarks(prob: np.ndarray, outlier_threshold: float = 0.9, num_candida
     return Candidates(kept, labels.astype(np.int64), conf.astype(np.float32), ranked[:num_candidates])
 
 
+def quantized_int8(model):
+    """The model with its linear layers in int8 (dynamic quantization); unchanged off the CPU, where
+    torch has no such kernels."""
+    import warnings
+
+    import torch
+    if next(model.parameters()).device.type != "cpu":
+        logger.info("recognition_int8: the recognizer is not on the CPU, kept in float")
+        return model
+    with warnings.catch_warnings():  # torch.ao.quantization announces its move to torchao
+        warnings.simplefilter("ignore")
+        return torch.ao.quantization.quantize_dynamic(model, {torch.nn.Linear}, dtype=torch.qint8)
+
+
 @dataclass
 class Verified:
     """The first candidate whose landmark-wise matches gave a pose with >= lambda_i inliers."""
@@ -119,6 +133,8 @@ class Localizer(BaseLocalizer):
             cfg = work.config()
         fcfg = dataclasses.replace(cfg.features, name=m.feature_name)
         recognizer = load_recognizer(work.recognizer, m.recognizer_key, device=device)
+        if cfg.localizer.recognition_int8:
+            recognizer = quantized_int8(recognizer)
         extractor = get_extractor(fcfg, device=device)
         mcfg = cfg.matcher
         if cfg.localizer.match_min_score is not None:
@@ -187,13 +203,18 @@ class Localizer(BaseLocalizer):
 
     def refine_by_projection(self, keypoints: np.ndarray, descriptors: np.ndarray, point_ids: np.ndarray,
                              start: PoseEstimate, camera: Camera, radius: float | Sequence[float] | None = None,
-                             passes: int = 1, min_sim: float | None = None) -> Refinement:
+                             passes: int = 1, min_sim: float | None = None, shortcuts: bool = False) -> Refinement:
         """Step 6's matching by projection and pose re-estimation (refine.refine_with_covisible) of the
         query keypoints (descriptors from unit_descriptors) against these map points, from `start`:
         one round per radius (None: LocalizerConfig.refine_radius_px), `passes` passes, descriptor
-        test min_sim (None: LocalizerConfig.refine_descriptor_min_sim). The Refinement's keypoint_ids
-        index `keypoints`, its point_ids index `point_ids`."""
-        cfg = self.cfg if min_sim is None else dataclasses.replace(self.cfg, refine_descriptor_min_sim=min_sim)
+        test min_sim (None: LocalizerConfig.refine_descriptor_min_sim). shortcuts: with Algorithm 1's
+        refine_wide_round_max_points and refine_again_shift_px (else every round takes every point and
+        every pass may run, as the tracker's rounds do). The Refinement's keypoint_ids index
+        `keypoints`, its point_ids index `point_ids`."""
+        changes: dict = {} if shortcuts else {"refine_wide_round_max_points": 0, "refine_again_shift_px": 0.0}
+        if min_sim is not None:
+            changes["refine_descriptor_min_sim"] = min_sim
+        cfg = dataclasses.replace(self.cfg, **changes)
         return refine_with_covisible(keypoints, descriptors, self.xyz[point_ids], self.point_descriptors_unit[point_ids],
                                      start, camera, cfg, radius, normalized=True, passes=passes)
 
@@ -342,7 +363,7 @@ class Localizer(BaseLocalizer):
                 kp_ids = ref.keypoint_ids
             else:
                 ref = self.refine_by_projection(query.keypoints[ref_kp], self.unit_descriptors(query.descriptors[ref_kp]),
-                                                pts, start, camera, passes=cfg.refine_passes)
+                                                pts, start, camera, passes=cfg.refine_passes, shortcuts=True)
                 kp_ids = ref_kp[ref.keypoint_ids]
             res.timings_ms["refinement"] = (time.perf_counter() - t0) * 1000
             res.refine_passes_run = ref.passes
