@@ -293,7 +293,7 @@ def test_a_pass_that_stays_put_ends_after_its_widest_round(scene, monkeypatch):
 
     def run(still_px, passes):
         calls.clear()
-        cfg = LocalizerConfig(min_matches=8, refine_still_px=still_px)
+        cfg = LocalizerConfig(min_matches=8, refine_still_px=still_px, refine_again_shift_px=0.0)
         out = refine.refine_with_covisible(feats.keypoints, feats.descriptors, m.xyz, desc, true, CAM, cfg,
                                            (60.0, 30.0, 15.0), passes=passes)
         return out, len(calls)
@@ -718,8 +718,9 @@ def test_nearest_neighbours_first_skip_the_matcher_when_they_verify(scene):
     dt, dr = pose_error(r.R, r.t, R, t)
     assert dt < 0.01 and dr < 0.1
     assert r.refine_passes_run >= 1
-    # the same query without the option: the matcher verifies, the pose is as good
-    plain = Localizer(m, FakeRecognizer(feats.keypoints, prob), None, CountingMatcher(), LocalizerConfig())
+    # the same query with the option off: the matcher verifies, the pose is as good
+    plain = Localizer(m, FakeRecognizer(feats.keypoints, prob), None, CountingMatcher(),
+                      LocalizerConfig(match_nn_first=False))
     p = plain.localize_features(feats, CAM)
     assert p.success and not p.verified_by_nearest and p.attempts[0].matching == "matcher"
     assert abs(pose_error(p.R, p.t, R, t)[0] - dt) < 0.005

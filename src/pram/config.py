@@ -253,7 +253,8 @@ class LocalizerConfig:
     # the same within the RANSAC-seed spread (docs/benchmarks.md, "Hot path"). None: all at once.
     recognition_max_keypoints: int | None = 512
     # The recognizer's linear layers run in int8 (torch dynamic quantization, CPU only): less time in the
-    # matrix products, slightly other probabilities (benchmarks/latency.py reports both).
+    # matrix products, slightly other probabilities. Off: with the other speed defaults 7Scenes recall at
+    # (2 cm, 2 deg) -0.020 (docs/benchmarks.md, "Speed", 2026-12-22).
     recognition_int8: bool = False
     min_inliers: int = 64  # lambda_i
     # When no candidate reaches lambda_i inliers, the best one with at least this share of lambda_i is
@@ -273,14 +274,21 @@ class LocalizerConfig:
     # None: the matcher's own setting.
     match_min_score: float | None = 0.3
     ransac: RansacConfig = field(default_factory=RansacConfig)
-    pose_backend: str = "pycolmap"  # pycolmap | pycolmap-lm | poselib (localization.pose)
+    # pycolmap | pycolmap-lm | poselib (localization.pose). pycolmap-lm: pycolmap's LO-RANSAC, then
+    # pram's Levenberg-Marquardt on the objective of pycolmap's Ceres refinement, in a fraction of its
+    # time: 7Scenes (250 frames) refinement 251 -> 138 ms, recall the same within 0.004, temple and
+    # Strecha the same (docs/benchmarks.md, "Speed", 2026-12-22). A WORK built before keeps the
+    # backend its datasets.json names.
+    pose_backend: str = "pycolmap-lm"
     min_matches: int = 8
     # Nearest-neighbour fallback when the map's descriptors are truncated (ablation), on the kept dims;
     # also the ratio test of match_nn_first
     nn_ratio_test: float = 0.9
     # Each candidate is matched first by mutual nearest neighbours (a fraction of the learned matcher's
     # time); only when these matches do not give lambda_i inliers does the learned matcher run.
-    match_nn_first: bool = False
+    # 7Scenes: 70 % of the queries verified so, matching 89 -> 4 ms (median), recall within 0.008;
+    # temple 26 %, Strecha 50-86 %, recall the same (docs/benchmarks.md, "Speed", 2026-12-22).
+    match_nn_first: bool = True
     refine: bool = True
     # Before the match-by-projection rounds, the query keypoints predicted as this many more co-visible
     # landmarks (those with the most keypoints) are matched with their VRFs too, and the pose from all
@@ -302,8 +310,9 @@ class LocalizerConfig:
     refine_passes: int = 4
     # ... but only when the first pass moved the inliers' projections by more than this many pixels
     # (median) from the verified pose: a start that was close already gains nothing from more passes.
-    # 0: the passes run whatever the first one did.
-    refine_again_shift_px: float = 0.0
+    # 7Scenes (250 frames): 58 % of the queries stop after one pass, recall unchanged; temple 98 %
+    # (docs/benchmarks.md, "Speed", 2026-12-22). 0: the passes run whatever the first one did.
+    refine_again_shift_px: float = 5.0
     # A pass after the first ends at its widest round when that round's pose projects the inliers
     # within this many pixels (median) of where the last pass's pose did: the narrower rounds would
     # only return to the same pose. 7Scenes over 3 RANSAC seeds x 2 query sets: the same recall with
@@ -311,8 +320,11 @@ class LocalizerConfig:
     # (docs/benchmarks.md, 2026-12-18 evening). 0: every pass runs all its rounds.
     refine_still_px: float = 0.5
     # The widest round of a pass matches at most this many of the points (evenly spread over them):
-    # its pose is only the start of the narrower rounds, which use every point. 0: every point.
-    refine_wide_round_max_points: int = 0
+    # its pose is only the start of the narrower rounds, which use every point. 7Scenes (17k points
+    # co-visible): with the other speed defaults 3.64x -> 3.49x the extraction time, recall within
+    # 0.008 (alone, with every pass running, -0.016 at (2 cm, 2 deg): docs/benchmarks.md, "Speed",
+    # 2026-12-22). 0: every point.
+    refine_wide_round_max_points: int = 4000
     refine_descriptor_min_sim: float = 0.5
     # All query keypoints take part in the refinement, not only those kept by the outlier removal: a
     # keypoint the recognizer missed can still match a co-visible point (7Scenes: recall 0.46 -> 0.52).

@@ -3,13 +3,13 @@
 The paper names EPnP + RANSAC; both backends here use a P3P minimal solver inside LO-RANSAC followed by
 a least-squares refinement on the inliers, which is the same estimator family and more robust.
 
-Backends: "pycolmap" (default) is pycolmap's LO-RANSAC and its Ceres refinement; "pycolmap-lm" the same
-LO-RANSAC, then `refine_pose` below, a Levenberg-Marquardt on the objective pycolmap's refinement
+Backends: "pycolmap" is pycolmap's LO-RANSAC and its Ceres refinement; "pycolmap-lm" (the default) the
+same LO-RANSAC, then `refine_pose` below, a Levenberg-Marquardt on the objective pycolmap's refinement
 minimises (reprojection error of the inliers under a Cauchy loss of scale 1 px, through the full camera
-model) in about a third of the time (7 vs 20-35 ms on a thousand inliers); "poselib" uses PoseLib for
-both. The two pycolmap backends end within a millimetre of each other, but the localizer's rounds of
-matching by projection amplify that into different matches, and over three RANSAC seeds "pycolmap-lm"
-localized a few 7Scenes queries fewer (docs/benchmarks.md), so it is not the default.
+model) in a fraction of the time; "poselib" uses PoseLib for both. The two pycolmap backends end within
+a millimetre of each other. Against the old KinectFusion poses "pycolmap-lm" localized a few 7Scenes
+queries fewer over three RANSAC seeds (docs/history/2026-12.md); on the SfM pseudo GT, temple and
+Strecha it holds recall within 0.004 and halves the refinement's time (docs/benchmarks.md, "Speed").
 
 2D points are given in OpenCV pixel convention (centre of the top-left pixel at (0, 0)); the camera is
 a COLMAP camera (principal point in COLMAP's convention), so 0.5 is added before calling the solvers.
