@@ -307,7 +307,7 @@ class Localizer(BaseLocalizer):
                 t0 = time.perf_counter()
                 pairs = self.match_landmark(query, lab, q_idx, nearest=way == "nearest")
                 tm["matching"] += (time.perf_counter() - t0) * 1000
-                attempt.num_matches, attempt.matching = len(pairs), way
+                attempt.num_matches, attempt.num_inliers, attempt.matching = len(pairs), 0, way
                 if len(pairs) < max(cfg.min_matches, 4):
                     continue
                 t0 = time.perf_counter()
