@@ -293,7 +293,7 @@ def test_a_pass_that_stays_put_ends_after_its_widest_round(scene, monkeypatch):
 
     def run(still_px, passes):
         calls.clear()
-        cfg = LocalizerConfig(min_matches=8, refine_still_px=still_px)
+        cfg = LocalizerConfig(min_matches=8, refine_still_px=still_px, refine_again_shift_px=0.0)
         out = refine.refine_with_covisible(feats.keypoints, feats.descriptors, m.xyz, desc, true, CAM, cfg,
                                            (60.0, 30.0, 15.0), passes=passes)
         return out, len(calls)
@@ -305,6 +305,67 @@ def test_a_pass_that_stays_put_ends_after_its_widest_round(scene, monkeypatch):
     np.testing.assert_allclose(still.pose.t, one.pose.t)
     assert still.pose.num_inliers == one.pose.num_inliers
     assert pose_error(full.pose.R, full.pose.t, one.pose.R, one.pose.t)[0] < 0.01
+
+
+def test_a_close_start_takes_one_pass_a_far_one_more(scene, monkeypatch):
+    """refine_again_shift_px: from the true pose the first pass moves the inliers' projections by well
+    under a pixel, so no second pass runs; from a start ~25 px off the first pass moves them by more,
+    and the passes go on as without the option."""
+    from pram.localization import refine
+    from pram.localization.pose import PoseEstimate
+    m, R, t, feats, labels = scene
+    desc = np.asarray(m.descriptors, np.float32)
+    a = np.radians(2.0)
+    Ry = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+    off = PoseEstimate(Ry @ R, Ry @ t + np.array([0.05, 0.0, 0.0]), np.ones(1, bool))
+    true = PoseEstimate(R, t, np.ones(1, bool))
+
+    def run(start, again_px):
+        cfg = LocalizerConfig(min_matches=8, refine_still_px=0.0, refine_again_shift_px=again_px)
+        return refine.refine_with_covisible(feats.keypoints, feats.descriptors, m.xyz, desc, start, CAM, cfg,
+                                            25.0, passes=4)
+
+    close = run(true, 3.0)
+    assert close.passes == 1 and close.shift_px is not None and close.shift_px < 1.0
+    assert run(true, 0.0).passes >= 2  # without the option a second pass runs
+    far, far_plain = run(off, 3.0), run(off, 0.0)
+    assert far.shift_px > 3.0 and far.passes == far_plain.passes >= 2
+    assert far.pose.num_inliers == far_plain.pose.num_inliers
+
+
+def test_the_widest_round_on_a_subset_of_points_ends_at_the_same_pose(scene, monkeypatch):
+    """refine_wide_round_max_points: the widest round matches only that many points (spread over all),
+    the narrower rounds every point; from a start ~40 px off the result is as good as with every point."""
+    from pram.localization import refine
+    from pram.localization.pose import PoseEstimate
+    m, R, t, feats, labels = scene
+    desc = np.asarray(m.descriptors, np.float32)
+    a = np.radians(4.5)
+    Ry = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+    off = PoseEstimate(Ry @ R, Ry @ t, np.ones(1, bool))
+    seen = []
+    real = refine.match_by_projection
+    monkeypatch.setattr(refine, "match_by_projection", lambda kp, d, xyz, *a, **k: seen.append(len(xyz)) or
+                        real(kp, d, xyz, *a, **k))
+
+    def run(max_points):
+        seen.clear()
+        cfg = LocalizerConfig(min_matches=8, refine_wide_round_max_points=max_points)
+        return refine.refine_with_covisible(feats.keypoints, feats.descriptors, m.xyz, desc, off, CAM, cfg,
+                                            (60.0, 30.0, 15.0), passes=1).pose, list(seen)
+
+    full, n_full = run(0)
+    sub, n_sub = run(400)
+    assert n_full == [len(m.xyz)] * 3 and n_sub == [400, len(m.xyz), len(m.xyz)]
+    for pose in (full, sub):
+        dt, dr = pose_error(pose.R, pose.t, R, t)
+        assert dt < 0.05 and dr < 0.5
+    assert sub.num_inliers >= 0.95 * full.num_inliers
+    # one round only: nothing narrower follows, so it keeps every point
+    seen.clear()
+    refine.refine_with_covisible(feats.keypoints, feats.descriptors, m.xyz, desc, off, CAM,
+                                 LocalizerConfig(min_matches=8, refine_wide_round_max_points=400), 60.0)
+    assert seen == [len(m.xyz)]
 
 
 def test_match_by_projection_finds_true_pairs(scene):
@@ -528,6 +589,18 @@ def test_from_work_loads_everything(tmp_path):
     assert loc.map.map_id == m.map_id and loc.extractor.name == "sift" and loc.matcher.name == "nn"
     r = loc.localize(np.zeros((H, W, 3), np.uint8), CAM)
     assert not r.success and r.reason
+    # recognition_int8: the linear layers quantized, probabilities close to the float model's
+    from pram.config import PramConfig
+    cfg = PramConfig()
+    cfg.localizer.recognition_int8 = True
+    q = Localizer.from_work(tmp_path, cfg, device="cpu")
+    assert not any(isinstance(mod, torch.nn.Linear) for mod in q.recognizer.modules())
+    rng = np.random.default_rng(0)
+    kp = rng.uniform(0, 600, (300, 2)).astype(np.float32)
+    d = rng.normal(size=(300, 128)).astype(np.float32)
+    p_float, p_int8 = (x.recognizer.predict(kp, d, (W, H)) for x in (loc, q))
+    assert p_int8.shape == p_float.shape and np.abs(p_int8 - p_float).max() < 0.1
+    assert any(isinstance(mod, torch.nn.Linear) for mod in loc.recognizer.modules())  # the float one untouched
     save_recognizer(tmp_path / "recognizer.pt", model, "another-map")
     with pytest.raises(PramError, match="trained for map"):
         Localizer.from_work(tmp_path, device="cpu")
@@ -619,3 +692,50 @@ def test_pooled_pose_adds_the_matches_of_covisible_landmarks(scene):
     alone = make_localizer(m, feats, prob, refine_pooled_landmarks=1)
     alone.covisible = {lab: np.array([lab]) for lab in alone.covisible}
     assert alone.pooled_pose(feats, CAM, cand, verified) is verified.pose
+
+
+class CountingMatcher(NearestNeighborMatcher):
+    """The test's stand-in for a learned matcher: mutual nearest neighbours with a looser ratio test
+    than LocalizerConfig.nn_ratio_test, and a count of its calls."""
+
+    def __init__(self):
+        super().__init__(ratio_test=1.0)
+        self.calls = 0
+
+    def match(self, f0, f1):
+        self.calls += 1
+        return super().match(f0, f1)
+
+
+def test_nearest_neighbours_first_skip_the_matcher_when_they_verify(scene):
+    m, R, t, feats, labels = scene
+    prob = one_hot_probs(labels, m.num_landmarks)
+    matcher = CountingMatcher()
+    loc = Localizer(m, FakeRecognizer(feats.keypoints, prob), None, matcher, LocalizerConfig(match_nn_first=True))
+    r = loc.localize_features(feats, CAM)
+    assert r.success and r.verified_by_nearest and matcher.calls == 0
+    assert r.attempts[0].matching == "nearest" and r.attempts[0].num_inliers >= 64
+    dt, dr = pose_error(r.R, r.t, R, t)
+    assert dt < 0.01 and dr < 0.1
+    assert r.refine_passes_run >= 1
+    # the same query with the option off: the matcher verifies, the pose is as good
+    plain = Localizer(m, FakeRecognizer(feats.keypoints, prob), None, CountingMatcher(),
+                      LocalizerConfig(match_nn_first=False))
+    p = plain.localize_features(feats, CAM)
+    assert p.success and not p.verified_by_nearest and p.attempts[0].matching == "matcher"
+    assert abs(pose_error(p.R, p.t, R, t)[0] - dt) < 0.005
+
+
+def test_nearest_neighbours_that_fail_fall_back_to_the_matcher(scene):
+    m, R, t, feats, labels = scene
+    prob = one_hot_probs(labels, m.num_landmarks)
+    # a strict ratio test leaves too few nearest-neighbour matches for lambda_i: the learned matcher
+    # (here a ratio test of 1.0) runs for that candidate and verifies it
+    matcher = CountingMatcher()
+    loc = Localizer(m, FakeRecognizer(feats.keypoints, prob), None, matcher,
+                    LocalizerConfig(match_nn_first=True, nn_ratio_test=0.05))
+    r = loc.localize_features(feats, CAM)
+    assert r.success and not r.verified_by_nearest and matcher.calls >= 1
+    assert r.attempts[-1].matching == "matcher" and r.attempts[-1].num_inliers >= 64
+    dt, dr = pose_error(r.R, r.t, R, t)
+    assert dt < 0.01 and dr < 0.1

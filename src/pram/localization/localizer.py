@@ -65,6 +65,20 @@ def rank_landmarks(prob: np.ndarray, outlier_threshold: float = 0.9, num_candida
     return Candidates(kept, labels.astype(np.int64), conf.astype(np.float32), ranked[:num_candidates])
 
 
+def quantized_int8(model):
+    """The model with its linear layers in int8 (dynamic quantization); unchanged off the CPU, where
+    torch has no such kernels."""
+    import warnings
+
+    import torch
+    if next(model.parameters()).device.type != "cpu":
+        logger.info("recognition_int8: the recognizer is not on the CPU, kept in float")
+        return model
+    with warnings.catch_warnings():  # torch.ao.quantization announces its move to torchao
+        warnings.simplefilter("ignore")
+        return torch.ao.quantization.quantize_dynamic(model, {torch.nn.Linear}, dtype=torch.qint8)
+
+
 @dataclass
 class Verified:
     """The first candidate whose landmark-wise matches gave a pose with >= lambda_i inliers."""
@@ -119,6 +133,8 @@ class Localizer(BaseLocalizer):
             cfg = work.config()
         fcfg = dataclasses.replace(cfg.features, name=m.feature_name)
         recognizer = load_recognizer(work.recognizer, m.recognizer_key, device=device)
+        if cfg.localizer.recognition_int8:
+            recognizer = quantized_int8(recognizer)
         extractor = get_extractor(fcfg, device=device)
         mcfg = cfg.matcher
         if cfg.localizer.match_min_score is not None:
@@ -155,12 +171,14 @@ class Localizer(BaseLocalizer):
         members = self.covisible_with(label) if self.cfg.match_covisible_keypoints else np.array([label])
         return np.nonzero(np.isin(labels, members))[0]
 
-    def match_landmark(self, query: Features, label: int, keypoints: np.ndarray) -> np.ndarray:
+    def match_landmark(self, query: Features, label: int, keypoints: np.ndarray, nearest: bool = False) -> np.ndarray:
         """Landmark-wise matching: the query keypoints `keypoints` (indices) against landmark `label`'s
-        VRF by the map's matcher. (M, 2) rows of query keypoint index, map point index."""
+        VRF by the map's matcher (nearest: by mutual nearest neighbours). (M, 2) rows of query keypoint
+        index, map point index."""
         matcher = self.landmark_matcher(query.descriptors.shape[1])
         view = self.views[label]
-        m = matcher.match(query.subset(keypoints), view)
+        sub = query.subset(keypoints)
+        m = matcher.match_nearest(sub, view) if nearest else matcher.match(sub, view)
         return np.stack([keypoints[m.indices[:, 0]], view.point_ids[m.indices[:, 1]]], 1).astype(np.int64)
 
     def pose_from_matches(self, points2d: np.ndarray, point_ids: np.ndarray, camera: Camera) -> PoseEstimate | None:
@@ -185,13 +203,18 @@ class Localizer(BaseLocalizer):
 
     def refine_by_projection(self, keypoints: np.ndarray, descriptors: np.ndarray, point_ids: np.ndarray,
                              start: PoseEstimate, camera: Camera, radius: float | Sequence[float] | None = None,
-                             passes: int = 1, min_sim: float | None = None) -> Refinement:
+                             passes: int = 1, min_sim: float | None = None, shortcuts: bool = False) -> Refinement:
         """Step 6's matching by projection and pose re-estimation (refine.refine_with_covisible) of the
         query keypoints (descriptors from unit_descriptors) against these map points, from `start`:
         one round per radius (None: LocalizerConfig.refine_radius_px), `passes` passes, descriptor
-        test min_sim (None: LocalizerConfig.refine_descriptor_min_sim). The Refinement's keypoint_ids
-        index `keypoints`, its point_ids index `point_ids`."""
-        cfg = self.cfg if min_sim is None else dataclasses.replace(self.cfg, refine_descriptor_min_sim=min_sim)
+        test min_sim (None: LocalizerConfig.refine_descriptor_min_sim). shortcuts: with Algorithm 1's
+        refine_wide_round_max_points and refine_again_shift_px (else every round takes every point and
+        every pass may run, as the tracker's rounds do). The Refinement's keypoint_ids index
+        `keypoints`, its point_ids index `point_ids`."""
+        changes: dict = {} if shortcuts else {"refine_wide_round_max_points": 0, "refine_again_shift_px": 0.0}
+        if min_sim is not None:
+            changes["refine_descriptor_min_sim"] = min_sim
+        cfg = dataclasses.replace(self.cfg, **changes)
         return refine_with_covisible(keypoints, descriptors, self.xyz[point_ids], self.point_descriptors_unit[point_ids],
                                      start, camera, cfg, radius, normalized=True, passes=passes)
 
@@ -272,30 +295,35 @@ class Localizer(BaseLocalizer):
         with >= lambda_i inliers. Returns (it or None, the failed candidate with most inliers or None)."""
         cfg, tm = self.cfg, res.timings_ms
         best: Verified | None = None
+        # mutual nearest neighbours first: when they verify a landmark, its learned matching is saved
+        nearest_first = cfg.match_nn_first and self.landmark_matcher(query.descriptors.shape[1]).mode == "matcher"
         for lab, conf, _ in cand.ranked:
             q_idx = query_sets[lab]
             attempt = CandidateAttempt(lab, conf, len(q_idx))
             res.attempts.append(attempt)
             res.candidates_tried += 1
-            t0 = time.perf_counter()
-            pairs = self.match_landmark(query, lab, q_idx)
-            tm["matching"] += (time.perf_counter() - t0) * 1000
-            attempt.num_matches = len(pairs)
-            if len(pairs) < max(cfg.min_matches, 4):
-                continue
-            t0 = time.perf_counter()
-            est = self.pose_from_matches(query.keypoints[pairs[:, 0]], pairs[:, 1], camera)
-            tm["pose"] += (time.perf_counter() - t0) * 1000
-            attempt.num_inliers = est.num_inliers if est is not None else 0
-            logger.debug("landmark %d: %d keypoints, %d matches, %d inliers", lab, len(q_idx), len(pairs),
-                         attempt.num_inliers)
-            if est is None:
-                continue
-            if est.num_inliers >= cfg.min_inliers:
-                res.verification_matches, res.verification_inliers = pairs, est.inliers
-                return Verified(lab, est, pairs), best
-            if best is None or est.num_inliers > best.pose.num_inliers:
-                best = Verified(lab, est, pairs)
+            ways = ("nearest", "matcher") if nearest_first else ("matcher",)
+            for way in ways:
+                t0 = time.perf_counter()
+                pairs = self.match_landmark(query, lab, q_idx, nearest=way == "nearest")
+                tm["matching"] += (time.perf_counter() - t0) * 1000
+                attempt.num_matches, attempt.num_inliers, attempt.matching = len(pairs), 0, way
+                if len(pairs) < max(cfg.min_matches, 4):
+                    continue
+                t0 = time.perf_counter()
+                est = self.pose_from_matches(query.keypoints[pairs[:, 0]], pairs[:, 1], camera)
+                tm["pose"] += (time.perf_counter() - t0) * 1000
+                attempt.num_inliers = est.num_inliers if est is not None else 0
+                logger.debug("landmark %d (%s): %d keypoints, %d matches, %d inliers", lab, way, len(q_idx),
+                             len(pairs), attempt.num_inliers)
+                if est is None:
+                    continue
+                if est.num_inliers >= cfg.min_inliers:
+                    res.verification_matches, res.verification_inliers = pairs, est.inliers
+                    res.verified_by_nearest = way == "nearest"
+                    return Verified(lab, est, pairs), best
+                if way == "matcher" and (best is None or est.num_inliers > best.pose.num_inliers):
+                    best = Verified(lab, est, pairs)
         return None, best
 
     def pooled_pose(self, query: Features, camera: Camera, cand: Candidates, verified: Verified) -> PoseEstimate:
@@ -335,9 +363,10 @@ class Localizer(BaseLocalizer):
                 kp_ids = ref.keypoint_ids
             else:
                 ref = self.refine_by_projection(query.keypoints[ref_kp], self.unit_descriptors(query.descriptors[ref_kp]),
-                                                pts, start, camera, passes=cfg.refine_passes)
+                                                pts, start, camera, passes=cfg.refine_passes, shortcuts=True)
                 kp_ids = ref_kp[ref.keypoint_ids]
             res.timings_ms["refinement"] = (time.perf_counter() - t0) * 1000
+            res.refine_passes_run = ref.passes
             if ref.pose is not None and ref.pose.num_inliers >= est.num_inliers:
                 final = ref.pose
                 final_matches = np.stack([kp_ids, pts[ref.point_ids]], 1).astype(np.int64)
