@@ -230,6 +230,18 @@ def tracker_config(assignments: list[str]):
         raise SystemExit(f"tracking.py: error: {e}") from None
 
 
+def localizer_overrides(assignments: list[str]) -> dict:
+    """--localizer FIELD=VALUE... -> {"localizer": {...}} for PramConfig.updated, each value parsed as
+    `pram track --set localizer.FIELD=VALUE` parses it."""
+    from pram import PramError
+    from pram.config import LocalizerConfig, parse_overrides
+    try:
+        return parse_overrides([f"localizer.{a}" for a in assignments], {"localizer": LocalizerConfig},
+                               option="--localizer")
+    except PramError as e:
+        raise SystemExit(f"tracking.py: error: {e}") from None
+
+
 def seed_means(summaries: list[tuple[str, dict]], seeds: list[int]) -> list[tuple[str, dict]]:
     """One row per sequence: each method's recalls and times averaged over the seeds."""
     out = []
@@ -263,11 +275,15 @@ def main() -> None:
                          "other: the seed alone moves 7Scenes recall by a few frames (default: WORK's)")
     ap.add_argument("--tracker", action="append", default=[], metavar="FIELD=VALUE",
                     help="a TrackerConfig field for this run, e.g. polish_radius_px=15 (repeatable)")
+    ap.add_argument("--localizer", action="append", default=[], metavar="FIELD=VALUE",
+                    help="a LocalizerConfig field on top of the WORK's, e.g. pose_backend=pycolmap-lm (repeatable)")
     args = ap.parse_args()
     tracker_cfg = tracker_config(args.tracker)
+    loc_over = localizer_overrides(args.localizer)
     if not args.work7 and not args.demo:
         ap.error("give --work7 and/or --demo")
     from pram.localization.localizer import Localizer
+    from pram.work import WorkDir
     summaries: list[tuple[str, dict]] = []
     jobs = []
     if args.work7:
@@ -277,7 +293,7 @@ def main() -> None:
     t0 = time.perf_counter()
     for work, make in jobs:
         for seed in args.seeds:
-            loc = Localizer.from_work(work)
+            loc = Localizer.from_work(work, WorkDir(work).config().updated(loc_over) if loc_over else None)
             if seed is not None:
                 loc.cfg.ransac.seed = seed
             cache: dict = {}

@@ -442,6 +442,9 @@ def test_tracking_benchmark_table_and_recovery(wall):
     assert [n for n, _ in means] == ["wall with a cut, mean of seeds 0/1"]
     assert means[0][1]["tracker"]["recall"] == rows["tracker"]["recall"]
     assert bench.tracker_config(["polish_radius_px=15", "passes=2"]).polish_radius_px == 15
+    assert bench.localizer_overrides(["pose_backend=pycolmap-lm"]) == {"localizer": {"pose_backend": "pycolmap-lm"}}
+    with pytest.raises(SystemExit, match="--localizer"):
+        bench.localizer_overrides(["no_such_field=1"])
     with pytest.raises(SystemExit):
         bench.tracker_config(["no_such_field=1"])
 
