@@ -90,15 +90,16 @@ def measure(work: Path, dataset: Path, max_queries: int | None = None, threads: 
     from pram.geometry import Pose
     from pram.io_utils import read_image
     from pram.localization.localizer import Localizer
+    from pram.pipeline import query_recognition_precision
     from pram.recognition.labels import labelled_points
-    from pram.recognition.precision import recognition_precision
     from pram.work import WorkDir
 
     if threads:
         torch.set_num_threads(int(threads))
     rss_start = peak_rss_mb()
     t0 = time.perf_counter()
-    loc_cfg = WorkDir(work).config()
+    wd = WorkDir(work)
+    loc_cfg = wd.config()
     if sets:
         loc_cfg = loc_cfg.updated(parse_overrides(sets, config_sections()))
     loc = Localizer.from_work(work, loc_cfg)
@@ -111,8 +112,7 @@ def measure(work: Path, dataset: Path, max_queries: int | None = None, threads: 
     if not queries:
         raise SystemExit(f"{dataset} lists no queries")
     rows, estimates = [], {}
-    points = labelled_points(WorkDir(work))  # precision@1 of every query's labels (outside the timings)
-    ecfg = loc_cfg.evaluation
+    points = labelled_points(wd)  # precision@1 of every query's labels (outside the timings)
     correct = labelled = 0
     for i, name in enumerate(queries):
         t0 = time.perf_counter()
@@ -125,11 +125,8 @@ def measure(work: Path, dataset: Path, max_queries: int | None = None, threads: 
         if i == 0:
             continue  # warm-up
         if name in ds.poses and res.features is not None:
-            gt = ds.poses[name]
-            p = recognition_precision(loc.recognizer, points, res.features, ds.cameras[name].K, gt.R, gt.t,
-                                      scene=ds.name if len(loc.map.scene_names) > 1 else None, radius_px=ecfg.recognition_radius_px,
-                                      visibility_neighbors=ecfg.recognition_visibility_neighbors,
-                                      max_tokens=loc.cfg.recognition_max_keypoints)
+            p = query_recognition_precision(loc, points, res.features, ds, name, loc_cfg,
+                                            scene=ds.name if len(loc.map.scene_names) > 1 else None)
             correct, labelled = correct + p["correct"], labelled + p["keypoints"]
         nver = len(res.verification_matches) if res.verification_matches is not None else 0
         rows.append({"name": name, "decode": decode_ms, "floor": floor_ms, **res.timings_ms, "success": res.success,
@@ -226,9 +223,8 @@ def table(results: list[dict]) -> str:
         m = r["median_ms"]
         rec = "/".join(f"{r['recall'][k]:.2f}" if k in r["recall"] else "-" for k in keys)
         key = (r["work"], r["dataset"])
-        built.setdefault(key, r)  # the pair's first row: as built, or the first variant
-        ref = built.get(key)
-        delta = "-" if ref is None or ref is r else "/".join(
+        ref = built.setdefault(key, r)  # the pair's first row: as built, or the first variant
+        delta = "-" if ref is r else "/".join(
             f"{r['recall'].get(k, 0) - ref['recall'].get(k, 0):+.3f}" for k in keys)
         ratio = r["ratio_total_floor"]
         anon = r["rss_end_mb"].get("RssAnon", float("nan"))

@@ -216,7 +216,6 @@ def recognition_precision_on_queries(loc, results: dict[str, LocalizationResult]
     seen by the localizer) with every labelled 3D point of WORK (pruned ones too: they are still on their
     landmark's surface)."""
     from .recognition.labels import labelled_points
-    from .recognition.precision import recognition_precision
     points = labelled_points(work)
     correct = total = 0
     for ds in datasets:
@@ -224,15 +223,23 @@ def recognition_precision_on_queries(loc, results: dict[str, LocalizationResult]
             r = results.get(ds.prefix + q)
             if q not in ds.poses or r is None or r.features is None:
                 continue
-            pose = ds.poses[q]
-            p = recognition_precision(loc.recognizer, points, r.features, ds.cameras[q].K, pose.R, pose.t,
-                                      scene=ds.name if len(datasets) > 1 else None,
-                                      radius_px=cfg.evaluation.recognition_radius_px,
-                                      visibility_neighbors=cfg.evaluation.recognition_visibility_neighbors,
-                                      max_tokens=loc.cfg.recognition_max_keypoints)
+            p = query_recognition_precision(loc, points, r.features, ds, q, cfg,
+                                            scene=ds.name if len(datasets) > 1 else None)
             correct += p["correct"]
             total += p["keypoints"]
     return correct / total if total else None
+
+
+def query_recognition_precision(loc, points, features, ds: PosedDataset, name: str, cfg: PramConfig,
+                                scene: str | None = None) -> dict:
+    """recognition.precision.recognition_precision of one query of `ds` (its GT pose and intrinsics),
+    with the evaluation's label radius and visibility and the localizer's recognizer and token sets."""
+    from .recognition.precision import recognition_precision
+    pose = ds.poses[name]
+    return recognition_precision(loc.recognizer, points, features, ds.cameras[name].K, pose.R, pose.t, scene=scene,
+                                 radius_px=cfg.evaluation.recognition_radius_px,
+                                 visibility_neighbors=cfg.evaluation.recognition_visibility_neighbors,
+                                 max_tokens=loc.cfg.recognition_max_keypoints)
 
 
 def localize_and_evaluate(work: WorkDir | Path | str, datasets: Sequence[PosedDataset], cfg: PramConfig,
