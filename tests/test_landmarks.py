@@ -210,6 +210,52 @@ def test_pruning_removes_exactly_the_overlapping_points():
 # full build on a synthetic reconstruction
 
 
+def _prune_by_pairs(xyz, image_points, projectors, radius):
+    """The pruning rule read literally (paper Sec. 3.2): at step i each undecided point it observes is
+    projected into every earlier image and dropped within radius of a point kept at that step."""
+    keep, decided, kept_at = np.zeros(len(xyz), bool), np.zeros(len(xyz), bool), []
+    for i, pts in enumerate(image_points):
+        cand = np.asarray(pts, np.int64)[~decided[np.asarray(pts, np.int64)]]
+        ok = np.ones(len(cand), bool)
+        for j in range(i):
+            uv_kept, valid_kept = projectors[j](xyz[kept_at[j]])
+            uv, valid = projectors[j](xyz[cand])
+            for n in np.nonzero(valid & ok)[0]:
+                d = np.linalg.norm(uv_kept[valid_kept] - uv[n], axis=1)
+                ok[n] = not (len(d) and d.min() < radius)
+        keep[cand[ok]] = True
+        decided[cand] = True
+        kept_at.append(cand[ok])
+    return keep
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_pruning_matches_the_pairwise_rule_on_random_landmarks(seed):
+    """The one-query-per-image pruning decides every point as the pairwise rule does, for several radii
+    and through prune_landmark_to_coverage's shared projections."""
+    rng = np.random.default_rng(seed)
+    cam = _pinhole()
+    M, n_img = 400, 12
+    xyz = np.c_[rng.uniform(-2, 2, (M, 2)), rng.uniform(4, 8, M)]
+    projectors, image_points = [], []
+    for _ in range(n_img):
+        t = np.r_[rng.uniform(-1.5, 1.5, 2), rng.uniform(-1, 1)]
+        projectors.append(make_projector(cam, np.eye(3), -t))
+        _, valid = projectors[-1](xyz)
+        seen = np.nonzero(valid & (rng.random(M) < 0.4))[0]
+        image_points.append(seen)
+    order = np.argsort([-len(s) for s in image_points], kind="stable")
+    image_points = [image_points[i] for i in order]
+    projectors = [projectors[i] for i in order]
+    for radius in (3.0, 12.0, 40.0):
+        want = _prune_by_pairs(xyz, image_points, projectors, radius)
+        got = prune_landmark(xyz, image_points, projectors, radius)
+        assert 0 < want.sum() < M
+        assert np.array_equal(got, want), radius
+    keep, r = prune_landmark_to_coverage(xyz, image_points, projectors, [3.0, 12.0, 40.0], 0.45)
+    assert np.array_equal(keep, _prune_by_pairs(xyz, image_points, projectors, r))
+
+
 def synthetic_scene(tmp: Path, rng, world_R=np.eye(3), prefix="", n_cams=24, dim=32):
     """A 10 x 8 room (walls with random points, z up before world_R), cameras walking around at eye
     height looking at the walls; features.h5 with per-point descriptors plus noise."""

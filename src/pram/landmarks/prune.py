@@ -36,39 +36,53 @@ def make_projector(camera: pycolmap.Camera, R: np.ndarray, t: np.ndarray) -> Pro
     return project
 
 
+class LandmarkProjections:
+    """The landmark's points projected into each of its reference images, on first use and once: the
+    radii that prune_landmark_to_coverage tries share them."""
+
+    def __init__(self, xyz: np.ndarray, projectors: Sequence[Projector]):
+        self.xyz, self.projectors = xyz, projectors
+        self._cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+
+    def __getitem__(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        if i not in self._cache:
+            self._cache[i] = self.projectors[i](self.xyz)
+        return self._cache[i]
+
+
 def prune_landmark(xyz: np.ndarray, image_points: Sequence[np.ndarray], projectors: Sequence[Projector],
-                   radius: float = 25.0) -> np.ndarray:
+                   radius: float = 25.0, projections: LandmarkProjections | None = None) -> np.ndarray:
     """Keep-mask over the landmark's (M, 3) points. image_points[i]: indices (into xyz) of the points
     observed by the i-th image, images sorted by decreasing observation count; projectors[i] projects
-    into that image."""
+    into that image.
+
+    The points kept at step j never change afterwards, so right after step j every point still
+    undecided is tested once against them in image j ("shadowed"); at step i a candidate is dropped
+    if an earlier step shadowed it. The same decisions as testing each candidate against every earlier
+    image at its own step, with one k-d tree query per image instead of one per pair of images (the
+    images of a landmark grow with the density of the capture: the pairs grew quadratically)."""
     M = len(xyz)
+    proj = projections if projections is not None else LandmarkProjections(xyz, projectors)
     keep = np.zeros(M, dtype=bool)
     decided = np.zeros(M, dtype=bool)
-    trees: list[cKDTree | None] = []  # kept points of step j, at their positions in image j
-    for i, (pts, proj) in enumerate(zip(image_points, projectors)):
+    shadowed = np.zeros(M, dtype=bool)  # within radius of a point kept at an earlier step, in its image
+    last = len(image_points) - 1
+    for i, pts in enumerate(image_points):
         pts = np.asarray(pts, dtype=np.int64)
         cand = pts[~decided[pts]]
-        ok = np.ones(len(cand), dtype=bool)
-        for j in range(i):
-            if trees[j] is None or not ok.any():
-                continue
-            live = np.nonzero(ok)[0]
-            uv, valid = projectors[j](xyz[cand[live]])
-            if not valid.any():
-                continue
-            hit = np.zeros(len(live), dtype=bool)
-            d, _ = trees[j].query(uv[valid], k=1, distance_upper_bound=radius)
-            hit[valid] = d < radius
-            ok[live[hit]] = False
-        keep[cand[ok]] = True
+        new = cand[~shadowed[cand]]
+        keep[new] = True
         decided[cand] = True
-        new = cand[ok]
-        tree = None
-        if len(new):
-            uv, valid = proj(xyz[new])
-            if valid.any():
-                tree = cKDTree(uv[valid])
-        trees.append(tree)
+        if not len(new) or i == last:
+            continue
+        uv, valid = proj[i]
+        src = new[valid[new]]
+        if not len(src):
+            continue
+        rest = np.nonzero(~decided & ~shadowed & valid)[0]
+        if len(rest):
+            d, _ = cKDTree(uv[src]).query(uv[rest], k=1, distance_upper_bound=radius)
+            shadowed[rest[d < radius]] = True
     return keep
 
 
@@ -90,8 +104,9 @@ def prune_landmark_to_coverage(xyz: np.ndarray, image_points: Sequence[np.ndarra
     if not len(radii):
         raise ValueError("no pruning radius given")
     n_first = len(np.unique(image_points[0])) if len(image_points) else 0
+    projections = LandmarkProjections(xyz, projectors)
     for r in radii:
-        keep = prune_landmark(xyz, image_points, projectors, r)
+        keep = prune_landmark(xyz, image_points, projectors, r, projections)
         if n_first >= min_coverage * keep.sum():
             break
     return keep, r
