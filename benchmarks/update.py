@@ -4,6 +4,7 @@ rest, fine-tune; compare with one map of both built from nothing.
     python benchmarks/update.py split DATASET --at NAME --out DIR [--queries-by name|nearest]
     python benchmarks/update.py run FIRST SECOND (--into | --new-scene) --work DIR [--fresh DATASET...]
         [--max-steps N] [--set SECTION.KEY=VALUE ...] [--json OUT.json] [--out TABLE.md] [--reuse]
+        [--query-blocks B]
 
 `split` cuts a posed dataset at a name: the mapping images that sort before NAME form
 DIR/<dataset>-first, the others DIR/<dataset>-rest (images linked, gt/ shared); a query goes with the
@@ -129,14 +130,21 @@ def _update_and_fine_tune(base: Path, work: Path, second: Path, into: str | None
     return out
 
 
-def _recall(work: Path, dataset: Path, scene_prefix: str) -> dict | None:
+def _recall(work: Path, dataset: Path, scene_prefix: str, query_blocks: int | None = None,
+            mapping: set[str] | None = None) -> dict | None:
     """Recall of the dataset's queries with WORK's map (names prefixed as the map names its scene);
-    None when the dataset has no queries."""
+    None when the dataset has no queries. query_blocks B: every frame of the queries' blocks of B
+    frames instead (_common.query_block_frames), none of them a mapping image of either part (`mapping`)."""
+    import dataclasses
+    from _common import query_block_frames
     from pram.datasets.layout import load_dataset
     from pram.pipeline import localize_and_evaluate
     from pram.work import WorkDir
     ds = load_dataset(dataset)
     ds.prefix = scene_prefix
+    if query_blocks:
+        ds = dataclasses.replace(ds, queries=[n for n in query_block_frames(ds, query_blocks)
+                                              if n not in (mapping or set())])
     if not ds.queries:
         return None
     w = WorkDir(work)
@@ -160,21 +168,24 @@ def run(args) -> dict:
     base = _map_and_train([first], root / "base", args.max_steps, args.reuse, over)
     upd = _update_and_fine_tune(root / "base", root / "updated", second, into, args.max_steps, args.reuse)
     fresh = _map_and_train(fresh_inputs, root / "fresh", args.max_steps, args.reuse, over)
+    mapping = set(load_dataset(first).mapping) | set(load_dataset(second).mapping)
+    blocks = {"query_blocks": args.query_blocks, "mapping": mapping}
     # how each map names the halves' images: prefixed in a multi-scene map
     multi_updated = not args.into
     multi_fresh = len(fresh_inputs) > 1
     fresh_prefix = {first: f"{first_name}/" if multi_fresh else "", second: f"{second_name}/" if multi_fresh else ""}
     rows = {
-        "first, base": _recall(root / "base", first, ""),
-        "first, updated": _recall(root / "updated", first, f"{first_name}/" if multi_updated else ""),
-        "second, updated": _recall(root / "updated", second, f"{second_name}/" if multi_updated else ""),
-        "first, fresh": _recall(root / "fresh", first, fresh_prefix[first]),
-        "second, fresh": _recall(root / "fresh", second, fresh_prefix[second]),
+        "first, base": _recall(root / "base", first, "", **blocks),
+        "first, updated": _recall(root / "updated", first, f"{first_name}/" if multi_updated else "", **blocks),
+        "second, updated": _recall(root / "updated", second, f"{second_name}/" if multi_updated else "", **blocks),
+        "first, fresh": _recall(root / "fresh", first, fresh_prefix[first], **blocks),
+        "second, fresh": _recall(root / "fresh", second, fresh_prefix[second], **blocks),
     }
     fresh_total = fresh["map_s"] + fresh["train_s"]
     update_total = upd["update_s"] + upd["train_s"]
     out = {"machine": machine(), "first": str(first), "second": str(second), "into": into,
-           "fresh_inputs": [str(p) for p in fresh_inputs], "max_steps": args.max_steps, "base": base,
+           "fresh_inputs": [str(p) for p in fresh_inputs], "max_steps": args.max_steps,
+           "query_blocks": args.query_blocks, "base": base,
            "update": upd, "fresh": fresh, "update_share_of_fresh_time": update_total / fresh_total,
            "recall": rows, "date": time.strftime("%Y-%m-%d")}
     return out
@@ -184,7 +195,8 @@ def table(r: dict) -> str:
     from pram.evaluation.metrics import recall_key
     keys = [f"({t * 100:g} cm, {d:g} deg)" for t, d in THRESHOLDS]
     lines = [f"{Path(r['first']).name} + {Path(r['second']).name} ({'--into' if r['into'] else 'new scene'}), "
-             f"{r['date']}, {r['machine']}", "",
+             f"{r['date']}, {r['machine']}"
+             + (f"; queries: every frame of their blocks of {r['query_blocks']}" if r.get("query_blocks") else ""), "",
              "| queries, map | " + " | ".join(keys) + " |", "|---|" + "---|" * len(keys)]
     for name, row in r["recall"].items():
         if row is None:
@@ -222,6 +234,9 @@ def main() -> None:
     rp.add_argument("--json", default=None)
     rp.add_argument("--out", default=None, help="markdown file to append the table to")
     rp.add_argument("--reuse", action="store_true", help="keep the phases already done in --work")
+    rp.add_argument("--query-blocks", type=int, default=None, metavar="B",
+                    help="localize every frame of each listed query's block of B frames (7-Scenes: 50), "
+                         "mapping images left out, instead of the listed queries")
     args = ap.parse_args()
     if args.command == "split":
         split_dataset(Path(args.dataset), args.at, Path(args.out), args.queries_by)

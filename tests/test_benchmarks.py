@@ -209,6 +209,25 @@ def test_latency_times_every_stage_against_the_floor(tiny_scene, tiny_work, tmp_
             latency.main([str(tiny_work), str(tiny_scene), "--variant", bad])
 
 
+def test_landmark_stage_times_each_step_without_touching_the_work(tiny_work, tmp_path, capsys):
+    stage = _script("landmark_stage")
+    before = {p.name: p.stat().st_mtime_ns for p in tiny_work.iterdir()}
+    js = tmp_path / "stage.json"
+    stage.main([str(tiny_work), "--repeat", "2", "--json", str(js)])
+    (row,) = json.loads(js.read_text())["rows"]
+    assert row["repeat"] == 2 and row["seconds"] > 0
+    (scene,) = row["scenes"].values()
+    assert scene["images"] == 24 and scene["landmarks"] >= 1 and scene["points3d_filtered"] > 0
+    assert set(scene["seconds"]) == set(stage.STEPS) and set(row["map_seconds"]) == set(stage.MAP_STEPS)
+    assert sum(scene["seconds"].values()) + sum(row["map_seconds"].values()) <= row["seconds"]
+    out = capsys.readouterr().out
+    assert "| pruning |" in out.splitlines()[1]  # the header, after the date and machine line
+    assert f"| {row['seconds']:.2f} |" in out
+    assert {p.name: p.stat().st_mtime_ns for p in tiny_work.iterdir()} == before
+    with pytest.raises(SystemExit, match="not a finished WORK"):
+        stage.main([str(tmp_path)])
+
+
 def test_descriptor_encodings_share_the_recognizer_and_shrink_the_map(tiny_scene, tiny_work, tmp_path):
     descriptors = _script("descriptors")
     out, js = tmp_path / "desc.md", tmp_path / "desc.json"

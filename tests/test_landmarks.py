@@ -368,6 +368,13 @@ def test_build_auto_and_bad_input(tmp_path):
                                LandmarkConfig(num_landmarks="auto", auto_min_support=100), "synthetic")
     assert stats["scenes"]["s"]["auto_trials"]
     assert stats["landmarks"] >= 4
+    # each step's seconds, per scene and for the map as a whole (benchmarks/landmark_stage.py reads them)
+    steps = stats["scenes"]["s"]["timings_s"]
+    assert set(steps) == {"model_arrays", "filter", "landmarks", "pruning", "descriptors", "coverage"}
+    assert set(stats["timings_s"]) == {"assemble", "encode_and_write", "pictures"}
+    assert all(v >= 0 for v in [*steps.values(), *stats["timings_s"].values()])
+    assert sum(steps.values()) <= stats["seconds"]
+    assert json.loads((tmp_path / "w" / "map_stats.json").read_text())["timings_s"] == stats["timings_s"]
     with pytest.raises(PramError):
         build_landmark_map({"s": rec}, tmp_path / "missing.h5", WorkDir(tmp_path / "w"), LandmarkConfig(), "x")
     with pytest.raises(PramError):

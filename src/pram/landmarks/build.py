@@ -161,6 +161,8 @@ class SceneLandmarks:
     offset: int = 0
     # (K,) the map's label of each of the scene's landmarks; None: offset + 1 .. offset + K
     landmark_ids: np.ndarray | None = None
+    # seconds of each step (model arrays, filter, landmarks, pruning, descriptors, coverage)
+    timings_s: dict = dataclasses.field(default_factory=dict)
 
     @property
     def global_ids(self) -> np.ndarray:
@@ -177,7 +179,9 @@ class SceneLandmarks:
 
 def build_scene(scene: str, rec: pycolmap.Reconstruction, ff: h5py.File, cfg: LandmarkConfig) -> SceneLandmarks:
     """Filter, cluster, choose VRFs, prune and describe one scene. Labels here are 0..K-1."""
+    clock = _Clock()
     sd = scene_arrays(rec)
+    clock.lap("model_arrays")
     P, I = len(sd.xyz), len(sd.image_names)
     if P == 0 or I == 0:
         raise PramError(f"scene {scene}: the reference model has no 3D points or no registered images")
@@ -186,6 +190,7 @@ def build_scene(scene: str, rec: pycolmap.Reconstruction, ff: h5py.File, cfg: La
     if len(fidx) == 0:
         raise PramError(f"scene {scene}: the covariance filter removed every 3D point")
     f_obs_point, f_obs_image = filtered_observations(sd, fidx)
+    clock.lap("filter")
 
     up, up_method = estimate_up(sd.R, sd.centers)
     xy = project_to_ground(sd.xyz[fidx], up)
@@ -200,7 +205,23 @@ def build_scene(scene: str, rec: pycolmap.Reconstruction, ff: h5py.File, cfg: La
     K = int(labels.max()) + 1
     if K < n_req:
         logger.warning("scene %s: %d landmarks requested, %d formed", scene, n_req, K)
-    return describe_scene(scene, sd, fidx, labels, ff, cfg, up, up_method, n_req, trials)
+    clock.lap("landmarks")
+    out = describe_scene(scene, sd, fidx, labels, ff, cfg, up, up_method, n_req, trials)
+    out.timings_s = {**clock.laps, **out.timings_s}
+    return out
+
+
+class _Clock:
+    """Seconds between laps, by name."""
+
+    def __init__(self) -> None:
+        self.laps: dict[str, float] = {}
+        self._t = time.perf_counter()
+
+    def lap(self, name: str) -> None:
+        now = time.perf_counter()
+        self.laps[name] = self.laps.get(name, 0.0) + now - self._t
+        self._t = now
 
 
 def filtered_observations(sd: SceneData, fidx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -217,6 +238,7 @@ def describe_scene(scene: str, sd: SceneData, fidx: np.ndarray, labels: np.ndarr
     """VRFs, pruning, descriptors and coverage of one scene's landmarks: the points fidx (sorted indices
     into sd) with their labels 0..K-1. reuse (a map update): only its `prune` landmarks are pruned
     again, the others keep their points' `kept` flags and their radii."""
+    clock = _Clock()
     I = len(sd.image_names)
     f_obs_point, f_obs_image = filtered_observations(sd, fidx)
     K = int(labels.max()) + 1
@@ -245,12 +267,14 @@ def describe_scene(scene: str, sd: SceneData, fidx: np.ndarray, labels: np.ndarr
                 sd.xyz[fidx[pts]], image_points, [projectors[i] for i in orders[lab]], radii,
                 cfg.prune_min_vrf_coverage)
             kept[pts] = keep_local
+    clock.lap("pruning")  # with the VRFs
 
     kidx = fidx[kept]  # sorted indices into sd
     # the points the map stores: the kept ones, or every filtered one with `kept` as its VRF flag
     stored = np.ones_like(kept) if cfg.keep_pruned_for_refinement else kept
     desc = _medoid_descriptors(ff, scene, sd, fidx[stored])
     desc = reduce_dimension(desc, cfg.descriptor_dim)
+    clock.lap("descriptors")
 
     # VRF coverage: share of the landmark's points its VRF observes (filtered and kept points)
     ksel = np.isin(sd.obs_point, kidx)
@@ -269,12 +293,13 @@ def describe_scene(scene: str, sd: SceneData, fidx: np.ndarray, labels: np.ndarr
             in_view_k[lab] = make_projector(sd.cameras[v], sd.R[v], sd.t[v])(sd.xyz[pts])[1].mean()
 
     vrf_f = [_vrf_fields(sd.cameras[v], sd.R[v], sd.t[v]) for v in vrf]
+    clock.lap("coverage")
     return SceneLandmarks(
         scene=scene, sd=sd, up=up, up_method=up_method, labels=labels, fidx=fidx, kept=kept, kidx=kidx,
         stored=stored, desc=desc, vrf=vrf, vrf_fields=vrf_f, counts=counts, num_landmarks=K, requested=requested,
         trials=trials,
         radii_used=radii_used, cov_f=cov_f, cov_k=cov_k, in_view_k=in_view_k, support_k=support_k,
-        n_obs=len(sd.obs_point))
+        n_obs=len(sd.obs_point), timings_s=clock.laps)
 
 
 def build_landmark_map(models: dict[str, pycolmap.Reconstruction], features_path: Path, work: WorkDir,
@@ -324,6 +349,7 @@ def write_landmark_map(results: list[SceneLandmarks], work: WorkDir, cfg: Landma
     keep their label but no longer have points (a map update); revision: map updates since `pram map`.
     Returns the statistics."""
     t0 = time.perf_counter() if t0 is None else t0
+    t_map = time.perf_counter()
     retired = retired or {}
     scenes = [r.scene for r in results]
     L = max([int(r.global_ids.max()) for r in results if r.num_landmarks] + list(retired) + [0])
@@ -360,6 +386,7 @@ def write_landmark_map(results: list[SceneLandmarks], work: WorkDir, cfg: Landma
         vrf_tvec=np.asarray(t).reshape(L, 3),
         covisibility=np.concatenate(covis), config=cfg_dict, vrf_image_names=vrf_names,
         point_in_vrf=np.concatenate(in_vrf) if cfg.keep_pruned_for_refinement else None, revision=revision)
+    t_encode = time.perf_counter()
     # quantized from the float32 medoids; matching uses what the file decodes to
     encode_map_descriptors(m, cfg.descriptor_encoding, desc_all, cfg.descriptor_pq_subvectors, cfg.seed)
     m.landmarks_id = compute_landmarks_id(feature_name, {
@@ -370,6 +397,10 @@ def write_landmark_map(results: list[SceneLandmarks], work: WorkDir, cfg: Landma
 
     stats = _stats(m, results, work.map, full_dim or dim, num_keypoints)
     stats["seconds"] = time.perf_counter() - t0
+    t_pictures = time.perf_counter()
+    # the steps after the scenes' own (SceneLandmarks.timings_s, per scene in "scenes"): the map put
+    # together, its descriptors encoded, the files written, the pictures
+    stats["timings_s"] = {"assemble": t_encode - t_map, "encode_and_write": t_pictures - t_encode}
     try:
         from .viz import write_landmarks_html, write_topdown_png
         write_landmarks_html(work.landmarks_html, m)
@@ -377,6 +408,7 @@ def write_landmark_map(results: list[SceneLandmarks], work: WorkDir, cfg: Landma
                           removed=[r.sd.xyz[r.fidx[~r.kept]] for r in results])
     except ImportError as e:  # plotly / matplotlib missing: the map is still usable
         logger.warning("landmark pictures skipped: %s", e)
+    stats["timings_s"]["pictures"] = time.perf_counter() - t_pictures
     write_json(work.map_stats, stats)
     return stats
 
@@ -424,6 +456,7 @@ def _stats(m: LandmarkMap, results: list[SceneLandmarks], map_path: Path, full_d
             "prune_radius_px_median": float(np.nanmedian(r.radii_used)) if np.isfinite(r.radii_used).any() else None,
             "prune_radius_px_max": float(np.nanmax(r.radii_used)) if np.isfinite(r.radii_used).any() else None,
             "auto_trials": r.trials,
+            "timings_s": r.timings_s,
         }
     filtered = sum(len(r.fidx) for r in results)
     kept = sum(len(r.kidx) for r in results)
