@@ -46,7 +46,7 @@ def time_landmark_stage(work_dir: Path, repeat: int = 1) -> dict:
     total = float(np.median([r[0] for r in runs]))
     scenes = {}
     for scene, s in runs[0][1]["scenes"].items():
-        steps = {k: float(np.median([r[1]["scenes"][scene]["timings_s"].get(k, 0.0) for r in runs])) for k in STEPS}
+        steps = {k: float(np.median([r[1]["scenes"][scene].get("timings_s", {}).get(k, 0.0) for r in runs])) for k in STEPS}
         scenes[scene] = {"images": s["images"], "points3d_filtered": s["points3d_filtered"],
                          "landmarks": s["landmarks"], "seconds": steps}
     whole = {k: float(np.median([r[1].get("timings_s", {}).get(k, 0.0) for r in runs])) for k in MAP_STEPS}
