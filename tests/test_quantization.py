@@ -57,6 +57,28 @@ def test_pq_is_exact_when_every_point_can_have_its_centroid_and_close_otherwise(
         decode_pq(codes[:, :8], cb)
 
 
+def test_pq_trains_on_a_bounded_sample_and_encodes_every_point():
+    """Above max_train descriptors the codebooks come from a seeded sample (the training cost stops
+    growing with the map), every point is still encoded against them, nearly as well as when training
+    on all; at or below it, the sample is everything (the codes of small maps are as before)."""
+    rng = np.random.default_rng(2)
+    x = unit_rows(rng, 4000, 64)
+    full_codes, full_cb = encode_pq(x, 16, seed=0, max_train=4000)
+    assert np.array_equal(encode_pq(x, 16, seed=0)[0], full_codes)  # 4,000 <= the default bound
+    codes, cb = encode_pq(x, 16, seed=0, max_train=1000)
+    assert codes.shape == (4000, 16) and cb.shape == full_cb.shape
+    assert not np.array_equal(cb, full_cb)  # trained on other points
+    assert np.array_equal(encode_pq(x, 16, seed=0, max_train=1000)[0], codes)  # the sample is seeded
+    err_sample = np.linalg.norm(decode_pq(codes, cb) - x, axis=1).mean()
+    err_full = np.linalg.norm(decode_pq(full_codes, full_cb) - x, axis=1).mean()
+    assert err_full <= err_sample < 1.15 * err_full
+    # every point takes its nearest centroid of each codebook, sampled or not
+    sub = x.reshape(4000, 16, 4)
+    for j in (0, 7, 15):
+        d2 = ((sub[:, j, None, :] - cb[j].astype(np.float32)[None]) ** 2).sum(-1)
+        assert np.all(d2[np.arange(4000), codes[:, j]] <= d2.min(1) + 1e-6)
+
+
 def test_encode_decode_dispatch_and_no_descriptors():
     rng = np.random.default_rng(2)
     x = unit_rows(rng, 300, 32)

@@ -20,6 +20,8 @@ from . import PramError
 ENCODINGS = ("float16", "int8", "pq")
 INT8_MAX = 127
 PQ_MAX_CENTROIDS = 256
+# descriptors the codebooks are trained on at most (128 per centroid; faiss asks for 39 and warns above 256)
+PQ_MAX_TRAIN = 32_768
 
 # extra datasets each encoding stores beside "descriptors" (the codes)
 EXTRA_DATASETS = {"float16": (), "int8": ("descriptor_scale",), "pq": ("descriptor_codebooks",)}
@@ -77,9 +79,12 @@ def _nearest(x: np.ndarray, centroids: np.ndarray, x_sq: np.ndarray | None = Non
     return d2.argmin(1)
 
 
-def encode_pq(desc: np.ndarray, num_subvectors: int, iterations: int = 25, seed: int = 0
-              ) -> tuple[np.ndarray, np.ndarray]:
-    """(codes uint8 (P, M), codebooks float16 (M, K, D / M)), trained on `desc` itself."""
+def encode_pq(desc: np.ndarray, num_subvectors: int, iterations: int = 25, seed: int = 0,
+              max_train: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(codes uint8 (P, M), codebooks float16 (M, K, D / M)), trained on `desc` itself: on all of it up
+    to max_train (default PQ_MAX_TRAIN) descriptors, else on a random sample of that many (seeded), and
+    every descriptor encoded. k-means costs grow with the points it sees times its iterations, so an
+    unbounded training set made the map's encoding grow with the place (issue 33)."""
     desc = np.asarray(desc, np.float32)
     P, D = desc.shape
     M = int(num_subvectors)
@@ -91,11 +96,13 @@ def encode_pq(desc: np.ndarray, num_subvectors: int, iterations: int = 25, seed:
     k = min(PQ_MAX_CENTROIDS, P)
     rng = np.random.default_rng(seed)
     sub = desc.reshape(P, M, D // M)
+    max_train = PQ_MAX_TRAIN if max_train is None else int(max_train)
+    train = sub if P <= max_train else sub[np.sort(rng.choice(P, max_train, replace=False))]
     codebooks = np.empty((M, k, D // M), np.float16)
     codes = np.empty((P, M), np.uint8)
     for j in range(M):
         # codes are chosen against the float16 centroids the file keeps, so decoding is exact
-        codebooks[j] = _kmeans(sub[:, j], k, iterations, rng).astype(np.float16)
+        codebooks[j] = _kmeans(train[:, j], k, iterations, rng).astype(np.float16)
         codes[:, j] = _nearest(sub[:, j], codebooks[j].astype(np.float32))
     return codes, codebooks
 
