@@ -46,14 +46,16 @@ def fit_birch_tree(xy: np.ndarray, num_clusters: int, threshold: float | None = 
     return birch
 
 
-def birch_labels(birch: Birch, xy: np.ndarray, num_clusters: int, weighted: bool = True) -> np.ndarray:
+def birch_labels(birch: Birch, xy: np.ndarray, num_clusters: int, weighted: bool = True,
+                 subclusters: np.ndarray | None = None) -> np.ndarray:
     """Global step of a fitted tree into num_clusters clusters; labels 0..K-1 for xy.
 
     sklearn's global step merges the subcluster centroids with Ward as if each held one point, so a
     sparse outskirt (a few far points spread over several subclusters) becomes a landmark of its own.
     weighted=True runs Ward on the centroids weighted by their point counts instead (each centroid is
     repeated in proportion to its count; repeats merge first at zero cost), which is BIRCH's merge
-    criterion on the clustering features (n, linear sum, squared sum) of the subclusters."""
+    criterion on the clustering features (n, linear sum, squared sum) of the subclusters.
+    subclusters: each point's subcluster in the fitted tree (tree_subclusters), when known already."""
     n_sub = len(birch.subcluster_centers_)
     if n_sub < num_clusters:
         logger.warning("BIRCH found only %d subclusters for %d landmarks", n_sub, num_clusters)
@@ -66,7 +68,7 @@ def birch_labels(birch: Birch, xy: np.ndarray, num_clusters: int, weighted: bool
         return _compact(birch.predict(xy))
     from sklearn.cluster import AgglomerativeClustering
     centers = birch.subcluster_centers_
-    sub = birch.predict(xy) if birch.n_clusters is None else _nearest(centers, xy)
+    sub = tree_subclusters(birch, xy) if subclusters is None else subclusters
     sizes = np.bincount(sub, minlength=n_sub)
     unit = max(1.0, sizes.sum() / _MAX_WARD_POINTS)
     reps = np.where(sizes > 0, np.maximum(1, np.round(sizes / unit)), 0).astype(np.int64)
@@ -77,6 +79,12 @@ def birch_labels(birch: Birch, xy: np.ndarray, num_clusters: int, weighted: bool
     sub_label = np.zeros(n_sub, dtype=np.int64)
     sub_label[owner] = ward.labels_
     return _compact(sub_label[sub])
+
+
+def tree_subclusters(birch: Birch, xy: np.ndarray) -> np.ndarray:
+    """Each point's subcluster in a fitted tree (one pass over the points: the candidate counts of
+    `auto` share it, rather than each predicting every point again)."""
+    return birch.predict(xy) if birch.n_clusters is None else _nearest(birch.subcluster_centers_, xy)
 
 
 _MAX_WARD_POINTS = 4000  # Ward on at most this many weighted centroid repeats (O(n^2) memory)
@@ -145,10 +153,11 @@ def choose_num_landmarks(xy: np.ndarray, obs_point: np.ndarray, obs_image: np.nd
         logger.warning("no reference image observes %d points; auto uses %d landmarks", min_support, min_landmarks)
         return min_landmarks, cluster_points(xy, min_landmarks, method, birch_threshold, seed, weighted), []
     tree = fit_birch_tree(xy, cands[-1], birch_threshold) if method == "birch" else None
+    subclusters = tree_subclusters(tree, xy) if tree is not None and weighted else None
     best, best_labels, trials = cands[0], None, []
     for n in cands:
         if tree is not None:
-            labels = birch_labels(tree, xy, n, weighted)
+            labels = birch_labels(tree, xy, n, weighted, subclusters)
         else:
             labels = cluster_points(xy, n, method, seed=seed)
         share = float(np.mean(image_support(labels, obs_point, obs_image, num_images) >= min_support))
