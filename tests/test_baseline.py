@@ -183,7 +183,8 @@ def test_top_k_pairs_in_chunks_match_the_full_similarity_matrix():
     g[5] = g[9]  # equal similarities: ties broken by index
     g /= np.linalg.norm(g, axis=1, keepdims=True)
     idx = RetrievalIndex([f"i{j}" for j in range(37)], np.zeros((1, 24), np.float32), g)
-    sim = g @ g.T
+    sim = (g.astype(np.float64) @ g.T.astype(np.float64)).astype(np.float32)  # equal rows tie exactly
+    assert sim[14, 5] == sim[14, 9]
     np.fill_diagonal(sim, -np.inf)
     for k in (1, 4, 36, 50):
         dense = [(i, int(j)) for i in range(37) for j in np.argsort(-sim[i], kind="stable")[:min(k, 36)]]

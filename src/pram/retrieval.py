@@ -33,6 +33,7 @@ logger = logging.getLogger("pram")
 
 INDEX_FORMAT = "pram-vlad-index"
 TOP_K_CHUNK_ENTRIES = 1 << 21  # similarities top_k_pairs holds at once (8 MB of float32)
+TOP_K_TIE_TOLERANCE = 1e-5  # float32 BLAS error in a similarity is far below this
 
 
 def fit_vocabulary(descriptors: np.ndarray, num_words: int, seed: int = 0) -> np.ndarray:
@@ -127,8 +128,14 @@ class RetrievalIndex:
             for r, i in enumerate(rows):
                 s = sim[r]
                 cut = -np.partition(-s, k - 1)[k - 1]  # the k-th largest similarity
-                cand = np.nonzero(s >= cut)[0]  # ties at the cut included, then broken by index
-                top = cand[np.lexsort((cand, -s[cand]))][:k]
+                # BLAS rounds a dot product by where its column falls in the block, so equal descriptors
+                # can differ by an ulp: the candidates near the cut are scored again in float64 and
+                # rounded to float32, where equal descriptors tie exactly, then ties go by index
+                cand = np.nonzero(s >= cut - TOP_K_TIE_TOLERANCE)[0]
+                exact = (self.descriptors[cand].astype(np.float64) @ self.descriptors[i].astype(np.float64))
+                exact = exact.astype(np.float32)
+                exact[cand == i] = -np.inf
+                top = cand[np.lexsort((cand, -exact))][:k]
                 out.extend((int(i), int(j)) for j in top)
             del sim, s  # (s is a view of it) before the next block is made, or two are held at once
         return out
