@@ -158,7 +158,8 @@ def run(args) -> dict:
     from pram.datasets.layout import load_dataset
     first, second, root = Path(args.first), Path(args.second), Path(args.work)
     root.mkdir(parents=True, exist_ok=True)
-    first_name, second_name = load_dataset(first).name, load_dataset(second).name
+    first_ds, second_ds = load_dataset(first), load_dataset(second)
+    first_name, second_name = first_ds.name, second_ds.name
     into = first_name if args.into else None
     fresh_inputs = [Path(p) for p in args.fresh] if args.fresh else [first, second]
     if args.into and not args.fresh:
@@ -168,7 +169,7 @@ def run(args) -> dict:
     base = _map_and_train([first], root / "base", args.max_steps, args.reuse, over)
     upd = _update_and_fine_tune(root / "base", root / "updated", second, into, args.max_steps, args.reuse)
     fresh = _map_and_train(fresh_inputs, root / "fresh", args.max_steps, args.reuse, over)
-    mapping = set(load_dataset(first).mapping) | set(load_dataset(second).mapping)
+    mapping = set(first_ds.mapping) | set(second_ds.mapping)
     blocks = {"query_blocks": args.query_blocks, "mapping": mapping}
     # how each map names the halves' images: prefixed in a multi-scene map
     multi_updated = not args.into

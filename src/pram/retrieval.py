@@ -133,8 +133,7 @@ class RetrievalIndex:
                 # rounded to float32, where equal descriptors tie exactly, then ties go by index
                 cand = np.nonzero(s >= cut - TOP_K_TIE_TOLERANCE)[0]
                 exact = (self.descriptors[cand].astype(np.float64) @ self.descriptors[i].astype(np.float64))
-                exact = exact.astype(np.float32)
-                exact[cand == i] = -np.inf
+                exact = exact.astype(np.float32)  # (i itself is never a candidate: its similarity is -inf)
                 top = cand[np.lexsort((cand, -exact))][:k]
                 out.extend((int(i), int(j)) for j in top)
             del sim, s  # (s is a view of it) before the next block is made, or two are held at once
