@@ -162,7 +162,7 @@ def test_generate_is_deterministic_and_refuses_other_folders(tiny_building, tmp_
 
 def test_dataset_loads_and_its_gt_poses_agree_with_its_images(tiny_building):
     ds = load_dataset(tiny_building)
-    assert len(ds.mapping) == 40 and len(ds.queries) == 3 and detect_preset(tiny_building) == "indoor"
+    assert len(ds.mapping) == 40 and len(ds.queries) == 3 and detect_preset(tiny_building) == "building"
     views = building_views(1, 40, 3)
     m, q = views.poses()
     for name, pose in zip(ds.mapping + ds.queries, m + q):

@@ -241,6 +241,39 @@ def test_add_into_scene_keeps_landmarks_then_fine_tunes(work, scenes, capsys):
     assert not json.loads((work / "training_summary.json").read_text())["fine_tuned"]
 
 
+def test_add_to_a_guided_map_matches_the_new_pairs_under_the_poses(work, scenes):
+    """A WORK mapped with matcher.mapping=guided is updated with the same matcher: each new pair's
+    matches are guided_match's under the two images' poses (the old image's from the model)."""
+    from pram.datasets.layout import load_dataset
+    from pram.features.io import read_features
+    from pram.geometry import model_cameras_poses
+    from pram.mapping.guided import guided_match
+    from pram.update import add_datasets
+    from pram.work import WorkDir
+    _, _, b = scenes
+    w = WorkDir.of(work)
+    cfg = w.config().updated({"matcher": {"mapping": "guided"}})
+    cameras, poses = model_cameras_poses(w.load_scene_models()["scene"])
+    ds = load_dataset(b)
+    cameras.update(ds.cameras)
+    poses.update(ds.poses)
+    with h5py.File(work / "matches.h5", "r") as f:
+        old_pairs = set(f)
+    s = add_datasets(work, [b], into="scene", cfg=cfg)
+    assert s["matching"]["matcher"] == "guided" and s["matching"]["matched"] > 0
+    with h5py.File(work / "matches.h5", "r") as f:
+        added = sorted(set(f) - old_pairs)
+        assert len(added) == s["matching"]["matched"]
+        checked = 0
+        for key in added[:: max(1, len(added) // 4)]:
+            a, c = str(f[key].attrs["name0"]), str(f[key].attrs["name1"])
+            fa, fc = read_features(work / "features.h5", a), read_features(work / "features.h5", c)
+            want = guided_match(fa, fc, cameras[a], poses[a], cameras[c], poses[c], cfg.matcher)
+            assert np.array_equal(f[key]["matches"][()], want.indices.astype(np.int32))
+            checked += 1
+    assert checked >= 2
+
+
 def test_add_new_scene_makes_a_multi_scene_map(work, scenes, capsys):
     from pram.demo.scene import generate_scene
     from pram.mapfile import load_map

@@ -646,7 +646,7 @@ def build_parser() -> argparse.ArgumentParser:
     def preset(sp):
         from .config import DATASET_PRESETS
         sp.add_argument("--dataset-preset", dest="preset_name", default=None, choices=sorted(DATASET_PRESETS),
-                        help="dataset preset (7scenes, 12scenes, cambridge, aachen, indoor); "
+                        help="dataset preset (7scenes, 12scenes, cambridge, aachen, indoor, building); "
                              "default: from the dataset's pram.json")
 
     sp = sub.add_parser("map", help="build the landmark map of datasets, a folder of images or a COLMAP model")

@@ -47,8 +47,9 @@ class MatcherConfig:
     # "guided" (pram.mapping.guided: mutual nearest descriptors among the keypoints within
     # guided_epipolar_px of their epipolar lines under the known poses; no network, a fraction of the
     # learned matcher's time a pair). Whether it keeps the map's points and recall is measured by
-    # benchmarks/mapping_options.py (docs/architecture.md "Mapping cost"); until then "learned" stays the
-    # default. Scenes without poses (SfM) always use the learned matcher, and so does localization.
+    # benchmarks/mapping_options.py (docs/architecture.md "Mapping cost"): "learned" stays the default,
+    # the "building" preset (large posed places) takes "guided". Scenes without poses (SfM) always use
+    # the learned matcher, and so does localization.
     mapping: str = "learned"  # learned | guided
     guided_epipolar_px: float = 4.0  # Sampson distance, as ReconstructionConfig.epipolar_threshold_px
     guided_ratio: float = 0.9  # best / second-best descriptor distance among a keypoint's candidates
@@ -551,6 +552,11 @@ DATASET_PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     "12scenes": {"landmarks": {"num_landmarks": 16}, "localizer": {"num_candidates": 20, "min_inliers": 64}},
     "cambridge": {"landmarks": {"num_landmarks": 32}, "localizer": {"num_candidates": 20, "min_inliers": 128}},
     "aachen": {"landmarks": {"num_landmarks": 512}, "localizer": {"num_candidates": 50, "min_inliers": 128}},
+    # a large posed indoor place (the scale benchmark's synthetic buildings): landmarks grow with the
+    # place, and pairs are matched under the known poses, whose cost per image stays flat with its size
+    # (docs/benchmarks.md, "Scale benchmark"); the indoor localizer values
+    "building": {"landmarks": {"num_landmarks": "auto"}, "matcher": {"mapping": "guided"},
+                 "localizer": {"num_candidates": 20, "min_inliers": 64}},
 }
 
 

@@ -389,6 +389,7 @@ def add_datasets(work: WorkDir | Path | str, dataset_paths: Sequence[Path | str]
     from .features.io import extract_images, read_features
     from .mapping.reconstruction import match_pairs, pairs_from_poses, triangulate_known_poses
     from .geometry import model_cameras_poses
+    from .mapping.guided import GuidedPairMatcher
     from .mapping.update import (add_posed_images, copy_features, copy_matches, new_image_pairs, renamed_model,
                                  triangulate_new_images)
     from .validation import validate_datasets
@@ -438,23 +439,31 @@ def add_datasets(work: WorkDir | Path | str, dataset_paths: Sequence[Path | str]
         by_scene: dict[str, list] = {}
         for ds in datasets:
             by_scene.setdefault(plan.scene_of[ds.name], []).append(ds)
-        scene_pairs = {}
+        scene_pairs, scene_views = {}, {}
         for scene, sets in by_scene.items():
             new_names = [n for ds in sets for n in plan.names[ds.name]]
             poses = {n: ds.poses[r] for ds in sets for n, r in zip(plan.names[ds.name], ds.mapping)}
+            cameras = {n: ds.cameras[r] for ds in sets for n, r in zip(plan.names[ds.name], ds.mapping)}
             if scene in models:
-                _, old_poses = model_cameras_poses(models[scene])
+                old_cameras, old_poses = model_cameras_poses(models[scene])
                 scene_pairs[scene] = new_image_pairs(list(old_poses), new_names, {**old_poses, **poses}, cfg.pairs)
+                cameras, poses = {**old_cameras, **cameras}, {**old_poses, **poses}
             else:
                 scene_pairs[scene] = pairs_from_poses(new_names, poses, cfg.pairs.num_neighbors,
                                                       cfg.pairs.max_view_angle_deg)
-        if cfg.pairs.rule != "nearest" or cfg.matcher.mapping != "learned":
-            logger.warning("update: the new images are paired by the nearest rule and matched by the learned "
-                           "matcher (the WORK was mapped with pairs.rule=%s, matcher.mapping=%s)", cfg.pairs.rule,
-                           cfg.matcher.mapping)
-        matcher = get_matcher(info.features, cfg.matcher)
-        msum = match_pairs(matcher, stage.features, [p for ps in scene_pairs.values() for p in ps], stage.matches,
-                           desc="matching (new pairs)")
+            scene_views[scene] = (cameras, poses)
+        if cfg.pairs.rule != "nearest":
+            logger.warning("update: the new images are paired by the nearest rule (the WORK was mapped with "
+                           "pairs.rule=%s)", cfg.pairs.rule)
+        learned = get_matcher(info.features, cfg.matcher)
+        msums = []
+        for scene, pairs in scene_pairs.items():
+            # the matcher pram map used: guided by the known poses (old and new images) when so configured
+            matcher = GuidedPairMatcher(*scene_views[scene], cfg.matcher) if cfg.matcher.mapping == "guided" \
+                else learned
+            msums.append(match_pairs(matcher, stage.features, pairs, stage.matches, desc="matching (new pairs)"))
+        msum = {"matched": sum(m["matched"] for m in msums), "skipped": sum(m["skipped"] for m in msums),
+                "matcher": cfg.matcher.mapping}
         timings["matching"] = time.perf_counter() - t1
 
         t1 = time.perf_counter()

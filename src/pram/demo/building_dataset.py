@@ -104,7 +104,7 @@ geometry). Units are metres.
 - gt/: COLMAP text model with the ground-truth world->camera poses of all images (queries too, for
   evaluation only) and their PINHOLE intrinsics (COLMAP pixel convention: cx = W/2).
 - mapping.txt, queries.txt, queries_with_intrinsics.txt: the posed-image layout of pram; pram.json: the
-  "indoor" preset. building.json: the settings, the plan and the world frame.
+  "building" preset (landmarks auto, pairs matched under the known poses). building.json: the settings, the plan and the world frame.
 
 World frame: up = ({up[0]:.6f}, {up[1]:.6f}, {up[2]:.6f}) (not a coordinate axis; gravity along -up).
 """
@@ -157,7 +157,7 @@ def generate_building(out: Path | str, seed: int = 0, num_mapping: int = 100, nu
                       readme=_README.format(seed=seed, length=views.plan.length, rooms=len(views.plan.rooms),
                                             identical=views.plan.num_identical, nm=num_mapping, nq=len(queries),
                                             w=width, h=height, up=WORLD_UP))
-        write_json(tmp / "pram.json", {"preset": "indoor", "source": GENERATOR, "mapping": num_mapping,
+        write_json(tmp / "pram.json", {"preset": "building", "source": GENERATOR, "mapping": num_mapping,
                                        "queries": len(queries)})
         write_json(tmp / MARKER, {"settings": settings, "units": "metres", "up": WORLD_UP,
                                   "model_to_world_R": ROOM_TO_WORLD_R, "model_to_world_t": ROOM_TO_WORLD_T,
