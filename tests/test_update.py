@@ -274,6 +274,86 @@ def test_add_to_a_guided_map_matches_the_new_pairs_under_the_poses(work, scenes)
     assert checked >= 2
 
 
+@pytest.fixture(scope="module")
+def second_session(scenes, tmp_path_factory):
+    """Another capture of half A's side of the room: the same room (seed) walked with twice as many
+    views, the ones half-way between A's (its odd views on A's half of the loop), renamed
+    `again_*.png`. Returns (the images' camera line, {new name: (full dataset, its name there)})."""
+    from pram.demo.scene import generate_scene
+    root = tmp_path_factory.mktemp("again")
+    args = {**SCENE_ARGS, "num_mapping": 2 * SCENE_ARGS["num_mapping"]}
+    full = generate_scene(root / "full48", **args)
+    half = SCENE_ARGS["num_mapping"] // 2
+    picked = {f"again_{i:03d}.png": f"map_{i:03d}.png" for i in range(1, 2 * half, 2)}
+    cam = next(ln.split(None, 1)[1] for ln in (full / "queries_with_intrinsics.txt").read_text().splitlines()
+               if ln.split())
+    return full, cam, picked
+
+
+def unposed_dataset(full: Path, cam: str, picked: dict[str, str], dst: Path, keep_intrinsics: bool) -> Path:
+    """A dataset of the picked images of `full` without poses (no gt/); with keep_intrinsics, their
+    camera in queries_with_intrinsics.txt."""
+    (dst / "images").mkdir(parents=True)
+    for new, old in picked.items():
+        (dst / "images" / new).symlink_to((full / "images" / old).resolve())
+    (dst / "mapping.txt").write_text("".join(f"{n}\n" for n in picked))
+    if keep_intrinsics:
+        (dst / "queries_with_intrinsics.txt").write_text("".join(f"{n} {cam}\n" for n in picked))
+    return dst
+
+
+@pytest.mark.parametrize("keep_intrinsics", [True, False])
+def test_add_images_without_poses_registers_them_into_the_scene(work, second_session, capsys, tmp_path,
+                                                                 keep_intrinsics):
+    """A capture session without poses joins a scene: each image registered against the scene's model
+    (its pose within 5 cm / 2 deg of the truth it was not given; intrinsics its own or, without them,
+    the scene's camera of its size), its points triangulated; without --into it is one clear error and
+    nothing changes."""
+    from pram.geometry import model_cameras_poses, pose_error
+    from pram.update import add_datasets
+    from pram.work import WorkDir
+    full, cam, picked = second_session
+    truth = load_dataset(full)
+    bare = unposed_dataset(full, cam, picked, tmp_path / "again", keep_intrinsics)
+    ds = load_dataset(bare)
+    assert not ds.has_mapping_poses and (all(n in ds.cameras for n in ds.mapping) == keep_intrinsics)
+    before = tree_digests(work)
+    code, out, err = run_cli(capsys, "update", work, "--add", bare)
+    one_line_error(code, err, "--into")
+    assert tree_digests(work) == before
+    points_before = WorkDir.of(work).load_scene_models()["scene"].num_points3D()
+    s = add_datasets(work, [bare], into="scene")
+    reg = s["registration"][bare.name]
+    assert reg["images"] == len(picked) and reg["registered"] >= len(picked) // 2 and reg["pairs"] > 0
+    assert s["added_images"] == reg["registered"]
+    rec = WorkDir.of(work).load_scene_models()["scene"]
+    assert rec.num_points3D() > points_before
+    _, poses = model_cameras_poses(rec)
+    registered = [n for n in picked if n in poses]
+    assert len(registered) == reg["registered"] and set(reg["not_registered"]) == set(picked) - set(registered)
+    for n in registered:
+        gt = truth.poses[picked[n]]
+        dt, dr = pose_error(poses[n].R, poses[n].t, gt.R, gt.t)
+        assert dt < 0.05 and dr < 2.0, (n, dt, dr)
+    with h5py.File(work / "features.h5", "r") as f:
+        assert set(reg["not_registered"]).isdisjoint(f) and set(registered) <= set(f)
+
+
+def test_add_images_that_do_not_register_is_one_error(work, scenes, capsys, tmp_path):
+    """Unposed images of the room's other side (half B: none of A's points in view) do not register:
+    one line, nothing changed."""
+    _, _, b = scenes
+    names = (b / "mapping.txt").read_text().split()
+    cam = next(ln.split(None, 1)[1] for ln in (b / "queries_with_intrinsics.txt").read_text().splitlines()
+               if ln.split())
+    far = {f"far_{n}": n for n in names[3:9]}  # the middle of B's half: A's points are behind these cameras
+    bare = unposed_dataset(b, cam, far, tmp_path / "far", keep_intrinsics=True)
+    before = tree_digests(work)
+    code, out, err = run_cli(capsys, "update", work, "--add", bare, "--into", "scene")
+    one_line_error(code, err, "registered")
+    assert tree_digests(work) == before
+
+
 def test_add_new_scene_makes_a_multi_scene_map(work, scenes, capsys):
     from pram.demo.scene import generate_scene
     from pram.mapfile import load_map

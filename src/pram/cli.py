@@ -92,7 +92,7 @@ SET_SECTIONS: dict[str, tuple[str, ...]] = {
     "evaluate": ("evaluation",),
     "baseline": ("features", "matcher", "pairs", "reconstruction", "sfm", "baseline", "evaluation"),
     "serve": ("features", "matcher", "localizer", "serve"),
-    "update": ("pairs", "reconstruction", "landmarks"),
+    "update": ("pairs", "reconstruction", "landmarks", "sfm"),
 }
 # named options that set a configuration key: (argparse dest, option) -> section.key
 SET_SHORTHANDS: dict[tuple[str, str], str] = {
@@ -691,10 +691,11 @@ def build_parser() -> argparse.ArgumentParser:
     set_option(sp, "train")
     sp.set_defaults(func=cmd_train)
 
-    sp = sub.add_parser("update", help="add posed images to a map or remove images from it, without a rebuild")
+    sp = sub.add_parser("update", help="add images to a map or remove images from it, without a rebuild")
     sp.add_argument("work")
     sp.add_argument("--add", nargs="+", default=None, metavar="DATASET",
-                    help="posed datasets whose mapping images join the map (new scenes, or --into SCENE)")
+                    help="datasets whose mapping images join the map: posed ones as new scenes or --into SCENE, "
+                         "unposed ones --into SCENE (registered against its model)")
     sp.add_argument("--into", default=None, metavar="SCENE",
                     help="with --add: the scene the images join (the same world frame)")
     sp.add_argument("--remove", default=None, metavar="LIST",

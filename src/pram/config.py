@@ -97,6 +97,11 @@ class SfmConfig:
     # then all camera positions and points at once, then bundle adjustment), on the same verified pairs.
     mapper: str = "incremental"  # incremental | global (`pram map --mapper`)
     global_seed: int = 0  # the global mapper's random seed (-1: from the clock)
+    # `pram update --add` of images without poses (pram.mapping.register): each is registered against
+    # the scene's model by its 2D-3D matches (LO-RANSAC within register_max_error_px, COLMAP's default
+    # absolute-pose threshold), and left out with fewer than register_min_inliers inliers
+    register_min_inliers: int = 50
+    register_max_error_px: float = 12.0
 
 
 @dataclass

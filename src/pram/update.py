@@ -9,9 +9,11 @@
   is deleted. A dataset inside WORK (the demo's scene/, an own place's dataset/) loses the images too.
 - `--add DATASET... [--into SCENE]`: posed images join scene SCENE (the same world frame) or, without
   --into, become new scenes of the multi-scene map (a single-scene WORK becomes multi-scene: its names
-  take their scene's prefix). Only the new images are extracted, only the pairs that touch one are
-  matched, their points are triangulated into the existing model; landmarks keep their labels, new
-  points join them or form new landmarks (pram.landmarks.update).
+  take their scene's prefix). Images without poses join --into SCENE only: each is registered against
+  that scene's model first (pram.mapping.register: retrieval pairs, 2D-3D matches, absolute pose; those
+  that do not register are left out with a warning). Only the new images are extracted, only the pairs
+  that touch one are matched, their points are triangulated into the existing model; landmarks keep
+  their labels, new points join them or form new landmarks (pram.landmarks.update).
 
 The recognizer is kept and stamped for the updated map (new classes added to its head; pram train then
 fine-tunes it). Nothing is lost: an update writes every file it changes into WORK/.update/, then a
@@ -344,10 +346,10 @@ class _Addition:
 def _plan_addition(work: WorkDir, models: dict, datasets: Sequence, into: str | None) -> _Addition:
     info = work.info()
     scenes = list(info.scenes)
-    posed = [ds for ds in datasets if not ds.has_mapping_poses]
-    if posed:
-        raise PramError(f"{posed[0].root}: its mapping images have no poses in gt/; pram update adds posed images "
-                        "(images without poses: map them with `pram map`)")
+    unposed = [ds for ds in datasets if not ds.has_mapping_poses]
+    if unposed and into is None:
+        raise PramError(f"{unposed[0].root}: its mapping images have no poses in gt/: give --into SCENE to register "
+                        "them against that scene (a new scene needs poses, or its own `pram map`)")
     if into is not None and into not in scenes:
         raise PramError(f"--into {into}: no such scene in {work.root} (scenes: {', '.join(scenes)})")
     if into is None:
@@ -379,6 +381,82 @@ def _updated_info(info: WorkInfo, plan: _Addition) -> WorkInfo:
         else:
             new.additions.append({"dataset": path, "scene": plan.scene_of[ds.name]})
     return new
+
+
+def _registration_cameras(ds, names: Sequence[str], raw: dict[str, str], rec, features_path: Path) -> dict:
+    """The intrinsics of each new image: its dataset's, else the scene's camera when the model has
+    exactly one camera of the image's size."""
+    import h5py
+    from .geometry import Camera
+    cams = {}
+    with h5py.File(features_path, "r") as ff:
+        for n in names:
+            if raw[n] in ds.cameras:
+                cams[n] = ds.cameras[raw[n]]
+                continue
+            w, h = (int(v) for v in ff[n]["image_size"][()])
+            same = {Camera.from_pycolmap(c).line() for c in rec.cameras.values() if (c.width, c.height) == (w, h)}
+            if len(same) != 1:
+                raise PramError(f"{ds.root}: image {raw[n]} has no intrinsics (gt/cameras.txt or "
+                                f"queries_with_intrinsics.txt) and the scene has {len(same) or 'no'} cameras of its "
+                                f"size {w}x{h} to take them from")
+            cams[n] = next(Camera.from_pycolmap(c) for c in rec.cameras.values()
+                           if Camera.from_pycolmap(c).line() in same)
+    return cams
+
+
+def _drop_new_images(stage: WorkDir, names: Sequence[str]) -> None:
+    """New images left out of an update (not registered): their features and pairs leave the staged files."""
+    import h5py
+    drop = set(names)
+    with h5py.File(stage.features, "a") as f:
+        for n in drop:
+            if n in f:
+                del f[n]
+    if stage.matches.is_file():
+        with h5py.File(stage.matches, "a") as f:
+            for key in [k for k in f if {str(f[k].attrs["name0"]), str(f[k].attrs["name1"])} & drop]:
+                del f[key]
+
+
+def _register_unposed(stage: WorkDir, models: dict, plan: _Addition, datasets: Sequence, cfg: PramConfig,
+                      matcher) -> dict:
+    """The datasets without poses registered against their scene's model (pram.mapping.register): the
+    poses of the images that register are set in their dataset, the others leave the update (with a
+    warning; none registered is a PramError). Returns a summary per dataset."""
+    from .mapping.reconstruction import match_pairs
+    from .mapping.register import register_images, registration_pairs
+    out = {}
+    for ds in datasets:
+        if ds.has_mapping_poses:
+            continue
+        scene = plan.scene_of[ds.name]
+        rec = models[scene]
+        names = list(plan.names[ds.name])
+        raw = dict(zip(names, ds.mapping))
+        cams = _registration_cameras(ds, names, raw, rec, stage.features)
+        pairs = registration_pairs(sorted(im.name for im in rec.images.values()), names, stage.features, cfg)
+        match_pairs(matcher, stage.features, pairs, stage.matches, desc=f"matching (registering {ds.name})")
+        poses, report = register_images(rec, names, cams, stage.features, stage.matches, pairs, cfg.sfm)
+        if not poses:
+            best = max((r["inliers"] for r in report.values()), default=0)
+            raise PramError(f"{ds.root}: none of its {len(names)} images registered against scene {scene} (at most "
+                            f"{best} inliers, {cfg.sfm.register_min_inliers} needed): do they show the same place?")
+        missed = [n for n in names if n not in poses]
+        if missed:
+            logger.warning("update: %d of %d images of %s did not register against scene %s and are left out: %s%s",
+                           len(missed), len(names), ds.name, scene, ", ".join(missed[:3]), " ..." if len(missed) > 3 else "")
+            _drop_new_images(stage, missed)
+        for n in names:
+            ds.cameras.setdefault(raw[n], cams[n])
+            if n in poses:
+                ds.poses[raw[n]] = poses[n]
+        keep = [n for n in names if n in poses]
+        ds.mapping = [raw[n] for n in keep]
+        plan.names[ds.name] = keep
+        out[ds.name] = {"images": len(names), "registered": len(keep), "not_registered": missed,
+                        "pairs": len(pairs)}
+    return out
 
 
 def add_datasets(work: WorkDir | Path | str, dataset_paths: Sequence[Path | str], into: str | None = None,
@@ -433,6 +511,11 @@ def add_datasets(work: WorkDir | Path | str, dataset_paths: Sequence[Path | str]
                   for n, r in zip(plan.names[ds.name], ds.mapping)]
         fsum = extract_images(extractor, images, stage.features, desc="features (new images)", sources=sources)
         timings["features"] = time.perf_counter() - t0
+        learned = get_matcher(info.features, cfg.matcher)
+        t1 = time.perf_counter()
+        registration = _register_unposed(stage, models, plan, datasets, cfg, learned)
+        if registration:
+            timings["registration"] = time.perf_counter() - t1
 
         # pairs that touch a new image, matched; the new images triangulated into their scene
         t1 = time.perf_counter()
@@ -455,7 +538,6 @@ def add_datasets(work: WorkDir | Path | str, dataset_paths: Sequence[Path | str]
         if cfg.pairs.rule != "nearest":
             logger.warning("update: the new images are paired by the nearest rule (the WORK was mapped with "
                            "pairs.rule=%s)", cfg.pairs.rule)
-        learned = get_matcher(info.features, cfg.matcher)
         msums = []
         for scene, pairs in scene_pairs.items():
             # the matcher pram map used: guided by the known poses (old and new images) when so configured
@@ -521,6 +603,7 @@ def add_datasets(work: WorkDir | Path | str, dataset_paths: Sequence[Path | str]
     new_landmarks = sorted(i for s in record["scenes"].values() for i in s.get("landmarks_new", []))
     changed = sorted(i for s in record["scenes"].values() for i in s.get("landmarks_changed", []))
     logger.info("update: %d images added, %d new landmarks, %d changed", len(added), len(new_landmarks), len(changed))
-    return {"added_images": len(added), "features": fsum, "matching": msum, "landmarks": stats["landmarks"],
+    return {"added_images": len(added), "features": fsum, "registration": registration, "matching": msum,
+            "landmarks": stats["landmarks"],
             "landmarks_new": new_landmarks, "landmarks_changed": changed, "points3d_kept": stats["points3d_kept"],
             "scenes": list(updated), "revision": record["revision"], "timings_s": timings, "files": files}
