@@ -5,6 +5,8 @@ rest, fine-tune; compare with one map of both built from nothing.
     python benchmarks/update.py run FIRST SECOND (--into | --new-scene) --work DIR [--fresh DATASET...]
         [--max-steps N] [--set SECTION.KEY=VALUE ...] [--json OUT.json] [--out TABLE.md] [--reuse]
         [--query-blocks B]
+    python benchmarks/update.py register FIRST SECOND --work DIR [--set SECTION.KEY=VALUE ...] [--json OUT.json]
+        [--out TABLE.md] [--reuse]
 
 `split` cuts a posed dataset at a name: the mapping images that sort before NAME form
 DIR/<dataset>-first, the others DIR/<dataset>-rest (images linked, gt/ shared); a query goes with the
@@ -24,6 +26,13 @@ recall at (5 cm, 5 deg) and (2 cm, 2 deg), and the times: update + fine-tune aga
 training (the issue asks <= 0.4 of it, recall within 0.03 on every half). Every phase runs in this
 process, one after the other; `--reuse` skips the phases whose output is there already. `--set` changes
 the configuration of both maps (as `pram map --set`; the update and the fine-tune use the base map's).
+
+`register` measures the update of a map with images without poses: FIRST is mapped (DIR/base-map/, no
+training), SECOND's mapping images are given to `pram update --add ... --into` without their poses (a
+copy of SECOND in DIR/<second>-unposed/: the images linked, their intrinsics kept, no gt/), and each
+image the update registers is compared with its GT pose: the share registered, the errors of the
+camera centres and rotations (median, p90, max), the share within (5 cm, 5 deg) and (2 cm, 2 deg), the
+update's time per stage.
 """
 from __future__ import annotations
 
@@ -192,6 +201,79 @@ def run(args) -> dict:
     return out
 
 
+def unposed_copy(src: Path, dst: Path) -> Path:
+    """dst: dataset src without poses (images linked, mapping.txt, the mapping images' intrinsics in
+    queries_with_intrinsics.txt, no gt/, no queries)."""
+    from pram.datasets.layout import load_dataset
+    ds = load_dataset(src)
+    if dst.exists():
+        shutil.rmtree(dst)
+    dst.mkdir(parents=True)
+    (dst / "images").symlink_to(ds.images_dir.resolve())
+    (dst / "mapping.txt").write_text("".join(f"{n}\n" for n in ds.mapping))
+    (dst / "queries_with_intrinsics.txt").write_text("".join(f"{n} {ds.cameras[n].line()}\n" for n in ds.mapping))
+    return dst
+
+
+def register(args) -> dict:
+    """`register`: FIRST mapped, SECOND added without poses, the registered poses against SECOND's GT."""
+    import numpy as np
+    from pram.config import parse_overrides
+    from pram.datasets.layout import load_dataset, load_datasets
+    from pram.geometry import model_cameras_poses, pose_error
+    from pram.pipeline import config_for, map_datasets
+    from pram.update import add_datasets
+    from pram.work import WorkDir
+    first, second, root = Path(args.first), Path(args.second), Path(args.work)
+    root.mkdir(parents=True, exist_ok=True)
+    truth = load_dataset(second)
+    base = root / "base-map"
+    done = base / "phase.json"
+    if not (args.reuse and done.is_file()):
+        if base.exists():
+            shutil.rmtree(base)
+        ds = load_datasets([first])
+        _, map_s = _timed(map_datasets, ds, base, config_for(ds).updated(parse_overrides(args.set)))
+        done.write_text(json.dumps({"map_s": map_s}))
+    bare = unposed_copy(second, root / f"{truth.name}-unposed")
+    work = root / "registered"
+    if work.exists():
+        shutil.rmtree(work)
+    shutil.copytree(base, work, symlinks=True)
+    w = WorkDir(work)
+    scene = w.info().scenes[0]
+    summary, update_s = _timed(add_datasets, w, [bare], scene)
+    reg = summary["registration"][bare.name]
+    _, poses = model_cameras_poses(w.load_scene_models()[scene])
+    errors = [pose_error(poses[n].R, poses[n].t, truth.poses[n].R, truth.poses[n].t)
+              for n in truth.mapping if n in poses]
+    dt = np.array([e[0] for e in errors])
+    dr = np.array([e[1] for e in errors])
+
+    def stats(x):
+        return {"median": float(np.median(x)), "p90": float(np.percentile(x, 90)), "max": float(x.max())} \
+            if len(x) else None
+    within = {f"{t * 100:g}cm_{d:g}deg": float(np.mean((dt <= t) & (dr <= d))) if len(dt) else 0.0
+              for t, d in THRESHOLDS}
+    return {"machine": machine(), "first": str(first), "second": str(second), "date": time.strftime("%Y-%m-%d"),
+            "images": reg["images"], "registered": reg["registered"], "not_registered": reg["not_registered"],
+            "registration_pairs": reg["pairs"], "translation_m": stats(dt), "rotation_deg": stats(dr),
+            "within": within, "update_s": update_s, "update_timings_s": summary["timings_s"],
+            "landmarks_new": len(summary["landmarks_new"]), "base_map_s": json.loads(done.read_text())["map_s"]}
+
+
+def register_table(r: dict) -> str:
+    t, d = r["translation_m"], r["rotation_deg"]
+    errs = (f"{t['median'] * 100:.2f} / {t['p90'] * 100:.2f} / {t['max'] * 100:.2f} cm, "
+            f"{d['median']:.2f} / {d['p90']:.2f} / {d['max']:.2f} deg") if t else "-"
+    within = " / ".join(f"{v:.2f}" for v in r["within"].values())
+    return "\n".join([f"{Path(r['first']).name} + {Path(r['second']).name} without poses (--into), {r['date']}, "
+                      f"{r['machine']}", "",
+                      "| images | registered | pose error median / p90 / max | within (5 cm, 5 deg) / (2 cm, 2 deg) | update s |",
+                      "|---|---|---|---|---|",
+                      f"| {r['images']} | {r['registered']} | {errs} | {within} | {r['update_s']:.1f} |", ""])
+
+
 def table(r: dict) -> str:
     from pram.evaluation.metrics import recall_key
     keys = [f"({t * 100:g} cm, {d:g} deg)" for t, d in THRESHOLDS]
@@ -221,6 +303,15 @@ def main() -> None:
     sp.add_argument("--out", required=True)
     sp.add_argument("--queries-by", choices=["name", "nearest"], default="name",
                     help="a query goes with the mapping images it sorts among, or with its nearest mapping camera")
+    gp = sub.add_parser("register")
+    gp.add_argument("first")
+    gp.add_argument("second")
+    gp.add_argument("--work", required=True)
+    gp.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                    help="a configuration value of the base map (pram.config.parse_overrides), repeatable")
+    gp.add_argument("--json", default=None)
+    gp.add_argument("--out", default=None, help="markdown file to append the table to")
+    gp.add_argument("--reuse", action="store_true", help="keep the base map already in --work")
     rp = sub.add_parser("run")
     rp.add_argument("first")
     rp.add_argument("second")
@@ -243,8 +334,8 @@ def main() -> None:
         split_dataset(Path(args.dataset), args.at, Path(args.out), args.queries_by)
         return
     os.environ.setdefault("OMP_NUM_THREADS", str(os.cpu_count() or 1))
-    r = run(args)
-    text = table(r)
+    r = register(args) if args.command == "register" else run(args)
+    text = register_table(r) if args.command == "register" else table(r)
     print(text)
     if args.json:
         Path(args.json).write_text(json.dumps(r, indent=2) + "\n")

@@ -302,6 +302,38 @@ def test_update_benchmark_splits_maps_updates_and_compares(tiny_scene, tmp_path,
     assert "| first, updated" in out.read_text() and r["update_share_of_fresh_time"] > 0
 
 
+def _part(src: Path, dst: Path, mapping: list[str]) -> Path:
+    """A posed dataset of src's images `mapping` (images and gt/ linked, no queries)."""
+    dst.mkdir(parents=True)
+    (dst / "images").symlink_to((src / "images").resolve())
+    (dst / "gt").symlink_to((src / "gt").resolve())
+    (dst / "mapping.txt").write_text("".join(f"{n}\n" for n in mapping))
+    return dst
+
+
+def test_update_benchmark_registers_images_without_poses(tmp_path, monkeypatch, capsys):
+    """benchmarks/update.py register: every other view of a room walked with 48 views mapped, the views
+    between them on half of the walk added without their poses; the registered poses against the truth."""
+    from pram.demo.scene import generate_scene
+    bench = _script("update")
+    room = generate_scene(tmp_path / "room", seed=3, num_mapping=48, num_queries=1, width=320, height=240)
+    names = (room / "mapping.txt").read_text().split()
+    first = _part(room, tmp_path / "even", names[0::2])
+    second = _part(room, tmp_path / "odd", names[1:24:2])
+    out = tmp_path / "register.md"
+    monkeypatch.setattr(sys, "argv", [
+        "update.py", "register", str(first), str(second), "--work", str(tmp_path / "w"), "--json",
+        str(tmp_path / "r.json"), "--out", str(out), "--set", "features.name=sift",
+        "--set", "landmarks.num_landmarks=4"])
+    bench.main()
+    r = json.loads((tmp_path / "r.json").read_text())
+    assert r["images"] == 12 and r["registered"] >= 8 and len(r["not_registered"]) == 12 - r["registered"]
+    assert r["translation_m"]["median"] < 0.05 and r["rotation_deg"]["median"] < 2.0
+    assert r["within"]["5cm_5deg"] >= 0.6 and r["update_timings_s"]["registration"] > 0
+    assert not (tmp_path / "w" / "odd-unposed" / "gt").exists()
+    assert "without poses" in out.read_text() and "| 12 |" in out.read_text()
+
+
 def test_mapping_options_maps_each_variant_from_an_empty_work_and_resumes(tiny_scene, tmp_path, capsys):
     opts = _script("mapping_options")
     out, js = tmp_path / "runs", tmp_path / "res" / "options.json"

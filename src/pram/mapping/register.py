@@ -75,9 +75,10 @@ def model_correspondences(rec: pycolmap.Reconstruction, name: str, pairs: Sequen
             seen = ids >= 0
             kp.append(mine[ok][seen])
             pid.append(ids[seen])
-    if not kp:
-        return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    kp, pid = np.concatenate(kp), np.concatenate(pid)
+    kp = np.concatenate(kp) if kp else np.zeros(0, np.int64)
+    pid = np.concatenate(pid) if pid else np.zeros(0, np.int64)
+    if not len(kp):
+        return kp, pid
     combos, votes = np.unique(np.stack([kp, pid], 1), axis=0, return_counts=True)
     # per keypoint the point with the most votes (ties: the smallest id)
     order = np.lexsort((combos[:, 1], -votes, combos[:, 0]))
