@@ -339,6 +339,33 @@ def test_add_images_without_poses_registers_them_into_the_scene(work, second_ses
         assert set(reg["not_registered"]).isdisjoint(f) and set(registered) <= set(f)
 
 
+def test_a_session_beyond_the_mapped_ground_registers_in_rounds(work, second_session, tmp_path):
+    """The second capture walked on past the end of the mapped half: its views there see none of the
+    model's points, only those of its own earlier views. One round registers fewer of them than the
+    default rounds, which triangulate the registered views' points for the next."""
+    from pram.geometry import model_cameras_poses, pose_error
+    from pram.update import add_datasets
+    from pram.work import WorkDir
+    full, cam, _ = second_session
+    truth = load_dataset(full)
+    half = SCENE_ARGS["num_mapping"]  # views of the 48-view walk on A's half: 0 .. half - 1
+    onward = {f"onward_{i:03d}.png": f"map_{i:03d}.png" for i in range(half - 7, half + 9, 2)}
+    one = unposed_dataset(full, cam, onward, tmp_path / "one", keep_intrinsics=True)
+    w1 = tmp_path / "W1"
+    shutil.copytree(work, w1, symlinks=True)
+    cfg1 = WorkDir.of(w1).config().updated({"sfm": {"register_rounds": 1}})
+    single = add_datasets(w1, [one], into="scene", cfg=cfg1)["registration"][one.name]
+    again = unposed_dataset(full, cam, onward, tmp_path / "again", keep_intrinsics=True)
+    rounds = add_datasets(work, [again], into="scene")["registration"][again.name]
+    assert single["rounds"] == 1 and rounds["rounds"] >= 2
+    assert rounds["registered"] > single["registered"]
+    _, poses = model_cameras_poses(WorkDir.of(work).load_scene_models()["scene"])
+    for n in (n for n in onward if n in poses):
+        gt = truth.poses[onward[n]]
+        dt, dr = pose_error(poses[n].R, poses[n].t, gt.R, gt.t)
+        assert dt < 0.05 and dr < 2.0, (n, dt, dr)
+
+
 def test_add_images_that_do_not_register_is_one_error(work, scenes, capsys, tmp_path):
     """Unposed images of the room's other side (half B: none of A's points in view) do not register:
     one line, nothing changed."""

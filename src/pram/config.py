@@ -102,6 +102,10 @@ class SfmConfig:
     # absolute-pose threshold), and left out with fewer than register_min_inliers inliers
     register_min_inliers: int = 50
     register_max_error_px: float = 12.0
+    # images that do not register against the model's points try again, up to this many rounds in all,
+    # against the points of the images registered so far (triangulated into a working copy of the
+    # model): a session that walks beyond the mapped ground registers step by step
+    register_rounds: int = 3
 
 
 @dataclass

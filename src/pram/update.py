@@ -424,8 +424,10 @@ def _register_unposed(stage: WorkDir, models: dict, plan: _Addition, datasets: S
     """The datasets without poses registered against their scene's model (pram.mapping.register): the
     poses of the images that register are set in their dataset, the others leave the update (with a
     warning; none registered is a PramError). Returns a summary per dataset."""
+    import numpy as np
     from .mapping.reconstruction import match_pairs
     from .mapping.register import register_images, registration_pairs
+    from .mapping.update import add_posed_images, triangulate_new_images
     out = {}
     for ds in datasets:
         if ds.has_mapping_poses:
@@ -435,9 +437,30 @@ def _register_unposed(stage: WorkDir, models: dict, plan: _Addition, datasets: S
         names = list(plan.names[ds.name])
         raw = dict(zip(names, ds.mapping))
         cams = _registration_cameras(ds, names, raw, rec, stage.features)
-        pairs = registration_pairs(sorted(im.name for im in rec.images.values()), names, stage.features, cfg)
+        old = sorted(im.name for im in rec.images.values())
+        pairs = registration_pairs(old, names, stage.features, cfg)
         match_pairs(matcher, stage.features, pairs, stage.matches, desc=f"matching (registering {ds.name})")
-        poses, report = register_images(rec, names, cams, stage.features, stage.matches, pairs, cfg.sfm)
+        poses, report, rounds = {}, {}, 0
+        working = rec
+        with tempfile.TemporaryDirectory(prefix="pram-register-", dir=stage.root) as tmp:
+            while rounds < max(1, cfg.sfm.register_rounds):
+                rounds += 1
+                pending = [n for n in names if n not in poses]
+                got, rep = register_images(working, pending, cams, stage.features, stage.matches, pairs, cfg.sfm)
+                report.update(rep)
+                poses.update(got)
+                if not got or len(poses) == len(names) or rounds >= cfg.sfm.register_rounds:
+                    break
+                # the images registered so far give their points to the next round
+                done = list(poses)
+                between = [(a, b) for a, b in pairs if a in poses and b in poses or
+                           (a in poses and b not in names) or (b in poses and a not in names)]
+                try:
+                    working = add_posed_images(rec, done, {n: cams[n] for n in done}, {n: poses[n] for n in done})
+                    working, _ = triangulate_new_images(working, stage.features, stage.matches, between,
+                                                        Path(tmp) / f"round{rounds}", cfg.reconstruction)
+                except PramError:  # nothing to triangulate between them: no further round can gain
+                    break
         if not poses:
             best = max((r["inliers"] for r in report.values()), default=0)
             raise PramError(f"{ds.root}: none of its {len(names)} images registered against scene {scene} (at most "
@@ -455,7 +478,8 @@ def _register_unposed(stage: WorkDir, models: dict, plan: _Addition, datasets: S
         ds.mapping = [raw[n] for n in keep]
         plan.names[ds.name] = keep
         out[ds.name] = {"images": len(names), "registered": len(keep), "not_registered": missed,
-                        "pairs": len(pairs)}
+                        "pairs": len(pairs), "rounds": rounds,
+                        "inliers_median": float(np.median([report[n]["inliers"] for n in keep]))}
     return out
 
 

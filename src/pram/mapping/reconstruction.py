@@ -33,6 +33,7 @@ def _link_images(tmp: Path, image_paths: dict[str, Path]) -> Path:
     """A folder where each model image name resolves to its file (names may carry a scene prefix)."""
     from ..validation import check_image_name
     root = tmp / "images"
+    root.mkdir(parents=True, exist_ok=True)  # pycolmap wants the folder even with no image in it
     for name, src in image_paths.items():
         dst = root / check_image_name(name, "reference model")  # never a link outside tmp
         dst.parent.mkdir(parents=True, exist_ok=True)
