@@ -192,6 +192,22 @@ def test_top_k_pairs_in_chunks_match_the_full_similarity_matrix():
         assert idx.top_k_pairs(k) == dense
 
 
+def test_top_k_between_searches_only_the_given_columns():
+    rng = np.random.default_rng(3)
+    g = rng.normal(size=(30, 16)).astype(np.float32)
+    g /= np.linalg.norm(g, axis=1, keepdims=True)
+    idx = RetrievalIndex([f"i{j}" for j in range(30)], np.zeros((1, 16), np.float32), g)
+    rows, columns = [3, 20, 25, 29], list(range(10, 26))  # rows 20 and 25 lie among the columns
+    sim = (g.astype(np.float64) @ g.T.astype(np.float64)).astype(np.float32)
+    for k in (1, 5, 16):
+        dense = []
+        for i in rows:
+            cols = [j for j in columns if j != i]
+            dense += [(i, cols[j]) for j in np.argsort(-sim[i, cols], kind="stable")[:k]]
+        assert idx.top_k_between(rows, columns, k, rows_per_chunk=3) == dense
+    assert idx.top_k_between(rows, [], 3) == [] and idx.top_k_between([5], [5], 3) == []
+
+
 def test_top_k_pairs_holds_a_bounded_block_of_similarities_whatever_n():
     import tracemalloc
 

@@ -274,6 +274,38 @@ def test_add_to_a_guided_map_matches_the_new_pairs_under_the_poses(work, scenes)
     assert checked >= 2
 
 
+def test_registration_pairs_reach_the_model_when_a_session_resembles_itself_most(tmp_path):
+    """A session whose frames look far more like each other than like any reference image (as a video's
+    do) still gets each new image paired with its k most similar reference images."""
+    from pram.config import PramConfig
+    from pram.features.base import Features
+    from pram.features.io import write_features
+    from pram.mapping.register import registration_pairs
+    rng = np.random.default_rng(4)
+    dim = 32
+    words = rng.normal(size=(8, dim)) * 3
+    old = [f"map_{j:02d}" for j in range(12)]
+    new = [f"again_{j:02d}" for j in range(6)]
+    session = rng.normal(0, 0.3, (300, dim))  # one set of descriptors, nearly the same in every frame
+    with h5py.File(tmp_path / "features.h5", "w") as f:
+        for j, n in enumerate(old + new):
+            if n in old:
+                d = words[rng.integers(0, 8, 300)] + rng.normal(0, 0.3, (300, dim))
+            else:
+                d = words[np.arange(300) % 8] + session + rng.normal(0, 0.01, (300, dim))
+            write_features(f, n, Features(rng.uniform(0, 100, (300, 2)).astype(np.float32),
+                                          np.ones(300, np.float32), d.astype(np.float32), (100, 100)))
+    cfg = PramConfig()
+    cfg.sfm.retrieval_neighbors, cfg.sfm.sequential_neighbors = 4, 1
+    cfg.baseline.vocabulary_size = 8
+    pairs = registration_pairs(old, new, tmp_path / "features.h5", cfg)
+    assert len({frozenset(p) for p in pairs}) == len(pairs)
+    for n in new:
+        partners = {b if a == n else a for a, b in pairs if n in (a, b)}
+        assert len(partners & set(old)) == 4 and len(partners & set(new)) >= 4
+    assert all(set(p) & set(new) for p in pairs)
+
+
 @pytest.fixture(scope="module")
 def second_session(scenes, tmp_path_factory):
     """Another capture of half A's side of the room: the same room (seed) walked with twice as many

@@ -114,28 +114,40 @@ class RetrievalIndex:
         """(i, j): each reference image i with its top k others j by similarity, best first, ties by
         index. Row chunks of (chunk, N) similarities, at most TOP_K_CHUNK_ENTRIES of them (default
         rows_per_chunk): memory O(N), never the N x N matrix."""
-        n = len(self.names)
-        k = min(int(k), n - 1)
+        every = np.arange(len(self.names))
+        return self.top_k_between(every, every, k, rows_per_chunk)
+
+    def top_k_between(self, rows: Sequence[int] | np.ndarray, columns: Sequence[int] | np.ndarray, k: int,
+                      rows_per_chunk: int | None = None) -> list[tuple[int, int]]:
+        """(i, j): each image i of `rows` with its top k images j of `columns` (never i itself) by
+        similarity, best first, ties by index; chunked as top_k_pairs."""
+        rows = np.asarray(rows, np.int64)
+        columns = np.unique(np.asarray(columns, np.int64))  # sorted: ties by index stay ties by index
         out: list[tuple[int, int]] = []
-        if k <= 0:
+        if not len(rows) or not len(columns) or k <= 0:
             return out
         if rows_per_chunk is None:
-            rows_per_chunk = max(1, TOP_K_CHUNK_ENTRIES // n)
-        for r0 in range(0, n, rows_per_chunk):
-            rows = np.arange(r0, min(n, r0 + rows_per_chunk))
-            sim = self.descriptors[rows] @ self.descriptors.T
-            sim[np.arange(len(rows)), rows] = -np.inf
-            for r, i in enumerate(rows):
+            rows_per_chunk = max(1, TOP_K_CHUNK_ENTRIES // len(columns))
+        col_desc = self.descriptors[columns]
+        for r0 in range(0, len(rows), rows_per_chunk):
+            block = rows[r0:r0 + rows_per_chunk]
+            sim = self.descriptors[block] @ col_desc.T
+            for r, i in enumerate(block):
                 s = sim[r]
-                cut = -np.partition(-s, k - 1)[k - 1]  # the k-th largest similarity
+                s[columns == i] = -np.inf
+                kk = min(int(k), int(np.isfinite(s).sum()))
+                if kk <= 0:
+                    continue
+                cut = -np.partition(-s, kk - 1)[kk - 1]  # the k-th largest similarity
                 # BLAS rounds a dot product by where its column falls in the block, so equal descriptors
                 # can differ by an ulp: the candidates near the cut are scored again in float64 and
                 # rounded to float32, where equal descriptors tie exactly, then ties go by index
                 cand = np.nonzero(s >= cut - TOP_K_TIE_TOLERANCE)[0]
-                exact = (self.descriptors[cand].astype(np.float64) @ self.descriptors[i].astype(np.float64))
-                exact = exact.astype(np.float32)  # (i itself is never a candidate: its similarity is -inf)
-                top = cand[np.lexsort((cand, -exact))][:k]
-                out.extend((int(i), int(j)) for j in top)
+                cand = cand[columns[cand] != i]
+                exact = (col_desc[cand].astype(np.float64) @ self.descriptors[i].astype(np.float64))
+                exact = exact.astype(np.float32)
+                top = cand[np.lexsort((cand, -exact))][:kk]
+                out.extend((int(i), int(columns[j])) for j in top)
             del sim, s  # (s is a view of it) before the next block is made, or two are held at once
         return out
 

@@ -1,9 +1,9 @@
 """Images without poses registered against a scene's reference model (`pram update --add` of a capture
 session that has no poses).
 
-Each new image is paired with its retrieval neighbours among the scene's reference images and the other
-new images (`registration_pairs`: VLAD top-k over old and new images, the pairs that touch a new image,
-and the new images' sequential neighbours, as SfM pairs them). After matching, every keypoint of the new
+Each new image is paired with its retrieval neighbours among the scene's reference images and, apart,
+among the other new images (`registration_pairs`: VLAD top-k in each set, and the new images'
+sequential neighbours, as SfM pairs them). After matching, every keypoint of the new
 image matched to a reference keypoint that observes a 3D point of the model gives a 2D-3D
 correspondence (`model_correspondences`), and pycolmap's LO-RANSAC with refinement gives its pose in the
 model's world frame (`register_images`). An image with fewer than `sfm.register_min_inliers` inliers is
@@ -23,23 +23,34 @@ import pycolmap
 from ..config import PramConfig, SfmConfig
 from ..geometry import Camera, Pose
 from .reconstruction import pair_key
-from .sfm import pairs_from_retrieval, pairs_sequential
+from .sfm import pairs_sequential
 
 logger = logging.getLogger("pram")
 
 
 def registration_pairs(old: Sequence[str], new: Sequence[str], features_path: Path, cfg: PramConfig
                        ) -> list[tuple[str, str]]:
-    """The pairs that register the new images: each image of old + new with its top-k by VLAD retrieval
-    (sfm.retrieval_neighbors) and the new images with their next sfm.sequential_neighbors by name, kept
-    when they touch a new image; each pair once."""
+    """The pairs that register the new images: each new image with its top sfm.retrieval_neighbors
+    reference images and its top sfm.retrieval_neighbors other new images by VLAD retrieval (one
+    vocabulary over both), and with its next sfm.sequential_neighbors new images by name; each pair once.
+    The reference neighbours are chosen among the reference images alone: a session's own frames are
+    nearly always each other's best matches and would crowd the model out of a shared top-k."""
+    from ..retrieval import build_retrieval_index
     fresh = set(new)
-    candidates = pairs_from_retrieval(list(old) + list(new), features_path, cfg.sfm.retrieval_neighbors, cfg) \
-        + pairs_sequential(list(new), cfg.sfm.sequential_neighbors)
+    old, new = [n for n in old if n not in fresh], list(new)
+    k = cfg.sfm.retrieval_neighbors
+    candidates: list[tuple[str, str]] = []
+    if k > 0 and new:
+        index = build_retrieval_index(features_path, old + new, cfg.baseline)
+        row = {n: i for i, n in enumerate(index.names)}
+        fresh_rows = [row[n] for n in new]
+        for columns in ([row[n] for n in old], fresh_rows):
+            candidates += [(index.names[i], index.names[j]) for i, j in index.top_k_between(fresh_rows, columns, k)]
+    candidates += pairs_sequential(new, cfg.sfm.sequential_neighbors)
     pairs, seen = [], set()
     for a, b in candidates:
         key = frozenset((a, b))
-        if a != b and key & fresh and key not in seen:
+        if a != b and key not in seen:
             seen.add(key)
             pairs.append((a, b))
     return pairs
