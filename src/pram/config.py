@@ -102,9 +102,10 @@ class SfmConfig:
     # absolute-pose threshold), and left out with fewer than register_min_inliers inliers
     register_min_inliers: int = 50
     register_max_error_px: float = 12.0
-    # images that do not register against the model's points try again, up to this many rounds in all,
-    # against the points of the images registered so far (triangulated into a working copy of the
-    # model): a session that walks beyond the mapped ground registers step by step
+    # registration goes in rounds: the images not registered yet against the working model, then every
+    # registered one bundle-adjusted (the model's poses fixed) with the points its pairs triangulate into
+    # a working copy of the model; the next round registers against those points, so a session that walks
+    # beyond the mapped ground registers step by step, and each round refines the poses again
     register_rounds: int = 3
 
 

@@ -426,7 +426,7 @@ def _register_unposed(stage: WorkDir, models: dict, plan: _Addition, datasets: S
     warning; none registered is a PramError). Returns a summary per dataset."""
     import numpy as np
     from .mapping.reconstruction import match_pairs
-    from .mapping.register import register_images, registration_pairs
+    from .mapping.register import bundle_adjust_new_images, register_images, registration_pairs
     from .mapping.update import add_posed_images, triangulate_new_images
     out = {}
     for ds in datasets:
@@ -435,6 +435,7 @@ def _register_unposed(stage: WorkDir, models: dict, plan: _Addition, datasets: S
         scene = plan.scene_of[ds.name]
         rec = models[scene]
         names = list(plan.names[ds.name])
+        fresh = set(names)
         raw = dict(zip(names, ds.mapping))
         cams = _registration_cameras(ds, names, raw, rec, stage.features)
         old = sorted(im.name for im in rec.images.values())
@@ -443,24 +444,27 @@ def _register_unposed(stage: WorkDir, models: dict, plan: _Addition, datasets: S
         poses, report, rounds = {}, {}, 0
         working = rec
         with tempfile.TemporaryDirectory(prefix="pram-register-", dir=stage.root) as tmp:
+            # a round: the images not registered yet against the working model, then every registered one
+            # bundle-adjusted with the points of its pairs; the next round registers against those points
             while rounds < max(1, cfg.sfm.register_rounds):
                 rounds += 1
                 pending = [n for n in names if n not in poses]
-                got, rep = register_images(working, pending, cams, stage.features, stage.matches, pairs, cfg.sfm)
-                report.update(rep)
-                poses.update(got)
-                if not got or len(poses) == len(names) or rounds >= cfg.sfm.register_rounds:
+                if pending:
+                    got, rep = register_images(working, pending, cams, stage.features, stage.matches, pairs, cfg.sfm)
+                    report.update(rep)
+                    poses.update(got)
+                if not poses:
                     break
-                # the images registered so far give their points to the next round
                 done = list(poses)
-                between = [(a, b) for a, b in pairs if a in poses and b in poses or
-                           (a in poses and b not in names) or (b in poses and a not in names)]
+                between = [(a, b) for a, b in pairs if (a in poses or b in poses)
+                           and (a in poses or a not in fresh) and (b in poses or b not in fresh)]
                 try:
                     working = add_posed_images(rec, done, {n: cams[n] for n in done}, {n: poses[n] for n in done})
                     working, _ = triangulate_new_images(working, stage.features, stage.matches, between,
                                                         Path(tmp) / f"round{rounds}", cfg.reconstruction)
-                except PramError:  # nothing to triangulate between them: no further round can gain
+                except PramError:  # nothing to triangulate between them: the PnP poses stand
                     break
+                poses.update(bundle_adjust_new_images(working, done))
         if not poses:
             best = max((r["inliers"] for r in report.values()), default=0)
             raise PramError(f"{ds.root}: none of its {len(names)} images registered against scene {scene} (at most "

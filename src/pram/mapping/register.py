@@ -130,3 +130,30 @@ def register_images(rec: pycolmap.Reconstruction, names: Sequence[str], cameras:
             report[n] = {"correspondences": int(len(kp_idx)), "inliers": inliers, "registered": ok}
     logger.info("registration: %d of %d images registered against the model", len(poses), len(names))
     return poses, report
+
+
+def bundle_adjust_new_images(rec: pycolmap.Reconstruction, new: Sequence[str]) -> dict[str, Pose]:
+    """The world->camera poses of the images `new` of rec after a bundle adjustment of rec (in place):
+    the other images' poses and every camera's intrinsics fixed (they keep the world frame), the points
+    free, a Cauchy loss on the reprojection errors. A single image's PnP pose stops at the accuracy of
+    the model's points as seen from a new viewpoint (centimetres on the 7-Scenes kitchen); adjusted with
+    the points its own matches triangulate, it comes within millimetres of the truth."""
+    fresh = set(new)
+    config = pycolmap.BundleAdjustmentConfig()
+    for im in rec.images.values():
+        config.add_image(im.image_id)
+        config.set_constant_cam_intrinsics(im.camera_id)
+        if im.name not in fresh:
+            config.set_constant_rig_from_world_pose(im.frame_id)
+    opts = pycolmap.BundleAdjustmentOptions()
+    opts.refine_focal_length = opts.refine_extra_params = opts.refine_principal_point = False
+    opts.print_summary = False
+    opts.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
+    opts.ceres.loss_function_scale = 1.0
+    pycolmap.create_default_bundle_adjuster(opts, config, rec).solve()
+    out = {}
+    for n in new:
+        im = rec.find_image_with_name(n)
+        if im is not None:
+            out[n] = Pose.from_rigid3d(im.cam_from_world())
+    return out
