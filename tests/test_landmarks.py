@@ -405,3 +405,13 @@ def test_build_with_int8_descriptors_keeps_the_landmarks_and_shrinks_the_map(tmp
         build_landmark_map({"a": rec}, tmp_path / "features.h5", WorkDir(tmp_path / "bad"),
                            LandmarkConfig(descriptor_encoding="int4"), "synthetic")
     assert not (tmp_path / "bad" / "map.h5").exists()
+
+
+def test_variance_share_in_blocks_equals_one_block(monkeypatch):
+    import pram.landmarks.filter as filt
+    rng = np.random.default_rng(12)
+    xyz = rng.normal(size=(500, 3))
+    whole = filt.variance_share(xyz, 20)
+    monkeypatch.setattr(filt, "VARIANCE_BLOCK_POINTS", 33)
+    assert np.allclose(filt.variance_share(xyz, 20), whole, rtol=0, atol=1e-12)
+    assert whole.shape == (500,) and (whole >= 0).all() and (whole <= 1).all()

@@ -184,3 +184,14 @@ def test_cli_descriptor_flag_sets_the_map_option():
         LandmarkConfig().descriptor_encoding
     with pytest.raises(SystemExit):
         build_parser().parse_args(["map", "DS", "--out", "W", "--descriptors", "int4"])
+
+
+def test_nearest_centroids_in_blocks_equal_one_block(monkeypatch):
+    import pram.quantization as q
+    rng = np.random.default_rng(11)
+    x, c = rng.normal(size=(1000, 8)).astype(np.float32), rng.normal(size=(16, 8)).astype(np.float32)
+    whole = q._nearest(x, c)
+    monkeypatch.setattr(q, "NEAREST_BLOCK_ROWS", 7)
+    assert np.array_equal(q._nearest(x, c), whole)
+    d2 = ((x[:, None].astype(np.float64) - c[None].astype(np.float64)) ** 2).sum(-1)
+    assert np.mean(whole == d2.argmin(1)) > 0.99

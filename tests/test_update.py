@@ -306,6 +306,52 @@ def test_registration_pairs_reach_the_model_when_a_session_resembles_itself_most
     assert all(set(p) & set(new) for p in pairs)
 
 
+def test_bundle_adjustment_brings_a_registered_image_to_its_pose_and_keeps_the_model_frame():
+    """Points 1 cm off (as a model's points are, seen from a new viewpoint) and a new image registered
+    3 cm / 0.5 deg off: the adjustment with the model's poses fixed brings the new image within 5 mm and
+    0.1 deg, the reference images do not move."""
+    import pycolmap
+
+    from pram.geometry import Camera, Pose, pose_error
+    from pram.mapping.register import bundle_adjust_new_images
+    from helpers import look_at
+    rng = np.random.default_rng(7)
+    cam = Camera("PINHOLE", 640, 480, np.array([500.0, 500.0, 320.0, 240.0]))
+    xyz = np.column_stack([rng.uniform(-2, 2, 400), rng.uniform(3.5, 4.5, 400), rng.uniform(-1.5, 1.5, 400)])
+    truth = {f"ref{i}": look_at([0.4 * i - 0.6, 0, 0.1 * i], [0, 4, 0]) for i in range(4)}
+    truth["new"] = look_at([0.9, -0.3, 0.2], [0.2, 4, 0.1])
+    rec = pycolmap.Reconstruction()
+    rec.add_camera_with_trivial_rig(cam.to_pycolmap(1))
+    tracks: dict[int, list] = {}
+    for k, (n, pose) in enumerate(truth.items()):
+        x = (xyz @ pose.R.T + pose.t) @ cam.K.T
+        uv = x[:, :2] / x[:, 2:] + rng.normal(0, 0.3, (len(xyz), 2))
+        start = pose if n != "new" else Pose(pose.R @ cv_rotation(0.5), pose.t + np.array([0.03, -0.01, 0.01]))
+        rec.add_image_with_trivial_frame(pycolmap.Image(name=n, keypoints=uv.astype(np.float64), camera_id=1,
+                                                        image_id=k + 1), start.to_rigid3d())
+        for j in range(len(xyz)):
+            tracks.setdefault(j, []).append((k + 1, j))
+    for j, el in tracks.items():
+        track = pycolmap.Track()
+        for iid, i in el:
+            track.add_element(iid, i)
+        rec.add_point3D(xyz[j] + rng.normal(0, 0.01, 3), track)
+    poses = bundle_adjust_new_images(rec, ["new"])
+    dt, dr = pose_error(poses["new"].R, poses["new"].t, truth["new"].R, truth["new"].t)
+    assert dt < 0.005 and dr < 0.1
+    for i in range(4):
+        im = rec.find_image_with_name(f"ref{i}")
+        got = Pose.from_rigid3d(im.cam_from_world())
+        assert np.allclose(got.R, truth[f"ref{i}"].R, atol=1e-9) and np.allclose(got.t, truth[f"ref{i}"].t, atol=1e-9)
+
+
+def cv_rotation(deg: float) -> np.ndarray:
+    """A rotation by deg about an oblique axis."""
+    import cv2
+    axis = np.array([0.3, 1.0, 0.2])
+    return cv2.Rodrigues(axis / np.linalg.norm(axis) * np.radians(deg))[0]
+
+
 @pytest.fixture(scope="module")
 def second_session(scenes, tmp_path_factory):
     """Another capture of half A's side of the room: the same room (seed) walked with twice as many

@@ -22,6 +22,7 @@ INT8_MAX = 127
 PQ_MAX_CENTROIDS = 256
 # descriptors the codebooks are trained on at most (128 per centroid; faiss asks for 39 and warns above 256)
 PQ_MAX_TRAIN = 32_768
+NEAREST_BLOCK_ROWS = 16_384  # rows whose distances to the centroids are held at once
 
 # extra datasets each encoding stores beside "descriptors" (the codes)
 EXTRA_DATASETS = {"float16": (), "int8": ("descriptor_scale",), "pq": ("descriptor_codebooks",)}
@@ -74,9 +75,15 @@ def _kmeans(x: np.ndarray, k: int, iterations: int, rng: np.random.Generator) ->
 
 
 def _nearest(x: np.ndarray, centroids: np.ndarray, x_sq: np.ndarray | None = None) -> np.ndarray:
+    """The nearest centroid of each row of x, in blocks of rows: a (P, K) distance matrix for every
+    descriptor of a large map at once was ~2 KB a point."""
     x_sq = (x ** 2).sum(1, keepdims=True) if x_sq is None else x_sq
-    d2 = x_sq - 2 * x @ centroids.T + (centroids ** 2).sum(1)[None, :]
-    return d2.argmin(1)
+    c_sq = (centroids ** 2).sum(1)[None, :]
+    out = np.empty(len(x), np.int64)
+    for r0 in range(0, len(x), NEAREST_BLOCK_ROWS):
+        rows = slice(r0, r0 + NEAREST_BLOCK_ROWS)
+        out[rows] = (x_sq[rows] - 2 * x[rows] @ centroids.T + c_sq).argmin(1)
+    return out
 
 
 def encode_pq(desc: np.ndarray, num_subvectors: int, iterations: int = 25, seed: int = 0,

@@ -19,6 +19,9 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 
+VARIANCE_BLOCK_POINTS = 32768  # points whose neighbourhoods are held at once
+
+
 def variance_share(xyz: np.ndarray, num_neighbors: int = 20) -> np.ndarray:
     """V(X) above for every point of (P, 3) xyz. Points with fewer than 2 neighbours get 0."""
     xyz = np.asarray(xyz, dtype=np.float64)
@@ -26,13 +29,18 @@ def variance_share(xyz: np.ndarray, num_neighbors: int = 20) -> np.ndarray:
     k = min(num_neighbors, P - 1)
     if k < 2:
         return np.zeros(P)
-    _, idx = cKDTree(xyz).query(xyz, k=k + 1)  # includes the point itself (distance 0)
-    nbh = xyz[idx]  # (P, k+1, 3)
-    c = nbh.mean(axis=1, keepdims=True)
-    total = np.sum((nbh - c) ** 2, axis=(1, 2))
-    own = np.sum((xyz - c[:, 0]) ** 2, axis=1)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        v = np.where(total > 0, own / total, 0.0)
+    tree = cKDTree(xyz)
+    v = np.zeros(P)
+    # in blocks of points: the (block, k+1, 3) neighbourhoods of every point at once were ~1.8 KB a point
+    for b0 in range(0, P, VARIANCE_BLOCK_POINTS):
+        block = xyz[b0:b0 + VARIANCE_BLOCK_POINTS]
+        _, idx = tree.query(block, k=k + 1)  # includes the point itself (distance 0)
+        nbh = xyz[idx]  # (block, k+1, 3)
+        c = nbh.mean(axis=1, keepdims=True)
+        total = np.sum((nbh - c) ** 2, axis=(1, 2))
+        own = np.sum((block - c[:, 0]) ** 2, axis=1)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            v[b0:b0 + len(block)] = np.where(total > 0, own / total, 0.0)
     return v
 
 
