@@ -7,8 +7,10 @@ sequential neighbours, as SfM pairs them). After matching, every keypoint of the
 image matched to a reference keypoint that observes a 3D point of the model gives a 2D-3D
 correspondence (`model_correspondences`), and pycolmap's LO-RANSAC with refinement gives its pose in the
 model's world frame (`register_images`). An image with fewer than `sfm.register_min_inliers` inliers is
-not registered (the caller leaves it out). From there the update takes the posed path: the new images'
-points are triangulated with these poses fixed.
+not registered (the caller leaves it out). The caller goes in rounds: after each, the registered images
+are bundle-adjusted (`bundle_adjust_new_images`) with the points their pairs triangulate, and the
+images still unregistered try again against those points. From there the update takes the posed path:
+the new images' points are triangulated with these poses fixed.
 """
 from __future__ import annotations
 
