@@ -492,8 +492,8 @@ def test_add_bad_input_changes_nothing(work, scenes, capsys, tmp_path):
     one_line_error(code, err, "--into scene")
     unposed = split_dataset(b, tmp_path / "unposed", (b / "mapping.txt").read_text().split())
     shutil.rmtree(unposed / "gt")
-    code, _, err = run_cli(capsys, "update", work, "--add", unposed, "--into", "scene")
-    one_line_error(code, err, "no poses")
+    code, _, err = run_cli(capsys, "update", work, "--add", unposed, "--into", "scene")  # another place
+    one_line_error(code, err, "none of its", "registered against scene scene")
     code, _, err = run_cli(capsys, "update", work, "--remove", tmp_path / "x.txt", "--add", b)
     one_line_error(code, err, "one of them")
     assert tree_digests(work) == digest and not (work / ".update").exists()
