@@ -128,7 +128,8 @@ class RetrievalIndex:
             return out
         if rows_per_chunk is None:
             rows_per_chunk = max(1, TOP_K_CHUNK_ENTRIES // len(columns))
-        col_desc = self.descriptors[columns]
+        # (all of them: the descriptors themselves, no copy of an index that may be large)
+        col_desc = self.descriptors if len(columns) == len(self.names) else self.descriptors[columns]
         for r0 in range(0, len(rows), rows_per_chunk):
             block = rows[r0:r0 + rows_per_chunk]
             sim = self.descriptors[block] @ col_desc.T
@@ -143,9 +144,8 @@ class RetrievalIndex:
                 # can differ by an ulp: the candidates near the cut are scored again in float64 and
                 # rounded to float32, where equal descriptors tie exactly, then ties go by index
                 cand = np.nonzero(s >= cut - TOP_K_TIE_TOLERANCE)[0]
-                cand = cand[columns[cand] != i]
                 exact = (col_desc[cand].astype(np.float64) @ self.descriptors[i].astype(np.float64))
-                exact = exact.astype(np.float32)
+                exact = exact.astype(np.float32)  # (i itself is never a candidate: its similarity is -inf)
                 top = cand[np.lexsort((cand, -exact))][:kk]
                 out.extend((int(i), int(columns[j])) for j in top)
             del sim, s  # (s is a view of it) before the next block is made, or two are held at once
