@@ -220,7 +220,8 @@ def register(args) -> dict:
     import numpy as np
     from pram.config import parse_overrides
     from pram.datasets.layout import load_dataset, load_datasets
-    from pram.geometry import model_cameras_poses, pose_error
+    from pram.evaluation.metrics import pose_errors, pose_metrics, recall_key
+    from pram.geometry import model_cameras_poses
     from pram.pipeline import config_for, map_datasets
     from pram.update import add_datasets
     from pram.work import WorkDir
@@ -245,16 +246,14 @@ def register(args) -> dict:
     summary, update_s = _timed(add_datasets, w, [bare], scene)
     reg = summary["registration"][bare.name]
     _, poses = model_cameras_poses(w.load_scene_models()[scene])
-    errors = [pose_error(poses[n].R, poses[n].t, truth.poses[n].R, truth.poses[n].t)
-              for n in truth.mapping if n in poses]
-    dt = np.array([e[0] for e in errors])
-    dr = np.array([e[1] for e in errors])
+    errors = pose_errors(poses, truth.poses, [n for n in truth.mapping if n in poses])
+    dt = np.array([e[0] for e in errors.values()])
+    dr = np.array([e[1] for e in errors.values()])
 
     def stats(x):
         return {"median": float(np.median(x)), "p90": float(np.percentile(x, 90)), "max": float(x.max())} \
             if len(x) else None
-    within = {f"{t * 100:g}cm_{d:g}deg": float(np.mean((dt <= t) & (dr <= d))) if len(dt) else 0.0
-              for t, d in THRESHOLDS}
+    within = pose_metrics(errors, THRESHOLDS)["recall"] if errors else {recall_key(t, d): 0.0 for t, d in THRESHOLDS}
     return {"machine": machine(), "first": str(first), "second": str(second), "date": time.strftime("%Y-%m-%d"),
             "images": reg["images"], "registered": reg["registered"], "not_registered": reg["not_registered"],
             "registration_pairs": reg["pairs"], "translation_m": stats(dt), "rotation_deg": stats(dr),

@@ -329,7 +329,7 @@ def test_update_benchmark_registers_images_without_poses(tmp_path, monkeypatch, 
     r = json.loads((tmp_path / "r.json").read_text())
     assert r["images"] == 12 and r["registered"] >= 8 and len(r["not_registered"]) == 12 - r["registered"]
     assert r["translation_m"]["median"] < 0.05 and r["rotation_deg"]["median"] < 2.0
-    assert r["within"]["5cm_5deg"] >= 0.6 and r["update_timings_s"]["registration"] > 0
+    assert r["within"]["0.05m_5deg"] >= 0.6 and r["update_timings_s"]["registration"] > 0
     assert not (tmp_path / "w" / "odd-unposed" / "gt").exists()
     assert "without poses" in out.read_text() and "| 12 |" in out.read_text()
 

@@ -133,10 +133,13 @@ class RetrievalIndex:
         for r0 in range(0, len(rows), rows_per_chunk):
             block = rows[r0:r0 + rows_per_chunk]
             sim = self.descriptors[block] @ col_desc.T
+            # a row's own image, where it is among the columns (sorted: found by bisection), is no candidate
+            at = np.minimum(np.searchsorted(columns, block), len(columns) - 1)
+            itself = columns[at] == block
+            sim[np.nonzero(itself)[0], at[itself]] = -np.inf
             for r, i in enumerate(block):
                 s = sim[r]
-                s[columns == i] = -np.inf
-                kk = min(int(k), int(np.isfinite(s).sum()))
+                kk = min(int(k), len(columns) - int(itself[r]))
                 if kk <= 0:
                     continue
                 cut = -np.partition(-s, kk - 1)[kk - 1]  # the k-th largest similarity

@@ -388,6 +388,10 @@ def _registration_cameras(ds, names: Sequence[str], raw: dict[str, str], rec, fe
     exactly one camera of the image's size."""
     import h5py
     from .geometry import Camera
+    by_size: dict[tuple[int, int], dict[str, Camera]] = {}  # distinct intrinsics (by their line) per size
+    for c in rec.cameras.values():
+        cam = Camera.from_pycolmap(c)
+        by_size.setdefault((c.width, c.height), {})[cam.line()] = cam
     cams = {}
     with h5py.File(features_path, "r") as ff:
         for n in names:
@@ -395,13 +399,12 @@ def _registration_cameras(ds, names: Sequence[str], raw: dict[str, str], rec, fe
                 cams[n] = ds.cameras[raw[n]]
                 continue
             w, h = (int(v) for v in ff[n]["image_size"][()])
-            same = {Camera.from_pycolmap(c).line() for c in rec.cameras.values() if (c.width, c.height) == (w, h)}
+            same = by_size.get((w, h), {})
             if len(same) != 1:
                 raise PramError(f"{ds.root}: image {raw[n]} has no intrinsics (gt/cameras.txt or "
                                 f"queries_with_intrinsics.txt) and the scene has {len(same) or 'no'} cameras of its "
                                 f"size {w}x{h} to take them from")
-            cams[n] = next(Camera.from_pycolmap(c) for c in rec.cameras.values()
-                           if Camera.from_pycolmap(c).line() in same)
+            cams[n] = next(iter(same.values()))
     return cams
 
 
@@ -435,10 +438,10 @@ def _register_unposed(stage: WorkDir, models: dict, plan: _Addition, datasets: S
         scene = plan.scene_of[ds.name]
         rec = models[scene]
         names = list(plan.names[ds.name])
-        fresh = set(names)
         raw = dict(zip(names, ds.mapping))
         cams = _registration_cameras(ds, names, raw, rec, stage.features)
         old = sorted(im.name for im in rec.images.values())
+        in_model = set(old)
         pairs = registration_pairs(old, names, stage.features, cfg)
         match_pairs(matcher, stage.features, pairs, stage.matches, desc=f"matching (registering {ds.name})")
         poses, report, rounds = {}, {}, 0
@@ -456,8 +459,8 @@ def _register_unposed(stage: WorkDir, models: dict, plan: _Addition, datasets: S
                 if not poses:
                     break
                 done = list(poses)
-                between = [(a, b) for a, b in pairs if (a in poses or b in poses)
-                           and (a in poses or a not in fresh) and (b in poses or b not in fresh)]
+                placed = in_model | set(poses)  # the model's images and the registered new ones
+                between = [(a, b) for a, b in pairs if a in placed and b in placed and (a in poses or b in poses)]
                 try:
                     working = add_posed_images(rec, done, {n: cams[n] for n in done}, {n: poses[n] for n in done})
                     working, _ = triangulate_new_images(working, stage.features, stage.matches, between,

@@ -64,13 +64,14 @@ def _point_ids(im: pycolmap.Image) -> np.ndarray:
 
 
 def model_correspondences(rec: pycolmap.Reconstruction, name: str, pairs: Sequence[tuple[str, str]],
-                          matches_path: Path, point_ids: dict[str, np.ndarray] | None = None
-                          ) -> tuple[np.ndarray, np.ndarray]:
+                          matches_path: Path, point_ids: dict[str, np.ndarray] | None = None,
+                          by_name: dict[str, pycolmap.Image] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(keypoint indices of `name`, 3D point ids of rec): its keypoints matched, in the pairs that join it
     to an image of rec, to keypoints that observe a point. A keypoint matched to several points keeps
-    the one most of its matches vote for. point_ids: a cache of _point_ids by image name."""
+    the one most of its matches vote for. point_ids: a cache of _point_ids by image name; by_name: rec's
+    images by name (made here if not given: callers with many images make it once)."""
     point_ids = {} if point_ids is None else point_ids
-    by_name = {im.name: im for im in rec.images.values()}
+    by_name = {im.name: im for im in rec.images.values()} if by_name is None else by_name
     kp, pid = [], []
     with h5py.File(matches_path, "r") as fm:
         for a, b in pairs:
@@ -107,6 +108,7 @@ def register_images(rec: pycolmap.Reconstruction, names: Sequence[str], cameras:
     matches in matches_path, keypoints in features_path, intrinsics `cameras`, kept fixed). Returns (the
     poses of the images registered, per image: correspondences, inliers, registered)."""
     point_ids: dict[str, np.ndarray] = {}
+    by_name = {im.name: im for im in rec.images.values()}
     poses: dict[str, Pose] = {}
     report: dict[str, dict] = {}
     by_image: dict[str, list[tuple[str, str]]] = {n: [] for n in names}
@@ -119,7 +121,7 @@ def register_images(rec: pycolmap.Reconstruction, names: Sequence[str], cameras:
     opts.ransac.random_seed = 0
     with h5py.File(features_path, "r") as ff:
         for n in names:
-            kp_idx, pid = model_correspondences(rec, n, by_image[n], matches_path, point_ids)
+            kp_idx, pid = model_correspondences(rec, n, by_image[n], matches_path, point_ids, by_name)
             inliers, ret = 0, None
             if len(kp_idx) >= max(cfg.register_min_inliers, 4):
                 uv = ff[n]["keypoints"][()].astype(np.float64)[kp_idx] + 0.5  # OpenCV -> COLMAP pixels
