@@ -91,16 +91,22 @@ def peak_rss_mb() -> float:
 
 def localize_child(work: str, dataset: str, engine_json: str = "{}") -> dict:
     """PRAM on the dataset's queries with the WORK's configuration, on the engine of `engine_json`
-    (pram.engine.base.EngineOptions fields; {}: the local engine): METRICS.json without the failures."""
+    (pram.engine.base.EngineOptions fields; {}: the local engine): METRICS.json without the failures, and
+    the peak RSS of the localization alone (`localization_peak_rss_mb`, what `pram localize` holds: taken
+    before the evaluation-only recognition precision, which loads every labelled reference point)."""
     from pram.datasets.layout import load_datasets
     from pram.engine.base import EngineOptions
     from pram.engine.choose import engine_for
-    from pram.pipeline import localize_and_evaluate
+    from pram.pipeline import localize_and_evaluate, recognition_precision_on_queries
     from pram.work import WorkDir
     wd = WorkDir(work)
+    datasets, cfg = load_datasets([dataset]), wd.config()
     with engine_for(EngineOptions(**json.loads(engine_json))) as engine:
-        metrics, _, _ = localize_and_evaluate(wd, load_datasets([dataset]), wd.config(), engine=engine)
-    return {"metrics": {k: v for k, v in metrics.items() if k != "failures"}}
+        metrics, results, loc = localize_and_evaluate(wd, datasets, cfg, precision=False, engine=engine)
+    localization_rss = peak_rss_mb()
+    metrics["recognition_precision_at_1"] = recognition_precision_on_queries(loc, results, datasets, cfg, wd)
+    return {"metrics": {k: v for k, v in metrics.items() if k != "failures"},
+            "localization_peak_rss_mb": localization_rss}
 
 
 def child_main(argv: list[str], kinds: dict[str, Callable[..., dict]] | None = None) -> int:

@@ -181,7 +181,11 @@ def size_row(n: int, d: Path, done: dict[str, dict]) -> dict:
         "hm_ms_per_query": float(hm["timing_ms"]["total"]), "hm_recall": hm["recall"],
         "map_bytes": int(stats["map_bytes"]), "hierarchical_map_bytes": int(stats["hierarchical_map_bytes"]),
         "map_share_of_hm": int(stats["map_bytes"]) / int(stats["hierarchical_map_bytes"]),
-        "peak_rss_mb": {p: float(done[p]["peak_rss_mb"]) for p in ("map", "train", "localize", "hm")},
+        # localize: the localization alone, as `pram localize` (older results: with the precision too)
+        "peak_rss_mb": {**{p: float(done[p]["peak_rss_mb"]) for p in ("map", "train", "localize", "hm")},
+                        "localize": float(done["localize"].get("localization_peak_rss_mb",
+                                                               done["localize"]["peak_rss_mb"])),
+                        "localize_with_evaluation": float(done["localize"]["peak_rss_mb"])},
         "phase_wall_seconds": {p: float(done[p]["wall_seconds"]) for p in PHASES if "wall_seconds" in done[p]},
         "dataset_images_per_second": done["dataset"].get("images_per_second"),
         "engine": summary.get("engine", {"engine": "local"}),

@@ -123,6 +123,42 @@ def test_map_save_load_each_encoding(tmp_path, encoding):
     assert load_map(tmp_path / "again.h5").map_id == m.map_id
 
 
+@pytest.mark.parametrize("encoding", ["float16", "int8", "pq"])
+def test_lazy_descriptor_rows_equal_the_decoded_ones_and_localize_the_same(tmp_path, encoding):
+    """A map loaded with lazy_descriptors holds the codes only: any rows it gives are the decoded map's
+    (float32), np.asarray decodes all of them, and a localizer over it finds the same pose with the same
+    inliers as one over the decoded map."""
+    from pram.quantization import DescriptorRows
+    m = encode_map_descriptors(synthetic_map(), encoding)
+    path = save_map(m, tmp_path / "map.h5")
+    eager, lazy = load_map(path), load_map(path, lazy_descriptors=True)
+    rows = lazy.descriptors
+    assert isinstance(rows, DescriptorRows) and rows.shape == eager.descriptors.shape and len(rows) == len(eager.xyz)
+    full = np.asarray(eager.descriptors, np.float32)
+    ids = np.array([5, 0, 5, len(full) - 1, 17])
+    assert rows[ids].dtype == np.float32 and np.array_equal(rows[ids], full[ids])
+    assert np.array_equal(rows[np.zeros(0, np.int64)], full[:0])
+    assert np.array_equal(np.asarray(rows, np.float32), full)
+    if encoding != "float16":
+        assert rows.nbytes * 3 < full.nbytes
+    assert load_map(save_map(lazy, tmp_path / "again.h5")).map_id == eager.map_id  # saves as the eager map
+    R, t = query_pose()
+    feats, labels = synthetic_query(eager, R, t)
+    prob = one_hot_probs(labels, eager.num_landmarks)
+    a = make_localizer(eager, feats, prob).localize_features(feats, CAM)
+    b = make_localizer(lazy, feats, prob).localize_features(feats, CAM)
+    assert a.success and b.success
+    assert a.num_inliers == b.num_inliers and np.allclose(a.R, b.R) and np.allclose(a.t, b.t)
+
+
+def test_lazy_rows_refuse_codes_out_of_range(tmp_path):
+    from pram.quantization import DescriptorRows
+    st = encode_descriptors(unit_rows(np.random.default_rng(6), 300, 32), "pq", pq_subvectors=8)
+    st["descriptor_codebooks"] = st["descriptor_codebooks"][:, :4]
+    with pytest.raises(PramError, match="refers to centroid"):
+        DescriptorRows(st, "pq", 32)
+
+
 def test_encodings_change_the_map_id_and_size_but_not_the_recognizer_key(tmp_path):
     rng = np.random.default_rng(4)
     base = make_map(rng, P=3000, D=64)

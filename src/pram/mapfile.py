@@ -26,7 +26,7 @@ import numpy as np
 
 from . import PramError
 from .io_utils import atomic_path
-from .quantization import EXTRA_DATASETS, check_encoding, decode_descriptors, encode_descriptors
+from .quantization import EXTRA_DATASETS, DescriptorRows, check_encoding, decode_descriptors, encode_descriptors
 
 MAP_FORMAT = "pram-landmark-map"
 MAP_VERSION = 2  # written for quantized descriptors; float16 maps keep version 1 (older pram reads them)
@@ -246,8 +246,10 @@ def save_map(m: LandmarkMap, path: Path | str) -> Path:
     return path
 
 
-def load_map(path: Path | str) -> LandmarkMap:
-    """Read and validate a map file; any problem raises PramError with one line."""
+def load_map(path: Path | str, lazy_descriptors: bool = False) -> LandmarkMap:
+    """Read and validate a map file; any problem raises PramError with one line. lazy_descriptors: the
+    map's `descriptors` are a quantization.DescriptorRows over the stored codes (decoded when indexed; what
+    a localizer needs, without a decoded copy of every point), else the decoded array."""
     path = Path(path)
     if not path.is_file():
         raise PramError(f"map file not found: {path}")
@@ -300,7 +302,8 @@ def load_map(path: Path | str) -> LandmarkMap:
     if len(store["descriptors"]) != P:
         raise PramError(f"{path} is an inconsistent pram map ({len(store['descriptors'])} descriptors for {P} points)")
     try:
-        descriptors = decode_descriptors(store, encoding, dim)
+        descriptors = DescriptorRows(store, encoding, dim) if lazy_descriptors else \
+            decode_descriptors(store, encoding, dim)
     except PramError as e:
         raise PramError(f"{path} is an inconsistent pram map ({e})") from None
     return LandmarkMap(

@@ -122,7 +122,7 @@ def decode_pq(codes: np.ndarray, codebooks: np.ndarray) -> np.ndarray:
         raise PramError(f"product-quantized codes of shape {codes.shape} do not fit {M} codebooks")
     if len(codes) and codes.max() >= cb.shape[1]:
         raise PramError(f"a product-quantization code refers to centroid {codes.max()} of {cb.shape[1]}")
-    return cb[np.arange(M)[None, :], codes].reshape(len(codes), -1)
+    return cb[np.arange(M)[None, :], codes].reshape(len(codes), M * cb.shape[2])
 
 
 def encode_descriptors(desc: np.ndarray, encoding: str, pq_subvectors: int = 16, seed: int = 0
@@ -155,7 +155,9 @@ def decode_descriptors(arrays: dict[str, np.ndarray], encoding: str, dim: int) -
     if dim == 0:
         return np.zeros((P, 0), np.float16 if encoding == "float16" else np.float32)
     if encoding == "float16":
-        return codes.astype(np.float16).reshape(P, -1)
+        if codes.size != P * dim:
+            raise PramError(f"float16 descriptors of shape {codes.shape} are not {dim}-d")
+        return codes.astype(np.float16).reshape(P, dim)
     if encoding == "int8":
         scale = np.asarray(arrays["descriptor_scale"])
         if codes.ndim != 2 or scale.shape != (codes.shape[1],):
@@ -166,6 +168,50 @@ def decode_descriptors(arrays: dict[str, np.ndarray], encoding: str, dim: int) -
     if out.shape[1] != dim:
         raise PramError(f"decoded descriptors are {out.shape[1]}-d but the map says {dim}-d")
     return out
+
+
+class DescriptorRows:
+    """The stored descriptors of a map, decoded row by row when indexed: `rows[ids]` is float32
+    (len(ids), dim), the same rows of decode_descriptors (float16 ones exactly widened). A localizer holds
+    the codes (PQ: 16 times smaller than float32 at 64-d), not a decoded copy of every point;
+    np.asarray(rows) decodes them all, as decode_descriptors does."""
+
+    def __init__(self, arrays: dict[str, np.ndarray], encoding: str, dim: int):
+        self.arrays = {k: np.asarray(v) for k, v in arrays.items()}
+        self.encoding = check_encoding(encoding)
+        self.dim = int(dim)
+        self.shape = (len(self.arrays["descriptors"]), self.dim)
+        self.dtype = np.dtype(np.float32)
+        # what decoding everything would refuse is refused here, once
+        decode_descriptors({**self.arrays, "descriptors": self.arrays["descriptors"][:1]}, encoding, dim)
+        codes = self.arrays["descriptors"]
+        if encoding == "pq" and codes.size and codes.max() >= self.arrays["descriptor_codebooks"].shape[1]:
+            raise PramError(f"a product-quantization code refers to centroid {codes.max()} of "
+                            f"{self.arrays['descriptor_codebooks'].shape[1]}")
+
+    ndim = 2
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    def __getitem__(self, rows) -> np.ndarray:
+        return decode_descriptors({**self.arrays, "descriptors": self.arrays["descriptors"][rows]},
+                                  self.encoding, self.dim).astype(np.float32, copy=False)
+
+    def __array__(self, dtype=None, copy=None) -> np.ndarray:
+        out = decode_descriptors(self.arrays, self.encoding, self.dim)
+        return out if dtype is None else out.astype(dtype, copy=False)
+
+    @property
+    def nbytes(self) -> int:
+        return int(sum(v.nbytes for v in self.arrays.values()))
+
+
+def descriptor_rows(descriptors, num_points: int):
+    """(P, D)-indexable descriptors: DescriptorRows as they are, an array as float32 (P, D)."""
+    if isinstance(descriptors, DescriptorRows):
+        return descriptors
+    return np.asarray(descriptors, np.float32).reshape(num_points, -1)
 
 
 def pq_subvector_count(dim: int, requested: int = 16) -> int:

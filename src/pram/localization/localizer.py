@@ -28,6 +28,7 @@ from .. import PramError
 from ..config import LocalizerConfig, PramConfig
 from ..features.base import Features
 from ..geometry import Camera, Pose
+from ..quantization import descriptor_rows
 from ..work import WorkDir
 from .base import BaseLocalizer, CandidateAttempt, LocalizationResult, pose_confidence
 from .matching import LandmarkMatcher, landmark_views
@@ -107,12 +108,13 @@ class Localizer(BaseLocalizer):
         if isinstance(n, int) and n != map.num_landmarks + 1:
             raise PramError(f"the recognizer predicts {n - 1} landmarks but the map has {map.num_landmarks}")
         L = map.num_landmarks
-        self.views = landmark_views(map)
+        # (P, D) float32 rows on demand: a map loaded with lazy_descriptors keeps only its codes, and no
+        # decoded or unit copy of every point is held; the rows a query needs are gathered per call
+        self.point_descriptors = descriptor_rows(map.descriptors, map.num_points)
+        self.views = landmark_views(map, self.point_descriptors)
         self.point_ids = {lab: map.landmark_points(lab) for lab in range(1, L + 1)}
         self.covisible = {lab: covisible_landmarks(map.covisibility, lab) for lab in range(1, L + 1)}
         self.xyz = np.asarray(map.xyz, np.float64)
-        self.point_descriptors = np.asarray(map.descriptors, np.float32).reshape(map.num_points, -1)
-        self.point_descriptors_unit = unit_rows(self.point_descriptors)  # for the refinement, once per map
         self.point_landmark = np.asarray(map.point_landmark, np.int64)
         # landmarks a map update left without points (their labels are never reused): never candidates
         self.retired = np.nonzero(np.bincount(self.point_landmark, minlength=L + 1)[1:] == 0)[0] + 1
@@ -128,7 +130,7 @@ class Localizer(BaseLocalizer):
         from ..mapfile import load_map
         from ..recognition.model import load_recognizer
         work = WorkDir.of(work)
-        m = load_map(work.map)
+        m = load_map(work.map, lazy_descriptors=True)
         if cfg is None:
             cfg = work.config()
         fcfg = dataclasses.replace(cfg.features, name=m.feature_name)
@@ -190,7 +192,11 @@ class Localizer(BaseLocalizer):
     def unit_descriptors(self, descriptors: np.ndarray) -> np.ndarray:
         """Query descriptors as the matching by projection takes them: cut to the map's descriptor
         dimension and scaled to unit rows (once per query, for every round)."""
-        return query_unit_rows(descriptors, self.point_descriptors_unit)
+        return query_unit_rows(descriptors, self.point_descriptors)
+
+    def unit_point_descriptors(self, point_ids: np.ndarray) -> np.ndarray:
+        """The descriptors of these map points as unit rows (float32)."""
+        return unit_rows(self.point_descriptors[np.asarray(point_ids, np.int64)])
 
     def match_by_projection(self, keypoints: np.ndarray, descriptors: np.ndarray, point_ids: np.ndarray,
                             pose: PoseEstimate, camera: Camera, radius: float, min_sim: float
@@ -198,7 +204,7 @@ class Localizer(BaseLocalizer):
         """Mutual-best matches between the query keypoints (descriptors from unit_descriptors) and these
         map points projected with `pose`, within `radius` pixels and of cosine similarity >= min_sim.
         Returns (keypoint indices, indices into point_ids)."""
-        return match_by_projection(keypoints, descriptors, self.xyz[point_ids], self.point_descriptors_unit[point_ids],
+        return match_by_projection(keypoints, descriptors, self.xyz[point_ids], self.unit_point_descriptors(point_ids),
                                    pose.R, pose.t, camera, radius, min_sim, normalized=True)
 
     def refine_by_projection(self, keypoints: np.ndarray, descriptors: np.ndarray, point_ids: np.ndarray,
@@ -215,7 +221,7 @@ class Localizer(BaseLocalizer):
         if min_sim is not None:
             changes["refine_descriptor_min_sim"] = min_sim
         cfg = dataclasses.replace(self.cfg, **changes)
-        return refine_with_covisible(keypoints, descriptors, self.xyz[point_ids], self.point_descriptors_unit[point_ids],
+        return refine_with_covisible(keypoints, descriptors, self.xyz[point_ids], self.unit_point_descriptors(point_ids),
                                      start, camera, cfg, radius, normalized=True, passes=passes)
 
     # Algorithm 1 ------------------------------------------------------------------------------

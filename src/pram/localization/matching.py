@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import torch
@@ -26,6 +27,7 @@ from .. import PramError
 from ..features.base import Features, Matcher, Matches, empty_matches
 from ..features.sift import mutual_nn
 from ..geometry import in_image, project_points, qvec_to_rotmat
+from ..quantization import descriptor_rows
 
 logger = logging.getLogger("pram")
 
@@ -35,16 +37,26 @@ class LandmarkView:
     """The 3D points of one landmark as seen from its VRF."""
     label: int
     point_ids: np.ndarray  # (K,) indices into the map's points, one per VRF keypoint
-    features: Features  # projected keypoints (OpenCV pixels), descriptors (K, D_map) float32, VRF size
+    keypoints: np.ndarray  # (K, 2) the points projected into the VRF (OpenCV pixels)
+    image_size: tuple[int, int]  # the VRF's (width, height)
+    map_descriptors: Any  # the map's (P, D_map) descriptors (quantization.descriptor_rows)
 
     def __len__(self) -> int:
         return len(self.point_ids)
 
+    @property
+    def features(self) -> Features:
+        """The synthetic feature set: the projections with the points' descriptors (K, D_map) float32,
+        gathered when asked for (held once per map, not once per view)."""
+        return Features(self.keypoints, np.ones(len(self.point_ids), np.float32),
+                        np.asarray(self.map_descriptors[self.point_ids], np.float32), self.image_size)
 
-def landmark_view(m, label: int) -> LandmarkView:
+
+def landmark_view(m, label: int, descriptors=None) -> LandmarkView:
     """Project the VRF points of landmark `label` into its VRF; points behind it or outside its image
     are dropped (they, and the points the pruning took out of the VRF, still take part in the
-    refinement, which projects with the query pose)."""
+    refinement, which projects with the query pose). descriptors: the map's as descriptor_rows gives
+    them (made here when None)."""
     i = label - 1
     cam = m.vrf_camera(label)
     R, t = qvec_to_rotmat(m.vrf_qvec[i]), np.asarray(m.vrf_tvec[i], np.float64)
@@ -52,16 +64,15 @@ def landmark_view(m, label: int) -> LandmarkView:
     uv, z = project_points(m.xyz[ids], R, t, cam)
     keep = (z > 0) & in_image(uv, int(cam.width), int(cam.height))
     ids = ids[keep]
-    desc = np.asarray(m.descriptors, np.float32).reshape(len(m.xyz), -1)[ids]  # none: a retired landmark
-    feats = Features(uv[keep].astype(np.float32), np.ones(len(ids), np.float32), desc,
-                     (int(cam.width), int(cam.height)))
     if len(ids) < len(keep):
         logger.debug("landmark %d: %d of %d points outside its VRF", label, len(keep) - len(ids), len(keep))
-    return LandmarkView(label, ids, feats)
+    rows = descriptor_rows(m.descriptors, len(m.xyz)) if descriptors is None else descriptors
+    return LandmarkView(label, ids, uv[keep].astype(np.float32), (int(cam.width), int(cam.height)), rows)
 
 
-def landmark_views(m) -> dict[int, LandmarkView]:
-    return {label: landmark_view(m, label) for label in range(1, m.num_landmarks + 1)}
+def landmark_views(m, descriptors=None) -> dict[int, LandmarkView]:
+    rows = descriptor_rows(m.descriptors, len(m.xyz)) if descriptors is None else descriptors
+    return {label: landmark_view(m, label, rows) for label in range(1, m.num_landmarks + 1)}
 
 
 class LandmarkMatcher:
@@ -98,7 +109,7 @@ class LandmarkMatcher:
         d0 = torch.nn.functional.normalize(torch.from_numpy(
             np.ascontiguousarray(query.descriptors[:, :dim], np.float32)), dim=1)
         d1 = torch.nn.functional.normalize(torch.from_numpy(
-            np.ascontiguousarray(view.features.descriptors, np.float32)), dim=1)
+            np.ascontiguousarray(view.map_descriptors[view.point_ids], np.float32)), dim=1)
         idx, scores = mutual_nn(d0, d1, ratio=self.ratio_test, mutual=True)
         return Matches(idx, scores)
 
@@ -112,6 +123,6 @@ class LandmarkMatcher:
             z0 = np.zeros((len(query), self.query_dim), np.float32)
             z1 = np.zeros((len(view), self.query_dim), np.float32)
             return self.matcher.match(Features(query.keypoints, query.scores, z0, query.image_size),
-                                      Features(view.features.keypoints, view.features.scores, z1,
-                                               view.features.image_size))
+                                      Features(view.keypoints, np.ones(len(view), np.float32), z1,
+                                               view.image_size))
         return self.match_nearest(query, view)
