@@ -345,6 +345,77 @@ def test_bundle_adjustment_brings_a_registered_image_to_its_pose_and_keeps_the_m
         assert np.allclose(got.R, truth[f"ref{i}"].R, atol=1e-9) and np.allclose(got.t, truth[f"ref{i}"].t, atol=1e-9)
 
 
+def test_a_registered_pose_the_rest_of_the_model_contradicts_is_found(tmp_path):
+    """Two new images in the working model, each with points of its own (what its triangulation added)
+    and matches to the reference images' points: the one placed 40 cm / 8 deg off (as a repeated room
+    places it) is contradicted, since the reference points give another pose with far more inliers; the
+    one at its true pose is not. register_images of the wrong one from that model finds its true pose."""
+    import pycolmap
+
+    from pram.geometry import Camera, Pose, pose_error, project_points
+    from pram.config import SfmConfig
+    from pram.mapping.reconstruction import pair_key
+    from pram.mapping.register import contradicted_poses, register_images
+    from helpers import look_at
+    rng = np.random.default_rng(8)
+    cam = Camera("PINHOLE", 640, 480, np.array([500.0, 500.0, 320.0, 240.0]))
+    ref_xyz = np.column_stack([rng.uniform(-2, 2, 300), rng.uniform(3.5, 4.5, 300), rng.uniform(-1.5, 1.5, 300)])
+    truth = {f"ref{i}": look_at([0.4 * i - 0.6, 0, 0.1 * i], [0, 4, 0]) for i in range(3)}
+    truth["good"] = look_at([0.9, -0.3, 0.2], [0.2, 4, 0.1])
+    truth["bad"] = look_at([-0.5, -0.2, 0.0], [-0.1, 4, 0.0])
+    placed = dict(truth)
+    placed["bad"] = Pose(truth["bad"].R @ cv_rotation(8.0), truth["bad"].t + np.array([0.4, 0.0, 0.1]))
+    rec = pycolmap.Reconstruction()
+    rec.add_camera_with_trivial_rig(cam.to_pycolmap(1))
+    keypoints, own = {}, {}
+    for k, (n, pose) in enumerate(truth.items()):
+        uv, _ = project_points(ref_xyz, pose.R, pose.t, cam)
+        uv = uv + rng.normal(0, 0.5, uv.shape)
+        if n in ("good", "bad"):  # points only this image observes, where its placed pose puts them
+            p = placed[n]
+            depth = rng.uniform(3.0, 5.0, 80)
+            pix = np.column_stack([rng.uniform(20, 620, 80), rng.uniform(20, 460, 80)])
+            rays = np.column_stack([(pix + 0.5 - [320, 240]) / 500.0, np.ones(80)]) * depth[:, None]
+            own[n] = (rays - p.t) @ p.R  # camera -> world under the placed pose
+            uv = np.vstack([uv, pix])
+        keypoints[n] = uv
+        rec.add_image_with_trivial_frame(pycolmap.Image(name=n, keypoints=(uv + 0.5).astype(np.float64), camera_id=1,
+                                                        image_id=k + 1), placed[n].to_rigid3d())
+    for j in range(len(ref_xyz)):
+        track = pycolmap.Track()
+        for k in range(3):
+            track.add_element(k + 1, j)
+        rec.add_point3D(ref_xyz[j], track)
+    for n, iid in (("good", 4), ("bad", 5)):
+        for j, x in enumerate(own[n]):
+            track = pycolmap.Track()
+            track.add_element(iid, len(ref_xyz) + j)
+            rec.add_point3D(x, track)
+    with h5py.File(tmp_path / "features.h5", "w") as f:
+        for n, uv in keypoints.items():
+            f.create_group(n).create_dataset("keypoints", data=uv.astype(np.float32))
+    pairs = [(n, f"ref{i}") for n in ("good", "bad") for i in range(3)]
+    with h5py.File(tmp_path / "matches.h5", "w") as f:
+        for a, b in pairs:
+            g = f.create_group(pair_key(a, b))
+            g.attrs["name0"], g.attrs["name1"] = a, b
+            idx = np.arange(len(ref_xyz))
+            g.create_dataset("matches", data=np.stack([idx, idx], 1).astype(np.int32))
+    cams = {n: cam for n in truth}
+    cfg = SfmConfig()
+    poses = {"good": placed["good"], "bad": placed["bad"]}
+    found = contradicted_poses(rec, poses, cams, tmp_path / "features.h5", tmp_path / "matches.h5", pairs, cfg)
+    assert set(found) == {"bad"}
+    assert found["bad"]["competing_inliers"] >= 0.9 * len(ref_xyz) and found["bad"]["support"] < 0.1 * len(ref_xyz)
+    again, rep = register_images(rec, ["bad"], cams, tmp_path / "features.h5", tmp_path / "matches.h5", pairs, cfg)
+    dt, dr = pose_error(again["bad"].R, again["bad"].t, truth["bad"].R, truth["bad"].t)
+    assert dt < 0.02 and dr < 0.5 and rep["bad"]["correspondences"] == len(ref_xyz)
+    # a looser share lets the wrong pose stand; with the true pose placed, nothing is contradicted
+    import dataclasses
+    assert contradicted_poses(rec, poses, cams, tmp_path / "features.h5", tmp_path / "matches.h5", pairs,
+                              dataclasses.replace(cfg, register_consistent_share=0.0)) == {}
+
+
 def cv_rotation(deg: float) -> np.ndarray:
     """A rotation by deg about an oblique axis."""
     import cv2

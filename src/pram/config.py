@@ -107,6 +107,11 @@ class SfmConfig:
     # a working copy of the model; the next round registers against those points, so a session that walks
     # beyond the mapped ground registers step by step, and each round refines the poses again
     register_rounds: int = 3
+    # after each round every registered image is registered again against the working model without the
+    # points it observes itself: a pose that explains fewer than register_consistent_share of the inliers
+    # of that competing pose is contradicted by the rest of the model (a repeated room or texture gave it
+    # enough inliers) and the image goes back to the unregistered ones (left out if it is after the last)
+    register_consistent_share: float = 0.5
 
 
 @dataclass

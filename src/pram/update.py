@@ -429,7 +429,8 @@ def _register_unposed(stage: WorkDir, models: dict, plan: _Addition, datasets: S
     warning; none registered is a PramError). Returns a summary per dataset."""
     import numpy as np
     from .mapping.reconstruction import match_pairs
-    from .mapping.register import bundle_adjust_new_images, register_images, registration_pairs
+    from .mapping.register import (bundle_adjust_new_images, contradicted_poses, register_images,
+                                   registration_pairs)
     from .mapping.update import add_posed_images, triangulate_new_images
     out = {}
     for ds in datasets:
@@ -468,6 +469,10 @@ def _register_unposed(stage: WorkDir, models: dict, plan: _Addition, datasets: S
                 except PramError:  # nothing to triangulate between them: the PnP poses stand
                     break
                 poses.update(bundle_adjust_new_images(working, done))
+                for n, why in contradicted_poses(working, poses, cams, stage.features, stage.matches, pairs,
+                                                 cfg.sfm).items():
+                    del poses[n]  # back with the unregistered ones: the next round tries it again
+                    report[n] = {**report[n], "registered": False, "contradicted": why}
         if not poses:
             best = max((r["inliers"] for r in report.values()), default=0)
             raise PramError(f"{ds.root}: none of its {len(names)} images registered against scene {scene} (at most "
@@ -485,6 +490,7 @@ def _register_unposed(stage: WorkDir, models: dict, plan: _Addition, datasets: S
         ds.mapping = [raw[n] for n in keep]
         plan.names[ds.name] = keep
         out[ds.name] = {"images": len(names), "registered": len(keep), "not_registered": missed,
+                        "contradicted": sorted(n for n in missed if "contradicted" in report.get(n, {})),
                         "pairs": len(pairs), "rounds": rounds,
                         "inliers_median": float(np.median([report[n]["inliers"] for n in keep]))}
     return out

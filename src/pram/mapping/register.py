@@ -8,9 +8,12 @@ image matched to a reference keypoint that observes a 3D point of the model give
 correspondence (`model_correspondences`), and pycolmap's LO-RANSAC with refinement gives its pose in the
 model's world frame (`register_images`). An image with fewer than `sfm.register_min_inliers` inliers is
 not registered (the caller leaves it out). The caller goes in rounds: after each, the registered images
-are bundle-adjusted (`bundle_adjust_new_images`) with the points their pairs triangulate, and the
-images still unregistered try again against those points. From there the update takes the posed path:
-the new images' points are triangulated with these poses fixed.
+are bundle-adjusted (`bundle_adjust_new_images`) with the points their pairs triangulate, every
+registered image is posed again from the other images' points alone (`contradicted_poses`: a pose that
+a repeated room or texture gave enough inliers is contradicted by the points its true neighbours place,
+and the image goes back to the unregistered ones), and the images still unregistered try again against
+those points. From there the update takes the posed path: the new images' points are triangulated with
+these poses fixed.
 """
 from __future__ import annotations
 
@@ -23,7 +26,7 @@ import numpy as np
 import pycolmap
 
 from ..config import PramConfig, SfmConfig
-from ..geometry import Camera, Pose
+from ..geometry import Camera, Pose, project_points
 from .reconstruction import pair_key
 from .sfm import pairs_sequential
 
@@ -101,39 +104,104 @@ def model_correspondences(rec: pycolmap.Reconstruction, name: str, pairs: Sequen
     return combos[first, 0], combos[first, 1]
 
 
-def register_images(rec: pycolmap.Reconstruction, names: Sequence[str], cameras: dict[str, Camera],
-                    features_path: Path, matches_path: Path, pairs: Sequence[tuple[str, str]], cfg: SfmConfig
-                    ) -> tuple[dict[str, Pose], dict[str, dict]]:
-    """The world->camera pose of each of `names` from its 2D-3D correspondences with rec (its pairs'
-    matches in matches_path, keypoints in features_path, intrinsics `cameras`, kept fixed). Returns (the
-    poses of the images registered, per image: correspondences, inliers, registered)."""
-    point_ids: dict[str, np.ndarray] = {}
-    by_name = {im.name: im for im in rec.images.values()}
-    poses: dict[str, Pose] = {}
-    report: dict[str, dict] = {}
+def _by_image(names: Sequence[str], pairs: Sequence[tuple[str, str]]) -> dict[str, list[tuple[str, str]]]:
     by_image: dict[str, list[tuple[str, str]]] = {n: [] for n in names}
     for a, b in pairs:
         for n in (a, b):
             if n in by_image:
                 by_image[n].append((a, b))
-    opts = pycolmap.AbsolutePoseEstimationOptions()
-    opts.ransac.max_error = float(cfg.register_max_error_px)
-    opts.ransac.random_seed = 0
+    return by_image
+
+
+class _ModelPoses:
+    """Absolute poses of images from their 2D-3D correspondences with one model (see register_images)."""
+
+    def __init__(self, rec: pycolmap.Reconstruction, cameras: dict[str, Camera], features: h5py.File,
+                 matches_path: Path, pairs: Sequence[tuple[str, str]], names: Sequence[str], cfg: SfmConfig):
+        self.rec, self.cameras, self.features, self.matches_path, self.cfg = rec, cameras, features, matches_path, cfg
+        self.by_image = _by_image(names, pairs)
+        self.by_name = {im.name: im for im in rec.images.values()}
+        self.point_ids: dict[str, np.ndarray] = {}
+        self.opts = pycolmap.AbsolutePoseEstimationOptions()
+        self.opts.ransac.max_error = float(cfg.register_max_error_px)
+        self.opts.ransac.random_seed = 0
+
+    def correspondences(self, n: str) -> tuple[np.ndarray, np.ndarray]:
+        """(OpenCV keypoints of n, the xyz of their model points), without the points n observes itself
+        when n is in the model (a pose is judged by the rest of the model, not by its own triangulation)."""
+        kp_idx, pid = model_correspondences(self.rec, n, self.by_image[n], self.matches_path, self.point_ids,
+                                            self.by_name)
+        if n in self.by_name and len(pid):
+            pid_own = _point_ids(self.by_name[n])
+            keep = ~np.isin(pid, pid_own[pid_own >= 0])
+            kp_idx, pid = kp_idx[keep], pid[keep]
+        kp = self.features[n]["keypoints"][()].astype(np.float64)[kp_idx]
+        return kp, np.array([self.rec.points3D[int(i)].xyz for i in pid], np.float64).reshape(-1, 3)
+
+    def estimate(self, kp: np.ndarray, xyz: np.ndarray, n: str) -> tuple[Pose | None, int]:
+        """LO-RANSAC + refinement pose and its inlier count (None, 0 with too few correspondences)."""
+        if len(kp) < max(self.cfg.register_min_inliers, 4):
+            return None, 0
+        ret = pycolmap.estimate_and_refine_absolute_pose(kp + 0.5, xyz, self.cameras[n].to_pycolmap(), self.opts)
+        if ret is None:  # OpenCV -> COLMAP pixels above
+            return None, 0
+        return Pose.from_rigid3d(ret["cam_from_world"]), int(np.asarray(ret["inlier_mask"], bool).sum())
+
+    def explained(self, kp: np.ndarray, xyz: np.ndarray, n: str, pose: Pose) -> int:
+        """How many correspondences `pose` reprojects within the RANSAC threshold."""
+        if not len(kp):
+            return 0
+        uv, z = project_points(xyz, pose.R, pose.t, self.cameras[n])
+        err = np.linalg.norm(uv - kp, axis=1)
+        return int(np.sum((z > 0) & (err <= self.cfg.register_max_error_px)))
+
+
+def register_images(rec: pycolmap.Reconstruction, names: Sequence[str], cameras: dict[str, Camera],
+                    features_path: Path, matches_path: Path, pairs: Sequence[tuple[str, str]], cfg: SfmConfig
+                    ) -> tuple[dict[str, Pose], dict[str, dict]]:
+    """The world->camera pose of each of `names` from its 2D-3D correspondences with rec (its pairs'
+    matches in matches_path, keypoints in features_path, intrinsics `cameras`, kept fixed; an image that
+    is in rec already is posed by the points of the others). Returns (the poses of the images
+    registered, per image: correspondences, inliers, registered)."""
+    poses: dict[str, Pose] = {}
+    report: dict[str, dict] = {}
     with h5py.File(features_path, "r") as ff:
+        model = _ModelPoses(rec, cameras, ff, matches_path, pairs, names, cfg)
         for n in names:
-            kp_idx, pid = model_correspondences(rec, n, by_image[n], matches_path, point_ids, by_name)
-            inliers, ret = 0, None
-            if len(kp_idx) >= max(cfg.register_min_inliers, 4):
-                uv = ff[n]["keypoints"][()].astype(np.float64)[kp_idx] + 0.5  # OpenCV -> COLMAP pixels
-                xyz = np.array([rec.points3D[int(i)].xyz for i in pid], np.float64)
-                ret = pycolmap.estimate_and_refine_absolute_pose(uv, xyz, cameras[n].to_pycolmap(), opts)
-                inliers = int(np.asarray(ret["inlier_mask"], bool).sum()) if ret is not None else 0
-            ok = ret is not None and inliers >= cfg.register_min_inliers
+            kp, xyz = model.correspondences(n)
+            pose, inliers = model.estimate(kp, xyz, n)
+            ok = pose is not None and inliers >= cfg.register_min_inliers
             if ok:
-                poses[n] = Pose.from_rigid3d(ret["cam_from_world"])
-            report[n] = {"correspondences": int(len(kp_idx)), "inliers": inliers, "registered": ok}
+                poses[n] = pose
+            report[n] = {"correspondences": int(len(kp)), "inliers": inliers, "registered": ok}
     logger.info("registration: %d of %d images registered against the model", len(poses), len(names))
     return poses, report
+
+
+def contradicted_poses(rec: pycolmap.Reconstruction, poses: dict[str, Pose], cameras: dict[str, Camera],
+                       features_path: Path, matches_path: Path, pairs: Sequence[tuple[str, str]], cfg: SfmConfig
+                       ) -> dict[str, dict]:
+    """The registered images whose pose the rest of the working model rec contradicts: each is posed
+    again from the points of the other images alone (register_images), and a pose that reprojects fewer
+    than sfm.register_consistent_share of that competing pose's inliers within the RANSAC threshold
+    is wrong (a repeated room or texture gave it its inliers; the points its true neighbours place say
+    otherwise). An image without enough correspondences for a competing pose keeps its own. Returns,
+    per contradicted image: its pose's support and the competing pose's inliers."""
+    out: dict[str, dict] = {}
+    with h5py.File(features_path, "r") as ff:
+        model = _ModelPoses(rec, cameras, ff, matches_path, pairs, list(poses), cfg)
+        for n, pose in poses.items():
+            kp, xyz = model.correspondences(n)
+            competing, inliers = model.estimate(kp, xyz, n)
+            if competing is None or inliers < cfg.register_min_inliers:
+                continue
+            support = model.explained(kp, xyz, n, pose)
+            if support < cfg.register_consistent_share * inliers:
+                out[n] = {"support": support, "competing_inliers": inliers}
+    if out:
+        logger.info("registration: %d registered poses contradicted by the rest of the model: %s", len(out),
+                    ", ".join(sorted(out)[:5]))
+    return out
 
 
 def bundle_adjust_new_images(rec: pycolmap.Reconstruction, new: Sequence[str]) -> dict[str, Pose]:
