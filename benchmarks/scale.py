@@ -12,7 +12,9 @@ reports:
             are the same: generator version, seed, N, queries, image size, texture density)
   map       `pram map DIR/N/dataset --out DIR/N/work --landmarks auto` from an empty WORK
   train     `pram train DIR/N/work [--max-steps N]`
-  localize  PRAM on the queries with recognition precision@1 (pram.pipeline.localize_and_evaluate)
+  localize  PRAM on the queries with recognition precision@1 (pram.pipeline.localize_and_evaluate;
+            its peak RSS is the localization's alone, as `pram localize` holds it, taken before the
+            evaluation-only precision, which loads every labelled reference point)
   hm        the HM on the same reference map (`pram baseline`)
 The size's row (OUT.json's "sizes"): mapping / query images, landmarks, map seconds (and per stage,
 from map_summary.json), seconds per mapping image, training steps and minutes, precision@1, recall as in

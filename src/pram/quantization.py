@@ -122,7 +122,10 @@ def decode_pq(codes: np.ndarray, codebooks: np.ndarray) -> np.ndarray:
         raise PramError(f"product-quantized codes of shape {codes.shape} do not fit {M} codebooks")
     if len(codes) and codes.max() >= cb.shape[1]:
         raise PramError(f"a product-quantization code refers to centroid {codes.max()} of {cb.shape[1]}")
-    return cb[np.arange(M)[None, :], codes].reshape(len(codes), M * cb.shape[2])
+    K, d = cb.shape[1], cb.shape[2]
+    # one gather from the codebooks laid end to end (a (P, M) fancy index is ~15x slower)
+    flat = np.take(cb.reshape(M * K, d), codes + (np.arange(M, dtype=np.int64) * K)[None, :], axis=0)
+    return flat.reshape(len(codes), M * d)
 
 
 def encode_descriptors(desc: np.ndarray, encoding: str, pq_subvectors: int = 16, seed: int = 0

@@ -199,30 +199,35 @@ class Localizer(BaseLocalizer):
         return unit_rows(self.point_descriptors[np.asarray(point_ids, np.int64)])
 
     def match_by_projection(self, keypoints: np.ndarray, descriptors: np.ndarray, point_ids: np.ndarray,
-                            pose: PoseEstimate, camera: Camera, radius: float, min_sim: float
-                            ) -> tuple[np.ndarray, np.ndarray]:
+                            pose: PoseEstimate, camera: Camera, radius: float, min_sim: float,
+                            unit: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Mutual-best matches between the query keypoints (descriptors from unit_descriptors) and these
         map points projected with `pose`, within `radius` pixels and of cosine similarity >= min_sim.
-        Returns (keypoint indices, indices into point_ids)."""
-        return match_by_projection(keypoints, descriptors, self.xyz[point_ids], self.unit_point_descriptors(point_ids),
-                                   pose.R, pose.t, camera, radius, min_sim, normalized=True)
+        Returns (keypoint indices, indices into point_ids). unit: unit_point_descriptors(point_ids), when
+        the caller keeps them."""
+        unit = self.unit_point_descriptors(point_ids) if unit is None else unit
+        return match_by_projection(keypoints, descriptors, self.xyz[point_ids], unit, pose.R, pose.t, camera, radius,
+                                   min_sim, normalized=True)
 
     def refine_by_projection(self, keypoints: np.ndarray, descriptors: np.ndarray, point_ids: np.ndarray,
                              start: PoseEstimate, camera: Camera, radius: float | Sequence[float] | None = None,
-                             passes: int = 1, min_sim: float | None = None, shortcuts: bool = False) -> Refinement:
+                             passes: int = 1, min_sim: float | None = None, shortcuts: bool = False,
+                             unit: np.ndarray | None = None) -> Refinement:
         """Step 6's matching by projection and pose re-estimation (refine.refine_with_covisible) of the
         query keypoints (descriptors from unit_descriptors) against these map points, from `start`:
         one round per radius (None: LocalizerConfig.refine_radius_px), `passes` passes, descriptor
         test min_sim (None: LocalizerConfig.refine_descriptor_min_sim). shortcuts: with Algorithm 1's
         refine_wide_round_max_points and refine_again_shift_px (else every round takes every point and
         every pass may run, as the tracker's rounds do). The Refinement's keypoint_ids index
-        `keypoints`, its point_ids index `point_ids`."""
+        `keypoints`, its point_ids index `point_ids`. unit: unit_point_descriptors(point_ids), when the
+        caller keeps them."""
         changes: dict = {} if shortcuts else {"refine_wide_round_max_points": 0, "refine_again_shift_px": 0.0}
         if min_sim is not None:
             changes["refine_descriptor_min_sim"] = min_sim
         cfg = dataclasses.replace(self.cfg, **changes)
-        return refine_with_covisible(keypoints, descriptors, self.xyz[point_ids], self.unit_point_descriptors(point_ids),
-                                     start, camera, cfg, radius, normalized=True, passes=passes)
+        unit = self.unit_point_descriptors(point_ids) if unit is None else unit
+        return refine_with_covisible(keypoints, descriptors, self.xyz[point_ids], unit, start, camera, cfg, radius,
+                                     normalized=True, passes=passes)
 
     # Algorithm 1 ------------------------------------------------------------------------------
     def localize_into(self, query: Features, camera: Camera, res: LocalizationResult) -> str:

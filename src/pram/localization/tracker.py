@@ -36,6 +36,7 @@ from .pose import PoseEstimate
 logger = logging.getLogger("pram")
 
 MODES = ("tracked", "relocalized", "lost")
+POINTS_CACHE_BYTES = 64 << 20  # the landmark sets' points and unit descriptors kept between frames
 FRAME_STAGES = ("features", "tracking", "relocalization", "total")
 # what a frame's pose is made of: set together, kept together when Algorithm 1's check loses
 POSE_FIELDS = ("success", "mode", "R", "t", "num_inliers", "num_matches", "matches", "inliers", "confidence",
@@ -69,7 +70,7 @@ class Tracker:
         self.min_inliers = int(self.cfg.min_inliers if self.cfg.min_inliers is not None else lcfg.min_inliers)
         self.min_sim = float(self.cfg.descriptor_min_sim if self.cfg.descriptor_min_sim is not None
                              else lcfg.refine_descriptor_min_sim)
-        self._points_cache: dict[tuple[int, ...], np.ndarray] = {}
+        self._points_cache: dict[tuple[int, ...], tuple[np.ndarray, np.ndarray]] = {}
         self.num_frames = 0  # frames given to this tracker (the next frame's frame_index)
         self.reset()
 
@@ -173,11 +174,14 @@ class Tracker:
         self.num_frames += 1
         return frame
 
-    def _points(self, landmarks: tuple[int, ...]) -> np.ndarray:
+    def _points(self, landmarks: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
+        """The landmarks' point ids and their unit descriptors, kept for the next frames (a track stays on
+        the same landmarks for many; the map holds its descriptors as codes)."""
         if landmarks not in self._points_cache:
-            if len(self._points_cache) > 256:
+            if sum(a.nbytes + b.nbytes for a, b in self._points_cache.values()) > POINTS_CACHE_BYTES:
                 self._points_cache.clear()
-            self._points_cache[landmarks] = self.localizer.landmark_points(landmarks)
+            pts = self.localizer.landmark_points(landmarks)
+            self._points_cache[landmarks] = (pts, self.localizer.unit_point_descriptors(pts))
         return self._points_cache[landmarks]
 
     def _track(self, features: Features, camera: Camera, frame: LocalizationResult) -> str:
@@ -196,9 +200,10 @@ class Tracker:
             if est is None:
                 return f"tracking found no pose ({len(kp)} matches by projection of last frame's inliers)"
             pose, radii = est, radii[1:]
-        pts = self._points(self._landmarks)
+        pts, unit = self._points(self._landmarks)
         # the projection matching's descriptor test is the tracker's own (stricter than the refinement's)
-        ref = loc.refine_by_projection(kps, desc, pts, pose, camera, radii, passes=cfg.passes, min_sim=self.min_sim)
+        ref = loc.refine_by_projection(kps, desc, pts, pose, camera, radii, passes=cfg.passes, min_sim=self.min_sim,
+                                       unit=unit)
         if ref.pose is None:
             return f"tracking found no pose ({ref.num_matches} matches by projection)"
         n_in = ref.pose.num_inliers
@@ -210,7 +215,7 @@ class Tracker:
         if cfg.polish_radius_px:
             # the pose is verified: one more round with the refinement's looser descriptor test, as
             # Algorithm 1's refinement does after its verification
-            pol = loc.refine_by_projection(kps, desc, pts, ref.pose, camera, cfg.polish_radius_px)
+            pol = loc.refine_by_projection(kps, desc, pts, ref.pose, camera, cfg.polish_radius_px, unit=unit)
             if pol.pose is not None and pol.pose.num_inliers >= n_in:
                 ref, n_in = pol, pol.pose.num_inliers
         set_pose(frame, "tracked", ref.pose.R, ref.pose.t, n_in, ref.num_matches,
