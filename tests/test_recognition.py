@@ -184,6 +184,26 @@ def test_batch_sampler_masks_short_images():
         assert (b["labels"][~b["mask"]] == IGNORE).all()
 
 
+def test_batch_sampler_that_releases_the_descriptors_draws_the_same_batches():
+    """release=True moves the samples' descriptors into the sampler (each kept once in memory): its
+    batches are those of a sampler that copies them, the released samples hold no descriptors, the
+    kept ones (validation's) still do, and a released sample cannot be packed again by mistake."""
+    import copy
+    data = synthetic_data(images=5)
+    mine = copy.deepcopy(data.train)
+    ref = BatchSampler(data.train)
+    got = BatchSampler(mine, release=True, keep=mine[:1])
+    for seed in range(3):
+        a = ref.batch(torch.Generator().manual_seed(seed), 3, 20, 40, jitter_px=0.5, scale_range=0.1)
+        b = got.batch(torch.Generator().manual_seed(seed), 3, 20, 40, jitter_px=0.5, scale_range=0.1)
+        for k in ("keypoints", "descriptors", "labels"):
+            assert torch.equal(a[k], b[k]), k
+    assert len(mine[0].descriptors) == len(mine[0]) and all(len(s.descriptors) == 0 for s in mine[1:])
+    assert all(len(s.descriptors) == len(s) for s in data.train)  # the copying sampler left them alone
+    with pytest.raises(PramError, match="descriptors for"):
+        BatchSampler(mine)
+
+
 def test_batch_sampler_shift_and_rotation_move_the_whole_keypoint_set():
     kp = np.array([[10, 10], [90, 10], [50, 70]], np.float32)
     s = BatchSampler([Sample("a", kp, np.eye(3, 4, dtype=np.float32), (100, 80), np.array([1, 2, 0]))])

@@ -254,20 +254,62 @@ def training_data(work: WorkDir, num_classes: int, num_augmented: int = 2, num_v
 # Batches, drawn from tensors precomputed once
 
 
+# the freed samples' memory goes back to the system every this many bytes while the sampler packs them
+RELEASE_TRIM_BYTES = 256 << 20
+
+
+def return_freed_memory() -> None:
+    """Give the heap's free pages back to the system (glibc's malloc_trim; elsewhere nothing). Arrays of
+    a few hundred kB, as one image's descriptors are, live in malloc's heap once its mmap threshold has
+    grown, and freeing them does not lower the process's resident memory without this."""
+    global _malloc_trim
+    if _malloc_trim is None:
+        import ctypes
+        import ctypes.util
+        try:
+            _malloc_trim = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6").malloc_trim
+        except (OSError, AttributeError):
+            _malloc_trim = False
+    if _malloc_trim:
+        _malloc_trim(0)
+
+
+_malloc_trim = None
+
+
 class BatchSampler:
     """All samples packed in flat tensors; a batch is `batch_size` samples with the same random number
     of keypoints (a random subset of each, padded and masked when an image has fewer), jittered and
     rescaled, and optionally with descriptors swapped along the 3D points' tracks."""
 
     def __init__(self, samples: Sequence[Sample], device: torch.device | str = "cpu",
-                 weights: np.ndarray | None = None):
-        """weights (len(samples),): how often each sample is drawn (None: uniformly)."""
+                 weights: np.ndarray | None = None, release: bool = False, keep: Sequence[Sample] = ()):
+        """weights (len(samples),): how often each sample is drawn (None: uniformly). release: each
+        sample's descriptors, once packed, are dropped from the sample (an empty (0, D) array), so that
+        the training set's descriptors (most of its memory: 2,048 x 64 float32 per view) are held once,
+        not twice; the samples in `keep` (e.g. those validation also uses) keep theirs."""
         if not samples:
             raise PramError("no training samples")
         self.device = torch.device(device)
         self.weights = None if weights is None else torch.as_tensor(np.asarray(weights, np.float64))
         self.kpts = torch.from_numpy(np.concatenate([s.keypoints for s in samples])).float()
-        self.desc = torch.from_numpy(np.concatenate([s.descriptors for s in samples])).float()
+        dim = samples[0].descriptors.shape[1]
+        self.desc = torch.empty((len(self.kpts), dim), dtype=torch.float32)
+        kept = {id(s) for s in keep}
+        row = freed = 0
+        for s in samples:
+            if len(s.descriptors) != len(s):
+                raise PramError(f"training sample {s.name} has {len(s.descriptors)} descriptors for {len(s)} keypoints")
+            self.desc[row:row + len(s)] = torch.from_numpy(np.asarray(s.descriptors, np.float32))
+            row += len(s)
+            if release and id(s) not in kept:
+                freed += s.descriptors.nbytes
+                s.descriptors = np.zeros((0, dim), np.float32)
+                if freed >= RELEASE_TRIM_BYTES:
+                    return_freed_memory()
+                    freed = 0
+        if freed:
+            return_freed_memory()
         self.labels = torch.from_numpy(np.concatenate([s.labels for s in samples])).long()
         self.point_ids = np.concatenate([s.point_ids if s.point_ids is not None else np.full(len(s), -1, np.int64)
                                          for s in samples])

@@ -417,7 +417,9 @@ class TrainingRun:
     def loop(self) -> str:
         """Train until a stop: max_steps, the horizon, a plateau or the max_minutes cap. Returns which."""
         cfg, state = self.cfg, self.state
-        self.sampler = BatchSampler(self.data.train, self.device, self.sample_weights())
+        if getattr(self, "sampler", None) is None:  # the training samples' descriptors move into it, once
+            self.sampler = BatchSampler(self.data.train, self.device, self.sample_weights(), release=True,
+                                        keep=self.data.validation)
         if state["step"] == 0:  # start the head at the class priors: no steps spent learning them
             labels = self.sampler.labels
             counts = torch.bincount(labels[labels != IGNORE], minlength=self.data.num_classes).float()
