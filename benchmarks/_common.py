@@ -29,10 +29,12 @@ class BenchError(Exception):
 
 @contextlib.contextmanager
 def one_line_errors(script: str, interrupted: str) -> Iterator[None]:
-    """A BenchError inside: exit with `SCRIPT: error: MESSAGE`; Ctrl-C: `SCRIPT: interrupted (INTERRUPTED)`."""
+    """A BenchError or pram's PramError (bad input: a missing dataset, a foreign map) inside: exit with
+    `SCRIPT: error: MESSAGE`; Ctrl-C: `SCRIPT: interrupted (INTERRUPTED)`."""
+    from pram import PramError
     try:
         yield
-    except BenchError as e:
+    except (BenchError, PramError) as e:
         sys.exit(f"{script}: error: {e}")
     except KeyboardInterrupt:
         sys.exit(f"{script}: interrupted ({interrupted})")

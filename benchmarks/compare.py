@@ -32,7 +32,7 @@ ROOT = Path(__file__).resolve().parents[1]
 SHARED = ROOT.parent / "shared" / "data"
 if str(ROOT / "benchmarks") not in sys.path:  # benchmarks/_common.py, also when the tests load this file
     sys.path.insert(0, str(ROOT / "benchmarks"))
-from _common import machine, query_block_datasets  # noqa: E402
+from _common import machine, one_line_errors, query_block_datasets  # noqa: E402
 
 
 def default_groups() -> list[list[Path]]:
@@ -216,4 +216,5 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    with one_line_errors("compare.py", "stopped"):
+        main()

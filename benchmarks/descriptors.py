@@ -24,7 +24,7 @@ import numpy as np
 
 if str(Path(__file__).resolve().parent) not in sys.path:  # benchmarks/_common.py, also when the tests load this file
     sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import machine  # noqa: E402
+from _common import machine, one_line_errors  # noqa: E402
 
 
 def build_maps(work: Path, encodings: list[str], out_dir: Path) -> dict[str, dict]:
@@ -137,4 +137,5 @@ def main(argv: list[str] | None = None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    with one_line_errors("descriptors.py", "nothing written"):
+        main()

@@ -39,7 +39,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT / "benchmarks") not in sys.path:  # benchmarks/_common.py, also when the tests load this file
     sys.path.insert(0, str(ROOT / "benchmarks"))
-from _common import machine, query_block_frames  # noqa: E402
+from _common import machine, one_line_errors, query_block_frames  # noqa: E402
 STAGE_COLUMNS = (("decode", "decode"), ("features", "extraction"), ("recognition", "recognition"),
                  ("ranking", "ranking"), ("matching", "matching"), ("pose", "PnP+RANSAC"),
                  ("refinement", "refinement"), ("total", "total"))
@@ -303,4 +303,5 @@ def main(argv: list[str] | None = None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    with one_line_errors("latency.py", "nothing written"):
+        main()

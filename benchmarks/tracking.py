@@ -36,7 +36,7 @@ if str(ROOT / "src") not in sys.path:
     sys.path.insert(0, str(ROOT / "src"))
 if str(ROOT / "benchmarks") not in sys.path:  # benchmarks/_common.py, also when the tests load this file
     sys.path.insert(0, str(ROOT / "benchmarks"))
-from _common import machine  # noqa: E402
+from _common import machine, one_line_errors  # noqa: E402
 
 from pram.evaluation.metrics import pose_errors, pose_metrics  # noqa: E402
 from pram.geometry import Pose  # noqa: E402
@@ -319,4 +319,5 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    with one_line_errors("tracking.py", "nothing written"):
+        main()

@@ -49,7 +49,7 @@ if str(ROOT / "src") not in sys.path:
     sys.path.insert(0, str(ROOT / "src"))
 if str(ROOT / "benchmarks") not in sys.path:
     sys.path.insert(0, str(ROOT / "benchmarks"))
-from _common import machine  # noqa: E402
+from _common import machine, one_line_errors  # noqa: E402
 
 THRESHOLDS = ((0.05, 5.0), (0.02, 2.0))
 
@@ -344,4 +344,5 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    with one_line_errors("update.py", "nothing written"):
+        main()

@@ -142,8 +142,9 @@ class _ModelPoses:
         """LO-RANSAC + refinement pose and its inlier count (None, 0 with too few correspondences)."""
         if len(kp) < max(self.cfg.register_min_inliers, 4):
             return None, 0
-        ret = pycolmap.estimate_and_refine_absolute_pose(kp + 0.5, xyz, self.cameras[n].to_pycolmap(), self.opts)
-        if ret is None:  # OpenCV -> COLMAP pixels above
+        uv = kp + 0.5  # OpenCV -> COLMAP pixels
+        ret = pycolmap.estimate_and_refine_absolute_pose(uv, xyz, self.cameras[n].to_pycolmap(), self.opts)
+        if ret is None:
             return None, 0
         return Pose.from_rigid3d(ret["cam_from_world"]), int(np.asarray(ret["inlier_mask"], bool).sum())
 
