@@ -55,7 +55,9 @@ class LandmarkMap:
     scene_names: list[str]  # one per scene of a multi-scene map
     # 3D points
     xyz: np.ndarray  # (P, 3) float64
-    descriptors: np.ndarray  # (P, descriptor_dim) float16, or float32 decoded from int8 / pq codes
+    # (P, descriptor_dim) float16, or float32 decoded from int8 / pq codes; from load_map(lazy_descriptors=True)
+    # a quantization.DescriptorRows over the stored codes, indexed by rows
+    descriptors: np.ndarray
     point_landmark: np.ndarray  # (P,) int32, label 1..L
     # landmarks, index l-1 for label l
     landmark_scene: np.ndarray  # (L,) int32, index into scene_names
