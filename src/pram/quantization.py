@@ -114,14 +114,19 @@ def encode_pq(desc: np.ndarray, num_subvectors: int, iterations: int = 25, seed:
     return codes, codebooks
 
 
+def check_pq_codes(codes: np.ndarray, codebooks: np.ndarray) -> None:
+    """Every code names one of the codebooks' centroids."""
+    if len(codes) and codes.max() >= codebooks.shape[1]:
+        raise PramError(f"a product-quantization code refers to centroid {codes.max()} of {codebooks.shape[1]}")
+
+
 def decode_pq(codes: np.ndarray, codebooks: np.ndarray) -> np.ndarray:
     codes = np.asarray(codes, np.int64)
     cb = np.asarray(codebooks, np.float32)
     M = cb.shape[0]
     if codes.ndim != 2 or codes.shape[1] != M:
         raise PramError(f"product-quantized codes of shape {codes.shape} do not fit {M} codebooks")
-    if len(codes) and codes.max() >= cb.shape[1]:
-        raise PramError(f"a product-quantization code refers to centroid {codes.max()} of {cb.shape[1]}")
+    check_pq_codes(codes, cb)
     K, d = cb.shape[1], cb.shape[2]
     # one gather from the codebooks laid end to end (a (P, M) fancy index is ~15x slower)
     flat = np.take(cb.reshape(M * K, d), codes + (np.arange(M, dtype=np.int64) * K)[None, :], axis=0)
@@ -187,10 +192,8 @@ class DescriptorRows:
         self.dtype = np.dtype(np.float32)
         # what decoding everything would refuse is refused here, once
         decode_descriptors({**self.arrays, "descriptors": self.arrays["descriptors"][:1]}, encoding, dim)
-        codes = self.arrays["descriptors"]
-        if encoding == "pq" and codes.size and codes.max() >= self.arrays["descriptor_codebooks"].shape[1]:
-            raise PramError(f"a product-quantization code refers to centroid {codes.max()} of "
-                            f"{self.arrays['descriptor_codebooks'].shape[1]}")
+        if encoding == "pq":
+            check_pq_codes(self.arrays["descriptors"], self.arrays["descriptor_codebooks"])
 
     ndim = 2
 

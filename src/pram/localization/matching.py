@@ -45,11 +45,15 @@ class LandmarkView:
         return len(self.point_ids)
 
     @property
+    def descriptors(self) -> np.ndarray:
+        """The points' descriptors (K, D_map) float32, gathered when asked for (held once per map, not
+        once per view)."""
+        return np.asarray(self.map_descriptors[self.point_ids], np.float32)
+
+    @property
     def features(self) -> Features:
-        """The synthetic feature set: the projections with the points' descriptors (K, D_map) float32,
-        gathered when asked for (held once per map, not once per view)."""
-        return Features(self.keypoints, np.ones(len(self.point_ids), np.float32),
-                        np.asarray(self.map_descriptors[self.point_ids], np.float32), self.image_size)
+        """The synthetic feature set: the projections with the points' descriptors."""
+        return Features(self.keypoints, np.ones(len(self.point_ids), np.float32), self.descriptors, self.image_size)
 
 
 def landmark_view(m, label: int, descriptors=None) -> LandmarkView:
@@ -109,7 +113,7 @@ class LandmarkMatcher:
         d0 = torch.nn.functional.normalize(torch.from_numpy(
             np.ascontiguousarray(query.descriptors[:, :dim], np.float32)), dim=1)
         d1 = torch.nn.functional.normalize(torch.from_numpy(
-            np.ascontiguousarray(view.map_descriptors[view.point_ids], np.float32)), dim=1)
+            np.ascontiguousarray(view.descriptors)), dim=1)
         idx, scores = mutual_nn(d0, d1, ratio=self.ratio_test, mutual=True)
         return Matches(idx, scores)
 

@@ -132,7 +132,9 @@ class _ModelPoses:
         kp_idx, pid = model_correspondences(self.rec, n, self.by_image[n], self.matches_path, self.point_ids,
                                             self.by_name)
         if n in self.by_name and len(pid):
-            pid_own = _point_ids(self.by_name[n])
+            if n not in self.point_ids:
+                self.point_ids[n] = _point_ids(self.by_name[n])
+            pid_own = self.point_ids[n]
             keep = ~np.isin(pid, pid_own[pid_own >= 0])
             kp_idx, pid = kp_idx[keep], pid[keep]
         kp = self.features[n]["keypoints"][()].astype(np.float64)[kp_idx]

@@ -277,6 +277,7 @@ class TrainingRun:
         self.ema_prec: float | None = None
         self.rank, self.world = process_group()
         self.forward: torch.nn.Module = self.model  # what the training step runs: DDP in a process group
+        self.sampler: BatchSampler | None = None  # made by the loop; it takes the training descriptors over
 
     @property
     def fine_tune(self) -> dict[str, Any] | None:
@@ -417,7 +418,7 @@ class TrainingRun:
     def loop(self) -> str:
         """Train until a stop: max_steps, the horizon, a plateau or the max_minutes cap. Returns which."""
         cfg, state = self.cfg, self.state
-        if getattr(self, "sampler", None) is None:  # the training samples' descriptors move into it, once
+        if self.sampler is None:  # the training samples' descriptors move into it, once
             self.sampler = BatchSampler(self.data.train, self.device, self.sample_weights(), release=True,
                                         keep=self.data.validation)
         if state["step"] == 0:  # start the head at the class priors: no steps spent learning them
