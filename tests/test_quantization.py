@@ -11,7 +11,7 @@ import pytest
 from pram import PramError
 from pram.config import LandmarkConfig
 from pram.mapfile import compute_map_id, encode_map_descriptors, load_map, save_map
-from pram.quantization import (decode_descriptors, decode_int8, decode_pq, encode_descriptors, encode_int8, stored_bytes_per_point,
+from pram.quantization import (DescriptorRows, decode_descriptors, decode_int8, decode_pq, encode_descriptors, encode_int8, stored_bytes_per_point,
                                encode_pq)
 from test_localization import CAM, make_localizer, one_hot_probs, query_pose, synthetic_map, synthetic_query
 from test_mapfile import assert_edit_and_removal_detected, make_map
@@ -97,6 +97,9 @@ def test_encode_decode_dispatch_and_no_descriptors():
     for enc in ("float16", "int8", "pq"):
         empty = encode_descriptors(np.zeros((10, 0)), enc)
         assert decode_descriptors(empty, enc, 0).shape == (10, 0)
+        # a descriptor-free map loaded lazily (the ablation's coordinates-only row) is rows of nothing
+        lazy = DescriptorRows(empty, enc, 0)
+        assert lazy[np.arange(3)].shape == (3, 0) and np.asarray(lazy).shape == (10, 0)
     with pytest.raises(PramError, match="unknown descriptor encoding"):
         encode_descriptors(x, "int4")
 

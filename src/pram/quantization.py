@@ -116,7 +116,7 @@ def encode_pq(desc: np.ndarray, num_subvectors: int, iterations: int = 25, seed:
 
 def check_pq_codes(codes: np.ndarray, codebooks: np.ndarray) -> None:
     """Every code names one of the codebooks' centroids."""
-    if len(codes) and codes.max() >= codebooks.shape[1]:
+    if codes.size and codes.max() >= codebooks.shape[1]:
         raise PramError(f"a product-quantization code refers to centroid {codes.max()} of {codebooks.shape[1]}")
 
 

@@ -96,7 +96,9 @@ def choose_intrinsics(names: Sequence[str], cameras: dict[str, Camera], features
                         f"intrinsics: give one camera with --camera, or images of one size")
     w, h = sizes[0]
     f = cfg.default_focal_factor * max(w, h)
-    cam = pycolmap.Camera.create(1, pycolmap.CameraModelId.SIMPLE_RADIAL, f, w, h)
+    # pycolmap 4.2 renamed Camera.create to create_from_model_id (same arguments); older releases only have create
+    create = getattr(pycolmap.Camera, "create_from_model_id", None) or pycolmap.Camera.create
+    cam = create(1, pycolmap.CameraModelId.SIMPLE_RADIAL, f, w, h)
     return {n: cam for n in names}, INTRINSICS_DEFAULT.format(f=f, k=cfg.default_focal_factor)
 
 
