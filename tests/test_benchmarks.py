@@ -1,5 +1,6 @@
 """benchmarks/compare.py, ablation.py, labelling.py, misses.py, latency.py, descriptors.py and
-mapping_options.py end to end on a tiny generated scene; cost_model.py on synthetic scale.json files."""
+mapping_options.py end to end on a tiny generated scene; sfm_mappers.py on a small building; cost_model.py
+on synthetic scale.json files."""
 from __future__ import annotations
 
 import importlib.util
@@ -401,6 +402,55 @@ def test_mapping_options_bad_input_is_one_line_before_any_work(tiny_scene, tmp_p
         opts.main(argv)
     text = str(e.value.code)
     assert text.startswith("mapping_options.py: error: ") and message in text and "\n" not in text
+    assert not (tmp_path / "runs").exists()
+
+
+def test_sfm_mappers_share_the_matches_align_each_model_and_resume(tmp_path, capsys):
+    """Both mappers on a small building without its poses: the second starts from the first's features and
+    matches (its matching finds every pair done), each model is aligned to the building's exact poses, and
+    the same command again keeps both rows."""
+    sm = _script("sfm_mappers")
+    out, js = tmp_path / "runs", tmp_path / "res" / "mappers.json"
+    argv = ["--images", "40", "--out", str(out), "--json", str(js), "--width", "320", "--height", "240"]
+    sm.main(argv)
+    record = json.loads(js.read_text())
+    inc, glo = record["mappers"]
+    assert (inc["mapper"], inc["cold"], glo["mapper"], glo["cold"]) == ("incremental", True, "global", False)
+    assert inc["pairs"] == glo["pairs"] > 0
+    assert glo["seconds"]["matching"] < 0.5 * inc["seconds"]["matching"]
+    for r in (inc, glo):
+        assert r["images"] == 40 and 3 <= r["images_registered"] <= 40 and r["points3d"] > 0
+        assert r["alignment"]["images"] == r["images_registered"] >= r["alignment"]["inliers"] >= 3
+        assert r["median_centre_error_cm"] == pytest.approx(100 * r["alignment"]["median_centre_error"])
+        assert r["max_centre_error_cm"] >= r["median_centre_error_cm"] >= 0 and r["peak_rss_mb"] > 50
+        al, off = r["alignment"], r["off_by_more_than_25cm"]
+        assert al["within_5cm"] <= al["within_25cm"] and off["images"] == r["images_registered"] - al["within_25cm"]
+        assert sum(off["by_room"].values()) == off["images"]
+        summary = json.loads((out / r["mapper"] / "work" / "map_summary.json").read_text())
+        assert summary["scenes"]["dataset"]["mapper"] == r["mapper"]
+    printed = capsys.readouterr().out
+    assert "| incremental | " in printed and "| global | " in printed and "(matches reused)" in printed
+    assert "| global |" in js.with_suffix(".md").read_text()
+    rows = {p: p.stat().st_mtime_ns for p in out.glob("*/row.json")}
+    sm.main(argv)
+    assert {p: p.stat().st_mtime_ns for p in out.glob("*/row.json")} == rows
+    assert json.loads(js.read_text())["mappers"] == record["mappers"]
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--mappers", "incremental,hierarchical"], "--mappers must name some of incremental, global"),
+    (["--mappers", "global,global"], "once each"),
+    (["--images", "10"], "at least 40 mapping images"),
+    (["--set", "sfm.mapper=global"], "the mappers are given by --mappers"),
+    (["--set", "pairs.rule=all"], "pairs.rule must be one of nearest, overlap, not 'all'"),
+])
+def test_sfm_mappers_bad_input_is_one_line_before_any_work(tmp_path, argv, message):
+    sm = _script("sfm_mappers")
+    argv = ["--images", "40", *argv, "--out", str(tmp_path / "runs"), "--json", str(tmp_path / "r.json")]
+    with pytest.raises(SystemExit) as e:
+        sm.main(argv)
+    text = str(e.value.code)
+    assert text.startswith("sfm_mappers.py: error: ") and message in text and "\n" not in text
     assert not (tmp_path / "runs").exists()
 
 
