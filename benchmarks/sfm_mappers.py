@@ -44,17 +44,6 @@ SHARED = ("features.h5", "matches.h5")  # what the later mappers take from the f
 WITHIN_CM = (5, 25)  # camera centres this close to the GT's after the alignment are counted
 
 
-def _child_dataset(path: str, settings_json: str) -> dict:
-    from pram.demo.building_dataset import generate_building, is_building
-    s = json.loads(settings_json)
-    if is_building(Path(path), s):
-        return {"reused": True}
-    generate_building(path, seed=s["seed"], num_mapping=s["num_mapping"], num_queries=s["num_queries"],
-                      width=s["width"], height=s["height"], texels_per_metre=s["texels_per_metre"],
-                      supersample=s["supersample"])
-    return {"reused": False}
-
-
 def _child_align(work: str, gt_dir: str) -> dict:
     import numpy as np
     from pram.evaluation.align import align_to_gt, work_camera_poses
@@ -206,15 +195,15 @@ def table(rows: list[dict]) -> str:
 def main(argv: list[str] | None = None) -> None:
     argv = sys.argv[1:] if argv is None else argv
     if argv[:1] == ["_child"]:
-        sys.exit(child_main(argv[1:], {"dataset": _child_dataset, "align": _child_align}))
+        sys.exit(child_main(argv[1:], {"align": _child_align}))
     args = parse_args(argv)
     with one_line_errors("sfm_mappers.py", "finished mappers are kept: the same command resumes"):
         mappers, settings = check(args)
         out = Path(args.out)
         ds = out / "dataset"
         print("== dataset", flush=True)
-        r = run_child(__file__, "dataset", [str(ds), json.dumps(settings)], out / "dataset.result.json",
-                      out / "dataset.log")
+        r = run_child(ROOT / "benchmarks" / "scale.py", "dataset", [str(ds), json.dumps(settings)],
+                      out / "dataset.result.json", out / "dataset.log")  # the scale benchmark's building
         (out / "dataset.result.json").unlink(missing_ok=True)
         key = {**settings, "set": sorted(args.set)}
         stale = args.rerun or not r["reused"]
