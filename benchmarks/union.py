@@ -110,6 +110,7 @@ def summary_lines(own: dict, union: dict) -> str:
 
 
 def main(argv: list[str] | None = None) -> None:
+    argv = sys.argv[1:] if argv is None else argv
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("datasets", nargs="*", help="dataset folders (default: every dataset of ../shared/data)")
     ap.add_argument("--work", required=True)
@@ -120,14 +121,27 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--features", default=None, choices=["xfeat", "aliked", "sift"])
     ap.add_argument("--tolerance", type=float, default=0.02, help="largest recall drop on the union that holds")
     args = ap.parse_args(argv)
+    with one_line_errors("union.py", "finished maps are kept: the same command continues"):
+        run(args, argv)
+
+
+def check(args) -> list[Path]:
+    """The datasets, checked before any work: at least two, distinct folder names, each a valid dataset."""
+    from pram.datasets.layout import load_datasets
     datasets = [Path(d) for d in args.datasets] or default_datasets()
     if len(datasets) < 2:
         raise BenchError("a union needs at least two datasets")
     names = [d.name for d in datasets]
     if len(set(names)) != len(names):
         raise BenchError(f"two datasets share a folder name: {', '.join(sorted({n for n in names if names.count(n) > 1}))}")
-    from pram.datasets.layout import load_datasets
-    load_datasets(datasets)  # bad input (a missing folder, a broken list) before any work
+    if args.tolerance < 0:
+        raise BenchError(f"--tolerance must be >= 0, not {args.tolerance}")
+    load_datasets(datasets)  # a missing folder or a broken list: its own one-line error
+    return datasets
+
+
+def run(args, argv: list[str]) -> None:
+    datasets = check(args)
     work = Path(args.work)
     own = {}
     for d in datasets:
@@ -145,11 +159,10 @@ def main(argv: list[str] | None = None) -> None:
             f"{args.tolerance} on the union; every dataset holds: "
             f"{'yes' if all(r['holds'] for r in rows) else 'no'}\n")
     print(md + tail)
-    write_results(args.json, "union.py", sys.argv[1:] if argv is None else argv, md,
+    write_results(args.json, "union.py", argv, md,
                   {"tolerance": args.tolerance, "own": own, "union": union, "datasets": rows,
                    "all_hold": all(r["holds"] for r in rows)}, tail)
 
 
 if __name__ == "__main__":
-    with one_line_errors("union.py", "an interrupted run continues from WORK"):
-        main()
+    main()

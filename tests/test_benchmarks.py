@@ -1,6 +1,6 @@
 """benchmarks/compare.py, ablation.py, labelling.py, misses.py, latency.py, descriptors.py and
-mapping_options.py end to end on a tiny generated scene; sfm_mappers.py on a small building; cost_model.py
-on synthetic scale.json files."""
+mapping_options.py end to end on a tiny generated scene; union.py on two of them; sfm_mappers.py on a
+small building; cost_model.py on synthetic scale.json files."""
 from __future__ import annotations
 
 import importlib.util
@@ -452,6 +452,76 @@ def test_sfm_mappers_bad_input_is_one_line_before_any_work(tmp_path, argv, messa
     text = str(e.value.code)
     assert text.startswith("sfm_mappers.py: error: ") and message in text and "\n" not in text
     assert not (tmp_path / "runs").exists()
+
+
+@pytest.fixture(scope="module")
+def second_scene(tmp_path_factory):
+    from pram.demo.scene import generate_scene
+    return generate_scene(tmp_path_factory.mktemp("bench2") / "other", seed=5, num_mapping=24, num_queries=3,
+                          width=320, height=240)
+
+
+def test_union_evaluates_each_dataset_on_its_own_map_and_on_the_union(tiny_scene, second_scene, tmp_path, capsys):
+    """Two scenes alone and as one multi-scene map: the union holds both scenes' landmarks, its queries
+    carry the scene prefix, the per-scene recalls make up its overall one, and a second run reads back."""
+    union = _script("union")
+    work, js = tmp_path / "w", tmp_path / "res" / "union.json"
+    argv = [str(tiny_scene), str(second_scene), "--work", str(work), "--json", str(js), "--features", "sift",
+            "--max-minutes", "0.05"]
+    union.main(argv)
+    record = json.loads(js.read_text())
+    own, un = record["own"], record["union"]
+    assert set(own) == {"scene", "other"}
+    assert un["map"]["landmarks"] == sum(m["map"]["landmarks"] for m in own.values())
+    poses = (work / "union" / "poses.txt").read_text().split()
+    assert any(w.startswith("scene/") for w in poses) and any(w.startswith("other/") for w in poses)
+    rows = {r["name"]: r for r in record["datasets"]}
+    assert [r["queries"] for r in rows.values()] == [3, 3]
+    for key, overall in un["recall"].items():
+        # each scene's share of the union's queries, recalled on the union, adds up to its recall
+        assert sum(r["union"][key] * r["queries"] for r in rows.values()) / 6 == pytest.approx(overall)
+        for name, r in rows.items():
+            assert r["own"][key] == pytest.approx(own[name]["recall"][key])
+            assert r["drop"][key] == pytest.approx(r["own"][key] - r["union"][key])
+    for r in rows.values():
+        assert r["holds"] == all(d <= 0.02 + 1e-9 for d in r["drop"].values())
+    assert record["all_hold"] == all(r["holds"] for r in rows.values())
+    printed = capsys.readouterr().out
+    assert "| scene | 3 | own |" in printed and "| other | 3 | own |" in printed and "every dataset holds" in printed
+    done = {p: p.stat().st_mtime_ns for p in work.rglob("run.json")}
+    assert len(done) == 3
+    union.main(argv)
+    assert {p: p.stat().st_mtime_ns for p in work.rglob("run.json")} == done
+    assert json.loads(js.read_text())["datasets"] == record["datasets"]
+
+
+def test_union_holds_only_within_the_tolerance():
+    union = _script("union")
+    own = {"queries": 50, "recall": {"a": 1.0, "b": 0.9}, "median_translation_m": 0.01, "median_rotation_deg": 0.2}
+    worse = {"queries": 50, "recall": {"a": 0.98, "b": 0.9}, "median_translation_m": 0.01, "median_rotation_deg": 0.2}
+    much_worse = {**worse, "recall": {"a": 0.96, "b": 0.92}}
+    assert union.compare_recalls(own, worse, 0.02)["holds"]
+    row = union.compare_recalls(own, much_worse, 0.02)
+    assert not row["holds"] and row["drop"] == pytest.approx({"a": 0.04, "b": -0.02})
+    assert union.compare_recalls(own, much_worse, 0.05)["holds"]
+
+
+@pytest.mark.parametrize("which, extra, message", [
+    ("one", [], "a union needs at least two datasets"),
+    ("twice", [], "two datasets share a folder name: scene"),
+    ("missing", [], "not found"),
+    ("two", ["--tolerance", "-0.1"], "--tolerance must be >= 0"),
+])
+def test_union_bad_input_is_one_line_before_any_work(tiny_scene, second_scene, tmp_path, which, extra, message):
+    union = _script("union")
+    sets = {"one": [tiny_scene], "twice": [tiny_scene, tiny_scene], "missing": [tiny_scene, tmp_path / "nowhere"],
+            "two": [tiny_scene, second_scene]}[which]
+    argv = [*map(str, sets), "--work", str(tmp_path / "w"), "--json", str(tmp_path / "r.json"), *extra]
+    with pytest.raises(SystemExit) as e:
+        union.main(argv)
+    text = str(e.value.code)
+    assert text.startswith("union.py: error: ") and message in text and "\n" not in text
+    assert not (tmp_path / "w").exists()
 
 
 # benchmarks/cost_model.py on synthetic scale.json files -------------------------------------------
