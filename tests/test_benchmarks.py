@@ -473,8 +473,7 @@ def test_union_evaluates_each_dataset_on_its_own_map_and_on_the_union(tiny_scene
     own, un = record["own"], record["union"]
     assert set(own) == {"scene", "other"}
     assert un["map"]["landmarks"] == sum(m["map"]["landmarks"] for m in own.values())
-    poses = (work / "union" / "poses.txt").read_text().split()
-    assert any(w.startswith("scene/") for w in poses) and any(w.startswith("other/") for w in poses)
+    assert un["num_queries"] == 6
     rows = {r["name"]: r for r in record["datasets"]}
     assert [r["queries"] for r in rows.values()] == [3, 3]
     for key, overall in un["recall"].items():
@@ -488,6 +487,17 @@ def test_union_evaluates_each_dataset_on_its_own_map_and_on_the_union(tiny_scene
     assert record["all_hold"] == all(r["holds"] for r in rows.values())
     printed = capsys.readouterr().out
     assert "| scene | 3 | own |" in printed and "| other | 3 | own |" in printed and "every dataset holds" in printed
+    # the union's pose file is split by the scene prefix: the GT poses of one scene's queries only
+    from pram.datasets.layout import load_datasets
+    from pram.posefile import write_poses
+    sets = load_datasets([tiny_scene, second_scene])
+    poses = work / "union" / "poses.txt"
+    kept = poses.read_bytes()
+    write_poses(poses, {sets[0].prefix + q: sets[0].poses[q] for q in sets[0].queries})
+    split = union.scene_recall(work / "union", [tiny_scene, second_scene])
+    assert split["scene"]["queries"] == split["other"]["queries"] == 3
+    assert set(split["scene"]["recall"].values()) == {1.0} and set(split["other"]["recall"].values()) == {0.0}
+    poses.write_bytes(kept)
     done = {p: p.stat().st_mtime_ns for p in work.rglob("run.json")}
     assert len(done) == 3
     union.main(argv)
