@@ -40,6 +40,16 @@ def one_line_errors(script: str, interrupted: str) -> Iterator[None]:
         sys.exit(f"{script}: interrupted ({interrupted})")
 
 
+SHARED_DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+
+
+def shared_datasets() -> list[Path]:
+    """The dataset folders of ../shared/data (those with a mapping.txt), sorted; BenchError if it is absent."""
+    if not SHARED_DATA.is_dir():
+        raise BenchError(f"no datasets given and {SHARED_DATA} is absent")
+    return sorted(p for p in SHARED_DATA.iterdir() if (p / "mapping.txt").is_file())
+
+
 def comma_separated_ints(text: str, flag: str, what: str = "numbers") -> list[int]:
     """The distinct numbers of 'a,b,c', sorted; BenchError if one is not a number, none is given or one
     is < 1."""

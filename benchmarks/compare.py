@@ -29,18 +29,15 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-SHARED = ROOT.parent / "shared" / "data"
 if str(ROOT / "benchmarks") not in sys.path:  # benchmarks/_common.py, also when the tests load this file
     sys.path.insert(0, str(ROOT / "benchmarks"))
-from _common import machine, one_line_errors, query_block_datasets  # noqa: E402
+from _common import machine, one_line_errors, query_block_datasets, shared_datasets  # noqa: E402
 
 
 def default_groups() -> list[list[Path]]:
-    if not SHARED.is_dir():
-        sys.exit(f"no datasets given and {SHARED} is absent")
-    names = sorted(p.name for p in SHARED.iterdir() if (p / "mapping.txt").is_file())
-    strecha = [SHARED / n for n in names if n.startswith("strecha-")]
-    groups = [[SHARED / n] for n in names if not n.startswith("strecha-")]
+    sets = shared_datasets()
+    strecha = [p for p in sets if p.name.startswith("strecha-")]
+    groups = [[p] for p in sets if not p.name.startswith("strecha-")]
     if strecha:
         groups.insert(1, strecha)
     return groups

@@ -24,22 +24,16 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-SHARED = ROOT.parent / "shared" / "data"
 if str(ROOT / "benchmarks") not in sys.path:  # benchmarks/_common.py, also when the tests load this file
     sys.path.insert(0, str(ROOT / "benchmarks"))
-from _common import BenchError, one_line_errors, write_results  # noqa: E402
-
-
-def default_datasets() -> list[Path]:
-    if not SHARED.is_dir():
-        raise BenchError(f"no datasets given and {SHARED} is absent")
-    return sorted(p for p in SHARED.iterdir() if (p / "mapping.txt").is_file())
+from _common import BenchError, one_line_errors, shared_datasets, write_results  # noqa: E402
 
 
 def run_map(datasets: list[Path], work: Path, features: str | None, max_steps: int | None,
             max_minutes: float | None) -> dict:
     """`pram run` of the datasets into WORK (one map of them all); its metrics, kept in WORK/run.json."""
     from pram.datasets.layout import load_datasets
+    from pram.io_utils import atomic_path
     from pram.pipeline import config_for, run_pram
     done = work / "run.json"
     if done.is_file():
@@ -49,9 +43,8 @@ def run_map(datasets: list[Path], work: Path, features: str | None, max_steps: i
     if features:
         cfg = cfg.updated({"features": {"name": features}})
     metrics = run_pram(sets, work, cfg, max_minutes=max_minutes, max_steps=max_steps, force=True)
-    tmp = done.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(metrics, indent=1, default=str))
-    tmp.replace(done)
+    with atomic_path(done) as tmp:
+        tmp.write_text(json.dumps(metrics, indent=1, default=str))
     return metrics
 
 
@@ -73,9 +66,10 @@ def scene_recall(work: Path, datasets: list[Path]) -> dict[str, dict]:
 
 
 def compare_recalls(own: dict, union: dict, tolerance: float) -> dict:
-    """One dataset's row: both recalls, the drop own - union per threshold, and whether it holds."""
+    """One dataset's row from its own map's metrics and its share of the union's (scene_recall): both
+    recalls, the drop own - union per threshold, and whether it holds."""
     drop = {k: own["recall"][k] - union["recall"][k] for k in own["recall"]}
-    return {"queries": own["queries"], "own": own["recall"], "union": union["recall"], "drop": drop,
+    return {"queries": union["queries"], "own": own["recall"], "union": union["recall"], "drop": drop,
             "own_median": [own["median_translation_m"], own["median_rotation_deg"]],
             "union_median": [union["median_translation_m"], union["median_rotation_deg"]],
             "holds": all(d <= tolerance + 1e-9 for d in drop.values())}
@@ -93,7 +87,7 @@ def table(rows: list[dict], own: dict, union: dict) -> str:
         o = own[r["name"]]
         lines.append(f"| {r['name']} | {r['queries']} | own | " + " | ".join(f"{r['own'][k]:.2f}" for k in keys)
                      + f" | {err(r['own_median'])} | {o['map']['landmarks']} | {o['training'].get('steps', '-')} | |")
-        lines.append("| | | union | " + " | ".join(f"{r['union'][k]:.2f} ({0.0 - r['drop'][k] + 0.0:+.2f})" for k in keys)
+        lines.append("| | | union | " + " | ".join(f"{r['union'][k]:.2f} ({r['union'][k] - r['own'][k]:+.2f})" for k in keys)
                      + f" | {err(r['union_median'])} | {union['map']['landmarks']} | "
                      f"{union['training'].get('steps', '-')} | {'yes' if r['holds'] else 'no'} |")
     return "\n".join(lines)
@@ -128,7 +122,7 @@ def main(argv: list[str] | None = None) -> None:
 def check(args) -> list[Path]:
     """The datasets, checked before any work: at least two, distinct folder names, each a valid dataset."""
     from pram.datasets.layout import load_datasets
-    datasets = [Path(d) for d in args.datasets] or default_datasets()
+    datasets = [Path(d) for d in args.datasets] or shared_datasets()
     if len(datasets) < 2:
         raise BenchError("a union needs at least two datasets")
     names = [d.name for d in datasets]
@@ -150,10 +144,7 @@ def run(args, argv: list[str]) -> None:
     print(f"== union of {len(datasets)} datasets", flush=True)
     union = run_map(datasets, work / "union", args.features, args.max_steps, args.max_minutes)
     per_union = scene_recall(work / "union", datasets)
-    rows = []
-    for d in datasets:
-        alone = scene_recall(work / "own" / d.name, [d])[d.name]
-        rows.append({"name": d.name, **compare_recalls(alone, per_union[d.name], args.tolerance)})
+    rows = [{"name": d.name, **compare_recalls(own[d.name], per_union[d.name], args.tolerance)} for d in datasets]
     md = table(rows, own, union)
     tail = (f"\n{summary_lines(own, union)}\n\nholds: no recall of the dataset falls by more than "
             f"{args.tolerance} on the union; every dataset holds: "
