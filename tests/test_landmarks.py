@@ -16,7 +16,7 @@ from pram.landmarks.build import build_landmark_map
 from pram.landmarks.cluster import choose_num_landmarks, cluster_points
 from pram.landmarks.covisibility import covisibility
 from pram.landmarks.descriptors import medoid_index, point_descriptors
-from pram.landmarks.filter import filter_points, variance_share
+from pram.landmarks.filter import distance_outliers, filter_points, keep_mask, variance_share
 from pram.landmarks.ground import estimate_up, project_to_ground
 from pram.landmarks.prune import make_projector, prune_landmark, prune_landmark_to_coverage, radius_steps
 from pram.landmarks.vrf import image_order, landmark_image_counts, select_vrfs
@@ -48,6 +48,61 @@ def test_filter_removes_isolated_points_keeps_surface():
     assert np.all((v >= 0) & (v < 20 / 21))
     # scale free
     assert np.allclose(variance_share(xyz * 37.0, 20), v)
+
+
+def _room_with_far_cloud(seed=3):
+    """Four walls of a 6 x 4 m room, 3 m high, densely seen, and a diffuse cloud of 300 wrong points
+    spread over a 100 m box under it (what matches across repeated textures triangulate to)."""
+    rng = np.random.default_rng(seed)
+    walls = []
+    for x0, y0, x1, y1 in ((0, 0, 6, 0), (6, 0, 6, 4), (6, 4, 0, 4), (0, 4, 0, 0)):
+        s, h = rng.uniform(0, 1, 2500), rng.uniform(0, 3, 2500)
+        walls.append(np.c_[x0 + s * (x1 - x0), y0 + s * (y1 - y0), h] + rng.normal(0, 0.005, (2500, 3)))
+    cloud = np.c_[rng.uniform(-50, 50, (300, 2)), rng.uniform(-40, -5, 300)]
+    return np.vstack(walls), cloud
+
+
+def test_distance_rule_drops_a_diffuse_far_cloud_the_covariance_test_keeps():
+    room, cloud = _room_with_far_cloud()
+    xyz = np.vstack([room, cloud])
+    covariance_only = filter_points(xyz, 20, 0.2)
+    assert covariance_only[len(room):].mean() > 0.8  # scale free: the cloud is as regular as the room
+    keep = keep_mask(xyz, LandmarkConfig())
+    assert not keep[len(room):].any()
+    assert keep[:len(room)].mean() > 0.98
+    # 0 turns the rule off: the paper's filter alone
+    assert np.array_equal(keep_mask(xyz, LandmarkConfig(filter_max_distance_factor=0)), covariance_only)
+    # scale free as well: the same points at another unit
+    assert np.array_equal(distance_outliers(xyz * 0.01, 20, 10.0), distance_outliers(xyz, 20, 10.0))
+    assert not distance_outliers(room, 20, 10.0).any()  # a scene without such a cloud loses nothing
+
+
+def test_auto_landmarks_without_the_far_cloud_have_no_handful_of_points():
+    room, cloud = _room_with_far_cloud()
+    xyz = np.vstack([room, cloud])
+    rng = np.random.default_rng(4)
+    # 40 images, each seeing a contiguous stretch of the walls (and a few cloud points)
+    order = np.argsort(np.arctan2(xyz[:, 1] - 2, xyz[:, 0] - 3))
+    obs_point, obs_image = [], []
+    for i in range(40):
+        seen = order[np.arange(i * 250, i * 250 + 1500) % len(order)]
+        obs_point.append(seen)
+        obs_image.append(np.full(len(seen), i))
+    obs_point, obs_image = np.concatenate(obs_point), np.concatenate(obs_image)
+
+    def landmark_sizes(keep):
+        idx = np.nonzero(keep)[0]
+        remap = -np.ones(len(xyz), np.int64)
+        remap[idx] = np.arange(len(idx))
+        sel = remap[obs_point] >= 0
+        cfg = LandmarkConfig(auto_min_support=128)
+        _, labels, _ = choose_num_landmarks(xyz[idx, :2], remap[obs_point][sel], obs_image[sel], 40, cfg)
+        return np.bincount(labels)
+
+    before = landmark_sizes(filter_points(xyz, 20, 0.2))
+    after = landmark_sizes(keep_mask(xyz, LandmarkConfig()))
+    assert before.min() < 64  # the cloud takes landmarks of its own
+    assert after.min() >= 64 and len(after) >= 4
 
 
 # ---------------------------------------------------------------------------------------------

@@ -118,6 +118,11 @@ class SfmConfig:
 class LandmarkConfig:
     filter_neighbors: int = 20  # lambda_n
     filter_threshold: float = 0.2  # lambda_v
+    # Not in the paper: a point whose lambda_n-th neighbour is farther than this many times the scene's
+    # median of that distance is dropped too (landmarks.filter.distance_outliers: diffuse clouds of
+    # wrong points that the scale-free lambda_v test keeps and that became landmarks of 1-80 points,
+    # 55 of 93 on the 400-image building). 0: the paper's filter only.
+    filter_max_distance_factor: float = 10.0
     num_landmarks: Union[int, str] = 16  # lambda_l per scene; "auto" chooses from the scene
     clustering: str = "birch"  # birch | kmeans
     birch_threshold: float | None = None  # None: derived from the scene extent

@@ -27,7 +27,7 @@ from ..quantization import check_encoding
 from .cluster import choose_num_landmarks, cluster_points, image_support
 from .covisibility import covisibility
 from .descriptors import point_descriptors, reduce_dimension
-from .filter import filter_points
+from .filter import keep_mask
 from .ground import estimate_up, project_to_ground
 from .prune import make_projector, prune_landmark_to_coverage, radius_steps
 from .vrf import image_order, landmark_image_counts, select_vrfs, vrf_coverage
@@ -185,7 +185,7 @@ def build_scene(scene: str, rec: pycolmap.Reconstruction, ff: h5py.File, cfg: La
     P, I = len(sd.xyz), len(sd.image_names)
     if P == 0 or I == 0:
         raise PramError(f"scene {scene}: the reference model has no 3D points or no registered images")
-    keep_f = filter_points(sd.xyz, cfg.filter_neighbors, cfg.filter_threshold)
+    keep_f = keep_mask(sd.xyz, cfg)
     fidx = np.nonzero(keep_f)[0]
     if len(fidx) == 0:
         raise PramError(f"scene {scene}: the covariance filter removed every 3D point")

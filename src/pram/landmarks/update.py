@@ -31,7 +31,7 @@ from ..work import WorkDir
 from .build import (PruningReuse, SceneData, SceneLandmarks, _feature_group, build_scene, describe_scene,
                     scene_arrays, write_landmark_map)
 from .cluster import birch_threshold_for, cluster_points
-from .filter import filter_points
+from .filter import keep_mask
 from .ground import estimate_up, project_to_ground
 
 logger = logging.getLogger("pram")
@@ -90,7 +90,7 @@ def _new_point_labels(sd: SceneData, prev: PreviousScene, xy: np.ndarray, cfg: L
     if len(labelled) == 0:
         raise PramError("no 3D point the map labelled is left in the scene")
     new = ~np.isin(sd.point_ids, prev.sd.point_ids)
-    cand = np.nonzero(new & filter_points(sd.xyz, cfg.filter_neighbors, cfg.filter_threshold))[0]
+    cand = np.nonzero(new & keep_mask(sd.xyz, cfg))[0]
     info = {"points_new": int(new.sum()), "points_joined": 0, "points_new_ground": 0, "landmarks_new": []}
     if len(cand) == 0:
         return lab, info
