@@ -225,6 +225,16 @@ def test_landmark_stage_times_each_step_without_touching_the_work(tiny_work, tmp
     assert "| pruning |" in out.splitlines()[1]  # the header, after the date and machine line
     assert f"| {row['seconds']:.2f} |" in out
     assert {p.name: p.stat().st_mtime_ns for p in tiny_work.iterdir()} == before
+    assert 1 <= scene["landmark_points_min"] <= scene["landmark_points_median"]
+    assert 0 <= scene["points3d_distance_outliers"] < scene["points3d_filtered"]
+    # a landmark setting changed for the rebuild: the paper's filter alone keeps at least as many points
+    stage.main([str(tiny_work), "--set", "landmarks.filter_max_distance_factor=0", "--json", str(js)])
+    (paper,) = json.loads(js.read_text())["rows"][0]["scenes"].values()
+    assert paper["points3d_distance_outliers"] == 0
+    assert paper["points3d_filtered"] == scene["points3d_filtered"] + scene["points3d_distance_outliers"]
+    for bad in (["--set", "localizer.num_candidates=3"], ["--set", "landmarks.no_such=1"]):
+        with pytest.raises(SystemExit, match="--set"):
+            stage.main([str(tiny_work), *bad])
     with pytest.raises(SystemExit, match="not a finished WORK"):
         stage.main([str(tmp_path)])
 

@@ -67,11 +67,12 @@ def test_distance_rule_drops_a_diffuse_far_cloud_the_covariance_test_keeps():
     xyz = np.vstack([room, cloud])
     covariance_only = filter_points(xyz, 20, 0.2)
     assert covariance_only[len(room):].mean() > 0.8  # scale free: the cloud is as regular as the room
-    keep = keep_mask(xyz, LandmarkConfig())
+    keep, far = keep_mask(xyz, LandmarkConfig())
+    assert far == len(cloud) - (~covariance_only[len(room):]).sum()
     assert not keep[len(room):].any()
     assert keep[:len(room)].mean() > 0.98
     # 0 turns the rule off: the paper's filter alone
-    assert np.array_equal(keep_mask(xyz, LandmarkConfig(filter_max_distance_factor=0)), covariance_only)
+    assert np.array_equal(keep_mask(xyz, LandmarkConfig(filter_max_distance_factor=0))[0], covariance_only)
     # scale free as well: the same points at another unit
     assert np.array_equal(distance_outliers(xyz * 0.01, 20, 10.0), distance_outliers(xyz, 20, 10.0))
     assert not distance_outliers(room, 20, 10.0).any()  # a scene without such a cloud loses nothing
@@ -100,7 +101,7 @@ def test_auto_landmarks_without_the_far_cloud_have_no_handful_of_points():
         return np.bincount(labels)
 
     before = landmark_sizes(filter_points(xyz, 20, 0.2))
-    after = landmark_sizes(keep_mask(xyz, LandmarkConfig()))
+    after = landmark_sizes(keep_mask(xyz, LandmarkConfig())[0])
     assert before.min() < 64  # the cloud takes landmarks of its own
     assert after.min() >= 64 and len(after) >= 4
 

@@ -249,7 +249,8 @@ def print_map_summary(summary: dict) -> None:
     if st:
         rows = [("landmarks", str(st["landmarks"])), ("VRFs", str(st["vrfs"])),
                 ("3D points reconstructed", f"{st['points3d_reconstructed']:,}"),
-                ("3D points filtered", f"{st['points3d_filtered']:,} (through the covariance filter)"),
+                ("3D points filtered", f"{st['points3d_filtered']:,} (through the covariance filter; "
+                                       f"{st.get('points3d_distance_outliers', 0):,} far from the rest dropped)"),
                 ("3D points kept", f"{st['points3d_kept']:,} (in the VRFs: landmark-wise matching)"),
                 ("3D points stored", f"{st.get('points3d_stored', st['points3d_kept']):,} (map.h5: the kept ones "
                                      "and the pruned ones the refinement uses)"),

@@ -158,6 +158,7 @@ class SceneLandmarks:
     in_view_k: np.ndarray  # (K,) share of the kept points inside the VRF's view
     support_k: np.ndarray  # (I,) most kept points of a single landmark each image observes
     n_obs: int  # observations in the reference model
+    distance_outliers: int = 0  # points the filter's distance rule dropped (filter.keep_mask)
     offset: int = 0
     # (K,) the map's label of each of the scene's landmarks; None: offset + 1 .. offset + K
     landmark_ids: np.ndarray | None = None
@@ -185,7 +186,7 @@ def build_scene(scene: str, rec: pycolmap.Reconstruction, ff: h5py.File, cfg: La
     P, I = len(sd.xyz), len(sd.image_names)
     if P == 0 or I == 0:
         raise PramError(f"scene {scene}: the reference model has no 3D points or no registered images")
-    keep_f = keep_mask(sd.xyz, cfg)
+    keep_f, far = keep_mask(sd.xyz, cfg)
     fidx = np.nonzero(keep_f)[0]
     if len(fidx) == 0:
         raise PramError(f"scene {scene}: the covariance filter removed every 3D point")
@@ -207,6 +208,7 @@ def build_scene(scene: str, rec: pycolmap.Reconstruction, ff: h5py.File, cfg: La
         logger.warning("scene %s: %d landmarks requested, %d formed", scene, n_req, K)
     clock.lap("landmarks")
     out = describe_scene(scene, sd, fidx, labels, ff, cfg, up, up_method, n_req, trials)
+    out.distance_outliers = far
     out.timings_s = {**clock.laps, **out.timings_s}
     return out
 
@@ -446,6 +448,10 @@ def _stats(m: LandmarkMap, results: list[SceneLandmarks], map_path: Path, full_d
             "landmarks": r.num_landmarks, "landmarks_requested": r.requested,
             "images": len(r.sd.image_names), "points3d_reconstructed": len(r.sd.xyz),
             "points3d_filtered": len(r.fidx), "points3d_kept": len(r.kidx),
+            "points3d_distance_outliers": r.distance_outliers,
+            # filtered points per landmark: a landmark of a handful can never give lambda_i inliers
+            "landmark_points_min": int(np.bincount(r.labels, minlength=r.num_landmarks).min()),
+            "landmark_points_median": float(np.median(np.bincount(r.labels, minlength=r.num_landmarks))),
             "up": r.up.tolist(), "up_method": r.up_method,
             "vrf_coverage_filtered_min": float(r.cov_f.min()), "vrf_coverage_kept_min": float(r.cov_k.min()),
             "vrf_coverage_kept_median": float(np.median(r.cov_k)),
@@ -465,6 +471,7 @@ def _stats(m: LandmarkMap, results: list[SceneLandmarks], map_path: Path, full_d
         # landmarks with points (a map update may leave labels without points: landmark_ids counts them)
         "landmarks": active, "landmark_ids": m.num_landmarks, "vrfs": active, "points3d_reconstructed": n_pts,
         "points3d_filtered": filtered, "points3d_kept": kept,
+        "points3d_distance_outliers": sum(r.distance_outliers for r in results),
         # kept (in a VRF) + the pruned ones kept for the refinement (LandmarkConfig.keep_pruned_for_refinement)
         "points3d_stored": m.num_points, "map_bytes": map_bytes,
         "hierarchical_map_bytes": hier["total"], "ratio": map_bytes / hier["total"] if hier["total"] else None,

@@ -74,10 +74,12 @@ def distance_outliers(xyz: np.ndarray, num_neighbors: int = 20, max_distance_fac
     return dist > max_distance_factor * median if median > 0 else out
 
 
-def keep_mask(xyz: np.ndarray, cfg: LandmarkConfig) -> np.ndarray:
+def keep_mask(xyz: np.ndarray, cfg: LandmarkConfig) -> tuple[np.ndarray, int]:
     """The landmark stage's filter: the covariance test (lambda_n, lambda_v), then the distance test
-    on the points it kept (cfg.filter_max_distance_factor)."""
+    on the points it kept (cfg.filter_max_distance_factor). Returns the keep-mask and how many points
+    the distance test dropped."""
     keep = filter_points(xyz, cfg.filter_neighbors, cfg.filter_threshold)
     kept = np.nonzero(keep)[0]
-    keep[kept[distance_outliers(np.asarray(xyz)[kept], cfg.filter_neighbors, cfg.filter_max_distance_factor)]] = False
-    return keep
+    far = kept[distance_outliers(np.asarray(xyz)[kept], cfg.filter_neighbors, cfg.filter_max_distance_factor)]
+    keep[far] = False
+    return keep, len(far)

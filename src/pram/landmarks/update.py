@@ -90,7 +90,7 @@ def _new_point_labels(sd: SceneData, prev: PreviousScene, xy: np.ndarray, cfg: L
     if len(labelled) == 0:
         raise PramError("no 3D point the map labelled is left in the scene")
     new = ~np.isin(sd.point_ids, prev.sd.point_ids)
-    cand = np.nonzero(new & keep_mask(sd.xyz, cfg))[0]
+    cand = np.nonzero(new & keep_mask(sd.xyz, cfg)[0])[0]
     info = {"points_new": int(new.sum()), "points_joined": 0, "points_new_ground": 0, "landmarks_new": []}
     if len(cand) == 0:
         return lab, info
