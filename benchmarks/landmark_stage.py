@@ -7,8 +7,8 @@ For each WORK: its scene models and features.h5 through pram.landmarks.build.bui
 the WORK's own landmark settings (--set: changed), into a temporary folder (WORK is not touched), N
 times; prints the median seconds of each step (model arrays, filter, landmarks, pruning with the VRFs,
 descriptors, coverage) per scene, with the images, the points (filtered, and of them dropped by the
-filter's distance rule), the landmarks and the filtered points of the smallest and the median one,
-and the seconds per reference image.
+filter's distance rule), the landmarks (and of them those under 64 points, lambda_i) and the
+filtered points of the smallest and the median one, and the seconds per reference image.
 """
 from __future__ import annotations
 
@@ -53,15 +53,16 @@ def time_landmark_stage(work_dir: Path, repeat: int = 1, overrides: dict | None 
         scenes[scene] = {"images": s["images"], "points3d_filtered": s["points3d_filtered"],
                          "points3d_distance_outliers": s.get("points3d_distance_outliers", 0),
                          "landmarks": s["landmarks"], "landmark_points_min": s.get("landmark_points_min"),
-                         "landmark_points_median": s.get("landmark_points_median"), "seconds": steps}
+                         "landmark_points_median": s.get("landmark_points_median"),
+                         "landmarks_under_64_points": s.get("landmarks_under_64_points"), "seconds": steps}
     whole = {k: float(np.median([r[1].get("timings_s", {}).get(k, 0.0) for r in runs])) for k in MAP_STEPS}
     return {"work": str(work_dir), "seconds": total, "repeat": repeat, "scenes": scenes, "map_seconds": whole}
 
 
 def table(rows: list[dict]) -> str:
-    head = ("| WORK | scene | images | points (filtered) | of them far, dropped | landmarks | points of the "
-            "smallest / median landmark | stage s | " + " | ".join(STEPS + MAP_STEPS) + " | stage s / image |")
-    lines = [head, "|" + "---|" * (9 + len(STEPS) + len(MAP_STEPS))]
+    head = ("| WORK | scene | images | points (filtered) | of them far, dropped | landmarks | of them under 64 "
+            "points | points of the smallest / median landmark | stage s | " + " | ".join(STEPS + MAP_STEPS) + " | stage s / image |")
+    lines = [head, "|" + "---|" * (10 + len(STEPS) + len(MAP_STEPS))]
     for r in rows:
         images = sum(s["images"] for s in r["scenes"].values())
         for n, (scene, s) in enumerate(r["scenes"].items()):
@@ -71,7 +72,8 @@ def table(rows: list[dict]) -> str:
             sizes = f"{s['landmark_points_min']} / {s['landmark_points_median']:g}" if s.get("landmark_points_min") \
                 is not None else "-"
             lines.append(f"| {Path(r['work']).name} | {scene} | {s['images']} | {s['points3d_filtered']:,} | "
-                         f"{s.get('points3d_distance_outliers', 0):,} | {s['landmarks']} | {sizes} | {whole[0]} | "
+                         f"{s.get('points3d_distance_outliers', 0):,} | {s['landmarks']} | "
+                         f"{s.get('landmarks_under_64_points', '-')} | {sizes} | {whole[0]} | "
                          + " | ".join(cells) + f" | {whole[1]} |")
     return "\n".join(lines)
 

@@ -226,6 +226,7 @@ def test_landmark_stage_times_each_step_without_touching_the_work(tiny_work, tmp
     assert f"| {row['seconds']:.2f} |" in out
     assert {p.name: p.stat().st_mtime_ns for p in tiny_work.iterdir()} == before
     assert 1 <= scene["landmark_points_min"] <= scene["landmark_points_median"]
+    assert (scene["landmarks_under_64_points"] > 0) == (scene["landmark_points_min"] < 64)
     assert 0 <= scene["points3d_distance_outliers"] < scene["points3d_filtered"]
     # a landmark setting changed for the rebuild: the paper's filter alone keeps at least as many points
     stage.main([str(tiny_work), "--set", "landmarks.filter_max_distance_factor=0", "--json", str(js)])

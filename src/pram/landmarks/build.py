@@ -452,6 +452,7 @@ def _stats(m: LandmarkMap, results: list[SceneLandmarks], map_path: Path, full_d
             # filtered points per landmark: a landmark of a handful can never give lambda_i inliers
             "landmark_points_min": int(np.bincount(r.labels, minlength=r.num_landmarks).min()),
             "landmark_points_median": float(np.median(np.bincount(r.labels, minlength=r.num_landmarks))),
+            "landmarks_under_64_points": int(np.sum(np.bincount(r.labels, minlength=r.num_landmarks) < 64)),
             "up": r.up.tolist(), "up_method": r.up_method,
             "vrf_coverage_filtered_min": float(r.cov_f.min()), "vrf_coverage_kept_min": float(r.cov_k.min()),
             "vrf_coverage_kept_median": float(np.median(r.cov_k)),
