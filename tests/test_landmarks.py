@@ -17,7 +17,7 @@ from pram.landmarks.cluster import choose_num_landmarks, cluster_points
 from pram.landmarks.covisibility import covisibility
 from pram.landmarks.descriptors import medoid_index, point_descriptors
 from pram.landmarks.filter import distance_outliers, filter_points, keep_mask, variance_share
-from pram.landmarks.ground import estimate_up, project_to_ground
+from pram.landmarks.ground import clustering_features, estimate_up, ground_basis, project_to_ground, viewing_directions
 from pram.landmarks.prune import make_projector, prune_landmark, prune_landmark_to_coverage, radius_steps
 from pram.landmarks.vrf import image_order, landmark_image_counts, select_vrfs
 from pram.mapfile import load_map
@@ -471,3 +471,63 @@ def test_variance_share_in_blocks_equals_one_block(monkeypatch):
     monkeypatch.setattr(filt, "VARIANCE_BLOCK_POINTS", 33)
     assert np.allclose(filt.variance_share(xyz, 20), whole, rtol=0, atol=1e-12)
     assert whole.shape == (500,) and (whole >= 0).all() and (whole <= 1).all()
+
+
+def _corridor(length=8.0, half_width=0.75, per_wall=800, seed=5):
+    """Points on the two walls of a corridor along x (z up), seen by cameras on its centre line
+    looking at one wall or the other; returns xyz, wall index per point, observations and centres."""
+    rng = np.random.default_rng(seed)
+    xyz = np.concatenate([np.column_stack([rng.uniform(0, length, per_wall), np.full(per_wall, sign * half_width),
+                                           rng.uniform(0.0, 2.5, per_wall)]) for sign in (1, -1)])
+    wall = np.repeat([0, 1], per_wall)
+    centers = np.column_stack([np.linspace(0.5, length - 0.5, 16), np.zeros(16), np.full(16, 1.5)])
+    obs_point, obs_image = [], []
+    for i, c in enumerate(centers):
+        ids = np.nonzero((wall == i % 2) & (np.abs(xyz[:, 0] - c[0]) < 2.0))[0]
+        obs_point += ids.tolist()
+        obs_image += [i] * len(ids)
+    return xyz, wall, np.asarray(obs_point), np.asarray(obs_image), centers
+
+
+def test_viewing_directions_point_away_from_the_cameras():
+    xyz, wall, op, oi, centers = _corridor()
+    up = np.array([0.0, 0.0, 1.0])
+    d = viewing_directions(xyz, op, oi, centers, up)
+    seen = np.bincount(op, minlength=len(xyz)) > 0
+    assert seen.all()
+    assert np.allclose(np.linalg.norm(d, axis=1), 1.0)
+    across = np.array([0.0, 1.0, 0.0]) @ ground_basis(up).T  # +y in the ground plane's coordinates
+    assert np.all(d[wall == 0] @ across > 0.3) and np.all(d[wall == 1] @ across < -0.3)
+    assert np.all(viewing_directions(xyz, op[:0], oi[:0], centers, up) == 0)
+
+
+def test_direction_weight_keeps_facing_walls_apart():
+    xyz, wall, op, oi, centers = _corridor()
+    up = np.array([0.0, 0.0, 1.0])
+    plain = clustering_features(xyz, op, oi, centers, up, 0.0)
+    assert np.array_equal(plain, project_to_ground(xyz, up))
+    with_dir = clustering_features(xyz, op, oi, centers, up, 2.0)
+    assert with_dir.shape == (len(xyz), 4)
+    assert np.allclose(np.linalg.norm(with_dir[:, 2:], axis=1), 2.0)
+
+    def walls_per_landmark(feat):
+        labels = cluster_points(feat, 4, "birch")
+        return sorted(len(np.unique(wall[labels == k])) for k in np.unique(labels))
+
+    # on the ground plane alone the corridor is cut across: each landmark holds both walls
+    assert walls_per_landmark(plain) == [2, 2, 2, 2]
+    # with the viewing direction each landmark lies on one wall
+    assert walls_per_landmark(with_dir) == [1, 1, 1, 1]
+
+
+def test_build_with_viewing_directions(tmp_path):
+    from pram.config import preset_config
+    assert preset_config("building").landmarks.direction_weight > 0
+    assert LandmarkConfig().direction_weight == 0  # the paper's clustering by default
+    rng = np.random.default_rng(6)
+    rec, feats = synthetic_scene(tmp_path, rng)
+    write_features(tmp_path / "features.h5", feats)
+    stats = build_landmark_map({"s": rec}, tmp_path / "features.h5", WorkDir(tmp_path / "w"),
+                               LandmarkConfig(num_landmarks=4, direction_weight=2.0), "synthetic")
+    assert stats["landmarks"] == 4
+    assert load_map(tmp_path / "w" / "map.h5").num_landmarks == 4

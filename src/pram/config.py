@@ -125,6 +125,13 @@ class LandmarkConfig:
     filter_max_distance_factor: float = 10.0
     num_landmarks: Union[int, str] = 16  # lambda_l per scene; "auto" chooses from the scene
     clustering: str = "birch"  # birch | kmeans
+    # Not in the paper: with a weight w > 0 (metres) a point is clustered on its ground-plane position
+    # and w times its ground-plane viewing direction (landmarks.ground.clustering_features), so the
+    # walls of a room that face each other become different landmarks. A landmark on the ground plane
+    # alone is a column: in a room it holds every wall around the camera, and its one VRF sees only the
+    # walls in front of it, so a query facing the others finds few matches (the 400-image building,
+    # seed 1: 3 queries not localized so, docs/benchmarks.md). 0: the paper's clustering.
+    direction_weight: float = 0.0
     birch_threshold: float | None = None  # None: derived from the scene extent
     birch_weighted: bool = True  # global step weights subclusters by their point counts (docs/landmarks.md)
     prune: bool = True
@@ -575,7 +582,7 @@ DATASET_PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     # a large posed indoor place (the scale benchmark's synthetic buildings): landmarks grow with the
     # place, and pairs are matched under the known poses, whose cost per image stays flat with its size
     # (docs/benchmarks.md, "Scale benchmark"); the indoor localizer values
-    "building": {"landmarks": {"num_landmarks": "auto"}, "matcher": {"mapping": "guided"},
+    "building": {"landmarks": {"num_landmarks": "auto", "direction_weight": 2.0}, "matcher": {"mapping": "guided"},
                  "localizer": {"num_candidates": 20, "min_inliers": 64}},
 }
 

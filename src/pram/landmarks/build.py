@@ -28,7 +28,7 @@ from .cluster import choose_num_landmarks, cluster_points, image_support
 from .covisibility import covisibility
 from .descriptors import point_descriptors, reduce_dimension
 from .filter import keep_mask
-from .ground import estimate_up, project_to_ground
+from .ground import clustering_features, estimate_up
 from .prune import make_projector, prune_landmark_to_coverage, radius_steps
 from .vrf import image_order, landmark_image_counts, select_vrfs, vrf_coverage
 from ..work import WorkDir
@@ -194,7 +194,7 @@ def build_scene(scene: str, rec: pycolmap.Reconstruction, ff: h5py.File, cfg: La
     clock.lap("filter")
 
     up, up_method = estimate_up(sd.R, sd.centers)
-    xy = project_to_ground(sd.xyz[fidx], up)
+    xy = clustering_features(sd.xyz[fidx], f_obs_point, f_obs_image, sd.centers, up, cfg.direction_weight)
     trials: list[dict] = []
     if isinstance(cfg.num_landmarks, str):
         if cfg.num_landmarks != "auto":

@@ -1,4 +1,5 @@
-"""Landmarks: clustering of the ground-plane projections (paper Sec. 3.1), and the `auto` count."""
+"""Landmarks: clustering of the ground-plane projections (paper Sec. 3.1), optionally with the points'
+viewing directions (LandmarkConfig.direction_weight), and the `auto` count."""
 from __future__ import annotations
 
 import logging
@@ -97,8 +98,9 @@ def _nearest(centers: np.ndarray, xy: np.ndarray) -> np.ndarray:
 
 def cluster_points(xy: np.ndarray, num_clusters: int, method: str = "birch", birch_threshold: float | None = None,
                    seed: int = 0, weighted: bool = True) -> np.ndarray:
-    """Cluster (P, 2) ground-plane points into num_clusters landmarks; returns labels 0..K-1
-    (K = num_clusters unless there are fewer distinct points)."""
+    """Cluster (P, 2) ground-plane points (or (P, 4) with their viewing directions,
+    ground.clustering_features) into num_clusters landmarks; returns labels 0..K-1 (K = num_clusters
+    unless there are fewer distinct points)."""
     xy = np.asarray(xy, dtype=np.float64)
     if num_clusters < 1:
         raise PramError(f"number of landmarks must be >= 1, got {num_clusters}")

@@ -57,3 +57,30 @@ def ground_basis(up: np.ndarray) -> np.ndarray:
 def project_to_ground(xyz: np.ndarray, up: np.ndarray) -> np.ndarray:
     """(P, 3) points -> (P, 2) coordinates in the plane orthogonal to `up`."""
     return np.asarray(xyz, dtype=np.float64) @ ground_basis(up).T
+
+
+def viewing_directions(xyz: np.ndarray, obs_point: np.ndarray, obs_image: np.ndarray, centers: np.ndarray,
+                       up: np.ndarray) -> np.ndarray:
+    """(P, 2) unit direction in the ground plane from which each point is seen: the mean of the unit
+    rays from its observing cameras to it, projected onto the plane orthogonal to `up`. Zero for a point
+    without observations or seen from straight above or below."""
+    xyz = np.asarray(xyz, np.float64)
+    rays = xyz[obs_point] - np.asarray(centers, np.float64)[obs_image]
+    rays /= np.maximum(np.linalg.norm(rays, axis=1, keepdims=True), 1e-12)
+    mean = np.zeros_like(xyz)
+    np.add.at(mean, obs_point, rays)
+    flat = mean @ ground_basis(up).T
+    norm = np.linalg.norm(flat, axis=1, keepdims=True)
+    count = np.maximum(np.bincount(obs_point, minlength=len(xyz)), 1)[:, None]
+    return np.where(norm / count > 0.1, flat / np.maximum(norm, 1e-12), 0.0)
+
+
+def clustering_features(xyz: np.ndarray, obs_point: np.ndarray, obs_image: np.ndarray, centers: np.ndarray,
+                        up: np.ndarray, direction_weight: float = 0.0) -> np.ndarray:
+    """What the landmarks are clustered on: the ground-plane coordinates (the paper), and with
+    direction_weight > 0 also the points' viewing directions (viewing_directions) times that many
+    metres, so that the walls of one room that face each other fall into different landmarks."""
+    xy = project_to_ground(xyz, up)
+    if direction_weight <= 0:
+        return xy
+    return np.hstack([xy, direction_weight * viewing_directions(xyz, obs_point, obs_image, centers, up)])

@@ -32,7 +32,7 @@ from .build import (PruningReuse, SceneData, SceneLandmarks, _feature_group, bui
                     scene_arrays, write_landmark_map)
 from .cluster import birch_threshold_for, cluster_points
 from .filter import keep_mask
-from .ground import estimate_up, project_to_ground
+from .ground import clustering_features, estimate_up
 
 logger = logging.getLogger("pram")
 
@@ -120,7 +120,7 @@ def update_scene(scene: str, rec: pycolmap.Reconstruction, ff: h5py.File, cfg: L
     if len(sd.xyz) == 0 or len(sd.image_names) == 0:
         raise PramError(f"scene {scene}: the updated reference model has no 3D points or no registered images")
     up, up_method = (prev.up, "kept") if prev.up is not None else estimate_up(sd.R, sd.centers)
-    xy = project_to_ground(sd.xyz, up)
+    xy = clustering_features(sd.xyz, sd.obs_point, sd.obs_image, sd.centers, up, cfg.direction_weight)
     try:
         lab, info = _new_point_labels(sd, prev, xy, cfg, next_label)
     except PramError as e:
