@@ -11,7 +11,7 @@ from pram import PramError
 from pram.config import LocalizerConfig
 from pram.features.base import Features
 from pram.features.sift import NearestNeighborMatcher
-from pram.geometry import Camera, pose_error, project_points, rotmat_to_qvec
+from pram.geometry import Camera, pose_error, project_points, qvec_to_rotmat, rotmat_to_qvec
 from pram.localization.base import LocalizationResult
 from pram.localization.localizer import Localizer, rank_landmarks
 from pram.localization.matching import landmark_view
@@ -739,3 +739,51 @@ def test_nearest_neighbours_that_fail_fall_back_to_the_matcher(scene):
     assert r.attempts[-1].matching == "matcher" and r.attempts[-1].num_inliers >= 64
     dt, dr = pose_error(r.R, r.t, R, t)
     assert dt < 0.01 and dr < 0.1
+
+
+def map_with_twin(m: LandmarkMap, src: int, shift=(0.0, 20.0, 0.0)) -> LandmarkMap:
+    """m plus landmark L+1: a copy of landmark `src` (same descriptors) moved by `shift`, with its VRF
+    moved alike and no co-visible landmark, as the same office in another part of a building."""
+    shift = np.asarray(shift, np.float64)
+    ids = np.nonzero(m.point_landmark == src)[0]
+    i = src - 1
+    R = qvec_to_rotmat(m.vrf_qvec[i])
+    twin_t = m.vrf_tvec[i] - R @ shift  # the VRF's centre moves by `shift`
+    return dataclasses.replace(
+        m, xyz=np.concatenate([m.xyz, m.xyz[ids] + shift]),
+        descriptors=np.concatenate([m.descriptors, m.descriptors[ids]]),
+        point_landmark=np.concatenate([m.point_landmark, np.full(len(ids), m.num_landmarks + 1, np.int32)]),
+        landmark_scene=np.concatenate([m.landmark_scene, [0]]).astype(np.int32),
+        vrf_camera_model=[*m.vrf_camera_model, m.vrf_camera_model[i]],
+        vrf_camera_size=np.concatenate([m.vrf_camera_size, m.vrf_camera_size[i:i + 1]]),
+        vrf_camera_params=np.concatenate([m.vrf_camera_params, m.vrf_camera_params[i:i + 1]]),
+        vrf_qvec=np.concatenate([m.vrf_qvec, m.vrf_qvec[i:i + 1]]),
+        vrf_tvec=np.concatenate([m.vrf_tvec, twin_t[None]]))
+
+
+def test_check_alternative_takes_the_room_its_surroundings_confirm(scene):
+    m, R, t, feats, labels = scene
+    counts = np.bincount(labels, minlength=m.num_landmarks + 1)
+    src = int(np.argmax(counts[1:]) + 1)
+    twin_map = map_with_twin(m, src)
+    twin = twin_map.num_landmarks
+    # the recognizer names the twin, with top confidence, for the keypoints of `src`
+    prob = np.zeros((len(labels), twin + 1), np.float32)
+    prob[:, :-1] = one_hot_probs(labels, m.num_landmarks)
+    prob[labels == src] = 0.0
+    prob[labels == src, twin] = 0.99
+    prob[labels == src, 0] = 0.01
+    first = make_localizer(twin_map, feats, prob).localize_features(feats, CAM)
+    assert first.success and first.candidates[0] == twin and first.landmark == twin
+    assert pose_error(first.R, first.t, R, t)[0] > 10  # the twin's place, 20 m away
+    checked = make_localizer(twin_map, feats, prob, check_alternative=True).localize_features(feats, CAM)
+    assert checked.success and checked.landmark != twin
+    assert checked.num_inliers > first.num_inliers
+    assert checked.candidates_tried > first.candidates_tried
+    dt, dr = pose_error(checked.R, checked.t, R, t)
+    assert dt < 0.02 and dr < 0.2
+    # with no twin, checking the alternative changes nothing
+    plain = make_localizer(m, feats, one_hot_probs(labels, m.num_landmarks)).localize_features(feats, CAM)
+    again = make_localizer(m, feats, one_hot_probs(labels, m.num_landmarks),
+                           check_alternative=True).localize_features(feats, CAM)
+    assert again.landmark == plain.landmark and np.allclose(again.t, plain.t)

@@ -317,6 +317,12 @@ class LocalizerConfig:
     # 7Scenes: 70 % of the queries verified so, matching 89 -> 4 ms (median), recall within 0.008;
     # temple 26 %, Strecha 50-86 %, recall the same (docs/benchmarks.md, "Speed", 2026-12-22).
     match_nn_first: bool = True
+    # Not in the paper: after a candidate verifies, the later candidates not co-visible with it are
+    # verified and refined too, and the pose with more inliers after the refinement is kept
+    # (Localizer.check_alternative). Identical rooms verify either way; the points around the right
+    # one confirm it: the 400-image building (seed 1), one query 4.08 m off with 494 inliers, right
+    # with 1,007 (docs/benchmarks.md). Off: the first verified candidate is the answer (the paper).
+    check_alternative: bool = False
     refine: bool = True
     # Before the match-by-projection rounds, the query keypoints predicted as this many more co-visible
     # landmarks (those with the most keypoints) are matched with their VRFs too, and the pose from all
@@ -583,7 +589,7 @@ DATASET_PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     # place, and pairs are matched under the known poses, whose cost per image stays flat with its size
     # (docs/benchmarks.md, "Scale benchmark"); the indoor localizer values
     "building": {"landmarks": {"num_landmarks": "auto", "direction_weight": 2.0}, "matcher": {"mapping": "guided"},
-                 "localizer": {"num_candidates": 20, "min_inliers": 64}},
+                 "localizer": {"num_candidates": 20, "min_inliers": 64, "check_alternative": True}},
 }
 
 

@@ -39,6 +39,12 @@ from .refine import (Refinement, covisible_landmarks, match_by_projection, query
 logger = logging.getLogger("pram")
 
 
+# what a verified and refined candidate sets in a LocalizationResult (Localizer.check_alternative)
+_POSE_FIELDS = ("success", "R", "t", "num_inliers", "num_matches", "landmark", "scene", "initial_inliers",
+                "refined", "initial_pose", "matches", "inliers", "confidence", "verification_matches",
+                "verification_inliers", "verified_by_covisible", "verified_by_nearest", "refine_passes_run")
+
+
 @dataclass
 class Candidates:
     kept: np.ndarray  # (K,) indices of the keypoints kept by the outlier removal
@@ -246,15 +252,47 @@ class Localizer(BaseLocalizer):
             return "all keypoints rejected as outliers"
         if not res.candidates:
             return f"no landmark predicted for at least {min_kpts} keypoints"
-        verified, best = self.verify(query, camera, cand, query_sets, res)
-        if verified is not None:
-            self.refine(query, camera, cand, verified, res)
-            return ""
-        if best is not None and self.second_chance(query, camera, cand, best, res):
+        ok, best = self.verify_and_refine(query, camera, cand, query_sets, res)
+        if ok:
+            self.check_alternative(query, camera, cand, query_sets, res)
             return ""
         extra = (f" (best: landmark {best.label} with {best.pose.num_inliers} inliers < {self.cfg.min_inliers})"
                  if best is not None else "")
         return f"no landmark passed verification{extra}"
+
+    def verify_and_refine(self, query: Features, camera: Camera, cand: Candidates,
+                          query_sets: dict[int, np.ndarray], res: LocalizationResult
+                          ) -> tuple[bool, Verified | None]:
+        """Steps 5-6 on the candidates of `cand`: the first that verifies, refined, else the second
+        chance of the best failed one. Returns (localized, the best failed candidate or None)."""
+        verified, best = self.verify(query, camera, cand, query_sets, res)
+        if verified is not None:
+            return self.refine(query, camera, cand, verified, res), best
+        return best is not None and self.second_chance(query, camera, cand, best, res), best
+
+    def check_alternative(self, query: Features, camera: Camera, cand: Candidates,
+                          query_sets: dict[int, np.ndarray], res: LocalizationResult) -> None:
+        """LocalizerConfig.check_alternative: the candidates after the verified one that are not
+        co-visible with it are verified and refined as well, as one more run of steps 5-6; the pose with
+        more inliers after the refinement is kept. Identical rooms give the same landmark-wise matches,
+        but only the right room's pose is confirmed by the points around it."""
+        if not self.cfg.check_alternative or res.landmark is None:
+            return
+        near = set(int(v) for v in self.covisible_with(res.landmark))
+        after = [i for i, c in enumerate(cand.ranked) if c[0] == res.landmark]
+        rest = [c for c in cand.ranked[(after[0] + 1 if after else 0):] if c[0] not in near]
+        if not rest:
+            return
+        alt = LocalizationResult(False, timings_ms=res.timings_ms)
+        ok, _ = self.verify_and_refine(query, camera, Candidates(cand.kept, cand.labels, cand.confidence, rest),
+                                       query_sets, alt)
+        res.attempts.extend(alt.attempts)
+        res.candidates_tried += alt.candidates_tried
+        logger.debug("alternative to landmark %d (%d inliers): %s", res.landmark, res.num_inliers,
+                     f"landmark {alt.landmark} with {alt.num_inliers}" if ok else "none")
+        if ok and alt.num_inliers > res.num_inliers:
+            for name in _POSE_FIELDS:
+                setattr(res, name, getattr(alt, name))
 
     def second_chance(self, query: Features, camera: Camera, cand: Candidates, best: Verified,
                       res: LocalizationResult) -> bool:
@@ -376,7 +414,7 @@ class Localizer(BaseLocalizer):
                 ref = self.refine_by_projection(query.keypoints[ref_kp], self.unit_descriptors(query.descriptors[ref_kp]),
                                                 pts, start, camera, passes=cfg.refine_passes, shortcuts=True)
                 kp_ids = ref_kp[ref.keypoint_ids]
-            res.timings_ms["refinement"] = (time.perf_counter() - t0) * 1000
+            res.timings_ms["refinement"] += (time.perf_counter() - t0) * 1000
             res.refine_passes_run = ref.passes
             if ref.pose is not None and ref.pose.num_inliers >= est.num_inliers:
                 final = ref.pose
