@@ -444,15 +444,15 @@ def _stats(m: LandmarkMap, results: list[SceneLandmarks], map_path: Path, full_d
     map_bytes = map_file_bytes(map_path)
     per_scene = {}
     for r in results:
+        # filtered points per landmark: a landmark of a handful can never give lambda_i inliers
+        sizes = np.bincount(r.labels, minlength=r.num_landmarks)
         per_scene[r.scene] = {
             "landmarks": r.num_landmarks, "landmarks_requested": r.requested,
             "images": len(r.sd.image_names), "points3d_reconstructed": len(r.sd.xyz),
             "points3d_filtered": len(r.fidx), "points3d_kept": len(r.kidx),
             "points3d_distance_outliers": r.distance_outliers,
-            # filtered points per landmark: a landmark of a handful can never give lambda_i inliers
-            "landmark_points_min": int(np.bincount(r.labels, minlength=r.num_landmarks).min()),
-            "landmark_points_median": float(np.median(np.bincount(r.labels, minlength=r.num_landmarks))),
-            "landmarks_under_64_points": int(np.sum(np.bincount(r.labels, minlength=r.num_landmarks) < 64)),
+            "landmark_points_min": int(sizes.min()), "landmark_points_median": float(np.median(sizes)),
+            "landmarks_under_64_points": int(np.sum(sizes < 64)),
             "up": r.up.tolist(), "up_method": r.up_method,
             "vrf_coverage_filtered_min": float(r.cov_f.min()), "vrf_coverage_kept_min": float(r.cov_k.min()),
             "vrf_coverage_kept_median": float(np.median(r.cov_k)),
