@@ -761,6 +761,19 @@ def map_with_twin(m: LandmarkMap, src: int, shift=(0.0, 20.0, 0.0)) -> LandmarkM
         vrf_tvec=np.concatenate([m.vrf_tvec, twin_t[None]]))
 
 
+def test_check_alternative_copies_every_pose_field():
+    """check_alternative copies a kept alternative's pose through _POSE_FIELDS: every field of
+    LocalizationResult is either the pose's or the query's, so a new field has to be placed."""
+    import dataclasses
+
+    from pram.localization.base import LocalizationResult
+    from pram.localization.localizer import _POSE_FIELDS, _QUERY_FIELDS
+
+    names = {f.name for f in dataclasses.fields(LocalizationResult)}
+    assert not set(_POSE_FIELDS) & set(_QUERY_FIELDS)
+    assert set(_POSE_FIELDS) | set(_QUERY_FIELDS) == names
+
+
 def test_check_alternative_takes_the_room_its_surroundings_confirm(scene):
     m, R, t, feats, labels = scene
     counts = np.bincount(labels, minlength=m.num_landmarks + 1)

@@ -629,3 +629,37 @@ def test_update_killed_during_its_renames_is_finished(work, scenes, monkeypatch)
     assert up.recover_update(up.WorkDir(work)) == "finished"
     assert not (work / ".update").exists() and load_map(work / "map.h5").revision == 1
     assert localized(work, mapping_items(work / "scene", ["map_003.png"])) == 1
+
+
+def test_new_ground_is_judged_on_the_ground_plane_when_directions_are_clustered_too():
+    """With direction_weight the clustering features are 4-D (ground xy + w x viewing direction). New
+    points on mapped ground that face another way join the nearest landmark; only points beyond the
+    mapped ground make new landmarks."""
+    from types import SimpleNamespace
+
+    from pram.config import LandmarkConfig
+    from pram.landmarks.update import _new_point_labels
+
+    rng = np.random.default_rng(0)
+    w = 2.0
+
+    def cloud(n, x0, facing):
+        xyz = np.column_stack([rng.uniform(x0, x0 + 10, n), rng.uniform(0, 10, n), rng.uniform(0, 3, n)])
+        return xyz, np.column_stack([xyz[:, :2], np.tile(w * np.asarray(facing, float), (n, 1))])
+
+    old_xyz, old_f = cloud(800, 0, (1, 0))
+    turned_xyz, turned_f = cloud(300, 0, (-1, 0))  # the same room seen from the other side
+    beyond_xyz, beyond_f = cloud(300, 30, (1, 0))  # a new room
+    xyz = np.vstack([old_xyz, turned_xyz, beyond_xyz])
+    feats = np.vstack([old_f, turned_f, beyond_f])
+    ids = np.arange(1, len(xyz) + 1)
+    quadrant = 1 + (old_xyz[:, 0] > 5).astype(int) + 2 * (old_xyz[:, 1] > 5).astype(int)
+    prev = SimpleNamespace(labels={int(p): int(q) for p, q in zip(ids[:800], quadrant)},
+                           sd=SimpleNamespace(point_ids=ids[:800]))
+    sd = SimpleNamespace(point_ids=ids, xyz=xyz)
+    cfg = LandmarkConfig(direction_weight=w)
+    lab, info = _new_point_labels(sd, prev, feats, cfg, next_label=5)
+    assert np.array_equal(lab[:800], quadrant)
+    assert set(lab[800:1100].tolist()) <= {1, 2, 3, 4}, "turned points on mapped ground made new landmarks"
+    assert lab[1100:].min() >= 5 and info["points_new_ground"] == 300
+    assert info["points_joined"] == 300 and info["landmarks_new"]

@@ -95,9 +95,12 @@ def _new_point_labels(sd: SceneData, prev: PreviousScene, xy: np.ndarray, cfg: L
     if len(cand) == 0:
         return lab, info
     active = len(np.unique(lab[labelled]))
-    d, j = cKDTree(xy[labelled]).query(xy[cand], k=1)
+    _, j = cKDTree(xy[labelled]).query(xy[cand], k=1)
     nearest = lab[labelled][j]
-    radius = cfg.update_new_ground_factor * birch_threshold_for(xy[labelled], active)
+    # new ground is judged on the ground plane alone (the first two features), in the units its radius
+    # comes from; joining and clustering use every feature (the viewing direction with direction_weight)
+    d, _ = cKDTree(xy[labelled, :2]).query(xy[cand, :2], k=1)
+    radius = cfg.update_new_ground_factor * birch_threshold_for(xy[labelled, :2], active)
     ground = d > radius
     if ground.sum() >= max(1, cfg.update_min_new_ground_points):
         per_landmark = len(labelled) / active

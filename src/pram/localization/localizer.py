@@ -39,10 +39,15 @@ from .refine import (Refinement, covisible_landmarks, match_by_projection, query
 logger = logging.getLogger("pram")
 
 
-# what a verified and refined candidate sets in a LocalizationResult (Localizer.check_alternative)
+# what a verified and refined candidate sets in a LocalizationResult (Localizer.check_alternative
+# copies these from the alternative it keeps), and what belongs to the query whichever candidate wins;
+# tests/test_localization.py checks that the two split LocalizationResult's fields
 _POSE_FIELDS = ("success", "R", "t", "num_inliers", "num_matches", "landmark", "scene", "initial_inliers",
                 "refined", "initial_pose", "matches", "inliers", "confidence", "verification_matches",
                 "verification_inliers", "verified_by_covisible", "verified_by_nearest", "refine_passes_run")
+_QUERY_FIELDS = ("reason", "timings_ms", "num_keypoints", "num_kept_keypoints", "candidates", "candidates_tried",
+                 "features", "labels", "label_confidence", "attempts", "name", "mode", "frame_index", "note",
+                 "relocalization")
 
 
 @dataclass
