@@ -48,7 +48,8 @@ def fit_birch_tree(xy: np.ndarray, num_clusters: int, threshold: float | None = 
 
 
 def birch_labels(birch: Birch, xy: np.ndarray, num_clusters: int, weighted: bool = True,
-                 subclusters: np.ndarray | None = None) -> np.ndarray:
+                 subclusters: np.ndarray | None = None, groups: np.ndarray | None = None, seed: int = 0
+                 ) -> np.ndarray:
     """Global step of a fitted tree into num_clusters clusters; labels 0..K-1 for xy.
 
     sklearn's global step merges the subcluster centroids with Ward as if each held one point, so a
@@ -56,7 +57,8 @@ def birch_labels(birch: Birch, xy: np.ndarray, num_clusters: int, weighted: bool
     weighted=True runs Ward on the centroids weighted by their point counts instead (each centroid is
     repeated in proportion to its count; repeats merge first at zero cost), which is BIRCH's merge
     criterion on the clustering features (n, linear sum, squared sum) of the subclusters.
-    subclusters: each point's subcluster in the fitted tree (tree_subclusters), when known already."""
+    subclusters: each point's subcluster in the fitted tree (tree_subclusters), when known already;
+    groups: ward_groups of those subclusters (k-means seed `seed`), when known already."""
     n_sub = len(birch.subcluster_centers_)
     if n_sub < num_clusters:
         logger.warning("BIRCH found only %d subclusters for %d landmarks", n_sub, num_clusters)
@@ -68,18 +70,24 @@ def birch_labels(birch: Birch, xy: np.ndarray, num_clusters: int, weighted: bool
             birch.partial_fit()  # no data: only the global clustering step
         return _compact(birch.predict(xy))
     from sklearn.cluster import AgglomerativeClustering
-    centers = birch.subcluster_centers_
     sub = tree_subclusters(birch, xy) if subclusters is None else subclusters
     sizes = np.bincount(sub, minlength=n_sub)
-    unit = max(1.0, sizes.sum() / _MAX_WARD_POINTS)
-    reps = np.where(sizes > 0, np.maximum(1, np.round(sizes / unit)), 0).astype(np.int64)
-    owner = np.repeat(np.arange(n_sub), reps)
+    if groups is None:
+        groups = ward_groups(birch.subcluster_centers_, sizes, seed)
+    n_groups = int(groups.max()) + 1
+    weight = np.bincount(groups, weights=sizes, minlength=n_groups)
+    centers = np.zeros((n_groups, birch.subcluster_centers_.shape[1]))
+    np.add.at(centers, groups, birch.subcluster_centers_ * sizes[:, None])
+    centers /= np.maximum(weight, 1e-12)[:, None]
+    unit = max(1.0, weight.sum() / _MAX_WARD_POINTS)
+    reps = np.where(weight > 0, np.maximum(1, np.round(weight / unit)), 0).astype(np.int64)
+    owner = np.repeat(np.arange(n_groups), reps)
     if len(np.unique(owner)) <= k:
-        return _compact(sub)
+        return _compact(groups[sub])
     ward = AgglomerativeClustering(n_clusters=k, linkage="ward").fit(centers[owner])
-    sub_label = np.zeros(n_sub, dtype=np.int64)
-    sub_label[owner] = ward.labels_
-    return _compact(sub_label[sub])
+    group_label = np.zeros(n_groups, dtype=np.int64)
+    group_label[owner] = ward.labels_
+    return _compact(group_label[groups[sub]])
 
 
 def tree_subclusters(birch: Birch, xy: np.ndarray) -> np.ndarray:
@@ -88,7 +96,21 @@ def tree_subclusters(birch: Birch, xy: np.ndarray) -> np.ndarray:
     return birch.predict(xy) if birch.n_clusters is None else _nearest(birch.subcluster_centers_, xy)
 
 
-_MAX_WARD_POINTS = 4000  # Ward on at most this many weighted centroid repeats (O(n^2) memory)
+_MAX_WARD_POINTS = 4000  # weighted centroid repeats (besides one per subcluster) that Ward merges
+# Ward's distance matrix is O(n^2) in its input, which holds every subcluster at least once: a tree of
+# more subclusters than this (the 2,000-image building with viewing directions: over 30,000, a
+# matrix of gigabytes) is first grouped by k-means on its centroids weighted by their points
+_MAX_WARD_SUBCLUSTERS = 3000
+
+
+def ward_groups(centers: np.ndarray, sizes: np.ndarray, seed: int = 0) -> np.ndarray:
+    """(S,) the group of each subcluster Ward merges: itself while S <= _MAX_WARD_SUBCLUSTERS, else one
+    of _MAX_WARD_SUBCLUSTERS groups of weighted k-means, so that Ward's memory stays bounded."""
+    n_sub = len(centers)
+    if n_sub <= _MAX_WARD_SUBCLUSTERS:
+        return np.arange(n_sub, dtype=np.int64)
+    km = KMeans(n_clusters=_MAX_WARD_SUBCLUSTERS, n_init=1, max_iter=100, random_state=seed)
+    return _compact(km.fit_predict(centers, sample_weight=np.maximum(sizes, 1e-6)))
 
 
 def _nearest(centers: np.ndarray, xy: np.ndarray) -> np.ndarray:
@@ -109,7 +131,7 @@ def cluster_points(xy: np.ndarray, num_clusters: int, method: str = "birch", bir
     num_clusters = min(num_clusters, len(np.unique(xy, axis=0)))
     if method == "birch":
         birch = fit_birch_tree(xy, num_clusters, birch_threshold)
-        return birch_labels(birch, xy, num_clusters, weighted)
+        return birch_labels(birch, xy, num_clusters, weighted, seed=seed)
     if method == "kmeans":
         km = KMeans(n_clusters=num_clusters, init="k-means++", n_init=4, random_state=seed)
         return _compact(km.fit_predict(xy))
@@ -156,10 +178,12 @@ def choose_num_landmarks(xy: np.ndarray, obs_point: np.ndarray, obs_image: np.nd
         return min_landmarks, cluster_points(xy, min_landmarks, method, birch_threshold, seed, weighted), []
     tree = fit_birch_tree(xy, cands[-1], birch_threshold) if method == "birch" else None
     subclusters = tree_subclusters(tree, xy) if tree is not None and weighted else None
+    groups = (ward_groups(tree.subcluster_centers_, np.bincount(subclusters, minlength=len(tree.subcluster_centers_)),
+                          seed) if subclusters is not None else None)
     best, best_labels, trials = cands[0], None, []
     for n in cands:
         if tree is not None:
-            labels = birch_labels(tree, xy, n, weighted, subclusters)
+            labels = birch_labels(tree, xy, n, weighted, subclusters, groups)
         else:
             labels = cluster_points(xy, n, method, seed=seed)
         share = float(np.mean(image_support(labels, obs_point, obs_image, num_images) >= min_support))
