@@ -161,6 +161,35 @@ def test_birch_separates_blobs():
     assert len(np.unique(labels)) == 5
 
 
+def test_ward_input_stays_bounded_for_a_tree_of_many_subclusters(monkeypatch):
+    """A tree of more subclusters than cluster._MAX_WARD_SUBCLUSTERS is grouped before Ward, whose
+    distance matrix is quadratic in its input: the input stays bounded and the blobs are still found."""
+    import sklearn.cluster
+
+    from pram.landmarks import cluster
+
+    monkeypatch.setattr(cluster, "_MAX_WARD_SUBCLUSTERS", 60)
+    monkeypatch.setattr(cluster, "_MAX_WARD_POINTS", 100)
+    sizes = []
+    fit = sklearn.cluster.AgglomerativeClustering.fit
+
+    def recording_fit(self, X, y=None):
+        sizes.append(len(X))
+        return fit(self, X, y)
+
+    monkeypatch.setattr(sklearn.cluster.AgglomerativeClustering, "fit", recording_fit)
+    rng = np.random.default_rng(3)
+    centres = np.array([[0, 0, 0, 0], [10, 0, 2, 0], [0, 10, 0, 2], [10, 10, -2, 0], [5, 20, 0, -2]], float)
+    xy = np.concatenate([c + rng.normal(0, 0.5, (400, 4)) for c in centres])
+    tree = cluster.fit_birch_tree(xy, 5, threshold=0.3)
+    assert len(tree.subcluster_centers_) > 3 * 60  # many more than the cap
+    labels = cluster.birch_labels(tree, xy, 5)
+    assert sizes and max(sizes) <= 60 + 100
+    for b in range(5):
+        assert len(np.unique(labels[b * 400:(b + 1) * 400])) == 1
+    assert len(np.unique(labels)) == 5
+
+
 def test_auto_landmarks_keeps_support():
     rng = np.random.default_rng(4)
     xy = rng.uniform(0, 20, (6000, 2))
