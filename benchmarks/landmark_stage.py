@@ -8,7 +8,8 @@ the WORK's own landmark settings (--set: changed), into a temporary folder (WORK
 times; prints the median seconds of each step (model arrays, filter, landmarks, pruning with the VRFs,
 descriptors, coverage) per scene, with the images, the points (filtered, and of them dropped by the
 filter's distance rule), the landmarks (and of them those under 64 points, lambda_i) and the
-filtered points of the smallest and the median one, and the seconds per reference image.
+filtered points of the smallest and the median one, the seconds per reference image, and the process's
+peak RSS (VmHWM) when the WORK is done: with one WORK per run, the stage's own peak with its inputs.
 """
 from __future__ import annotations
 
@@ -26,7 +27,7 @@ if str(ROOT / "src") not in sys.path:
     sys.path.insert(0, str(ROOT / "src"))
 if str(ROOT / "benchmarks") not in sys.path:
     sys.path.insert(0, str(ROOT / "benchmarks"))
-from _common import machine  # noqa: E402
+from _common import machine, peak_rss_mb  # noqa: E402
 
 STEPS = ("model_arrays", "filter", "landmarks", "pruning", "descriptors", "coverage")
 MAP_STEPS = ("assemble", "encode_and_write", "pictures")  # once per map, after the scenes
@@ -56,7 +57,8 @@ def time_landmark_stage(work_dir: Path, repeat: int = 1, overrides: dict | None 
                          "landmark_points_median": s.get("landmark_points_median"),
                          "landmarks_under_64_points": s.get("landmarks_under_64_points"), "seconds": steps}
     whole = {k: float(np.median([r[1].get("timings_s", {}).get(k, 0.0) for r in runs])) for k in MAP_STEPS}
-    return {"work": str(work_dir), "seconds": total, "repeat": repeat, "scenes": scenes, "map_seconds": whole}
+    return {"work": str(work_dir), "seconds": total, "repeat": repeat, "scenes": scenes, "map_seconds": whole,
+            "peak_rss_mb": peak_rss_mb()}
 
 
 def table(rows: list[dict]) -> str:
@@ -68,13 +70,14 @@ def table(rows: list[dict]) -> str:
         for n, (scene, s) in enumerate(r["scenes"].items()):
             cells = [f"{s['seconds'][k]:.2f}" for k in STEPS]
             cells += [f"{r['map_seconds'][k]:.2f}" if n == 0 else "" for k in MAP_STEPS]
-            whole = (f"{r['seconds']:.2f}", f"{r['seconds'] / max(images, 1):.3f}") if n == 0 else ("", "")
+            whole = ((f"{r['seconds']:.2f}", f"{r['seconds'] / max(images, 1):.3f}", f"{r['peak_rss_mb']:.0f}")
+                     if n == 0 else ("", "", ""))
             sizes = f"{s['landmark_points_min']} / {s['landmark_points_median']:g}" if s.get("landmark_points_min") \
                 is not None else "-"
             lines.append(f"| {Path(r['work']).name} | {scene} | {s['images']} | {s['points3d_filtered']:,} | "
                          f"{s.get('points3d_distance_outliers', 0):,} | {s['landmarks']} | "
                          f"{s.get('landmarks_under_64_points', '-')} | {sizes} | {whole[0]} | "
-                         + " | ".join(cells) + f" | {whole[1]} |")
+                         + " | ".join(cells) + f" | {whole[1]} | {whole[2]} |")
     return "\n".join(lines)
 
 

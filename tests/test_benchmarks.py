@@ -224,6 +224,7 @@ def test_landmark_stage_times_each_step_without_touching_the_work(tiny_work, tmp
     out = capsys.readouterr().out
     assert "| pruning |" in out.splitlines()[1]  # the header, after the date and machine line
     assert f"| {row['seconds']:.2f} |" in out
+    assert row["peak_rss_mb"] > 0 and f"| {row['peak_rss_mb']:.0f} |" in out
     assert {p.name: p.stat().st_mtime_ns for p in tiny_work.iterdir()} == before
     assert 1 <= scene["landmark_points_min"] <= scene["landmark_points_median"]
     assert (scene["landmarks_under_64_points"] > 0) == (scene["landmark_points_min"] < 64)
