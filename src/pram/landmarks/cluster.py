@@ -73,7 +73,7 @@ def birch_labels(birch: Birch, xy: np.ndarray, num_clusters: int, weighted: bool
     sub = tree_subclusters(birch, xy) if subclusters is None else subclusters
     sizes = np.bincount(sub, minlength=n_sub)
     if groups is None:
-        groups = ward_groups(birch.subcluster_centers_, sizes, seed)
+        groups = ward_groups(birch.subcluster_centers_, sizes, k, seed)
     n_groups = int(groups.max()) + 1
     weight = np.bincount(groups, weights=sizes, minlength=n_groups)
     centers = np.zeros((n_groups, birch.subcluster_centers_.shape[1]))
@@ -96,20 +96,22 @@ def tree_subclusters(birch: Birch, xy: np.ndarray) -> np.ndarray:
     return birch.predict(xy) if birch.n_clusters is None else _nearest(birch.subcluster_centers_, xy)
 
 
-_MAX_WARD_POINTS = 4000  # weighted centroid repeats (besides one per subcluster) that Ward merges
-# Ward's distance matrix is O(n^2) in its input, which holds every subcluster at least once: a tree of
-# more subclusters than this (the 2,000-image building with viewing directions: over 30,000, a
-# matrix of gigabytes) is first grouped by k-means on its centroids weighted by their points
+_MAX_WARD_POINTS = 4000  # weighted centroid repeats (besides one per group) that Ward merges
+# Ward's distance matrix is O(n^2) in its input, which holds every group at least once: a tree of more
+# subclusters than this (the 2,000-image building with viewing directions: over 30,000, a matrix of
+# gigabytes) is first grouped by k-means on its centroids weighted by their points
 _MAX_WARD_SUBCLUSTERS = 3000
 
 
-def ward_groups(centers: np.ndarray, sizes: np.ndarray, seed: int = 0) -> np.ndarray:
-    """(S,) the group of each subcluster Ward merges: itself while S <= _MAX_WARD_SUBCLUSTERS, else one
-    of _MAX_WARD_SUBCLUSTERS groups of weighted k-means, so that Ward's memory stays bounded."""
+def ward_groups(centers: np.ndarray, sizes: np.ndarray, num_clusters: int = 1, seed: int = 0) -> np.ndarray:
+    """(S,) the group of each subcluster Ward merges: itself while S <= max(_MAX_WARD_SUBCLUSTERS,
+    3 x num_clusters), else one of that many groups of weighted k-means, so that Ward's memory stays
+    bounded (and a count of landmarks beyond the cap still has three groups each)."""
     n_sub = len(centers)
-    if n_sub <= _MAX_WARD_SUBCLUSTERS:
+    n_groups = max(_MAX_WARD_SUBCLUSTERS, 3 * num_clusters)
+    if n_sub <= n_groups:
         return np.arange(n_sub, dtype=np.int64)
-    km = KMeans(n_clusters=_MAX_WARD_SUBCLUSTERS, n_init=1, max_iter=100, random_state=seed)
+    km = KMeans(n_clusters=n_groups, n_init=1, max_iter=100, random_state=seed)
     return _compact(km.fit_predict(centers, sample_weight=np.maximum(sizes, 1e-6)))
 
 
@@ -179,7 +181,7 @@ def choose_num_landmarks(xy: np.ndarray, obs_point: np.ndarray, obs_image: np.nd
     tree = fit_birch_tree(xy, cands[-1], birch_threshold) if method == "birch" else None
     subclusters = tree_subclusters(tree, xy) if tree is not None and weighted else None
     groups = (ward_groups(tree.subcluster_centers_, np.bincount(subclusters, minlength=len(tree.subcluster_centers_)),
-                          seed) if subclusters is not None else None)
+                          cands[-1], seed) if subclusters is not None else None)
     best, best_labels, trials = cands[0], None, []
     for n in cands:
         if tree is not None:
