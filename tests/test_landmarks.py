@@ -188,6 +188,10 @@ def test_ward_input_stays_bounded_for_a_tree_of_many_subclusters(monkeypatch):
     for b in range(5):
         assert len(np.unique(labels[b * 400:(b + 1) * 400])) == 1
     assert len(np.unique(labels)) == 5
+    # more landmarks asked for than the cap allows groups: three groups each
+    sizes = np.bincount(cluster.tree_subclusters(tree, xy), minlength=len(tree.subcluster_centers_))
+    assert cluster.ward_groups(tree.subcluster_centers_, sizes).max() + 1 == 60
+    assert cluster.ward_groups(tree.subcluster_centers_, sizes, num_clusters=50).max() + 1 == 150
 
 
 def test_auto_landmarks_keeps_support():
