@@ -81,6 +81,33 @@ def test_tiny_model_overfits_tiny_map(tmp_path):
     assert (tmp_path / "training_curves.png").stat().st_size > 1000
 
 
+@pytest.mark.parametrize("images, budget", [(6, 20), (24, 60)])
+def test_default_horizon_grows_with_the_training_samples(tmp_path, images, budget):
+    """Without max_steps a run takes horizon_steps, or horizon_epochs passes over its samples where that
+    is more (10 passes of 24 samples at batch 4: 60 steps), and its time cap follows the budget."""
+    torch.set_num_threads(1)
+    cfg = fast_config(max_steps=None, max_minutes=None, horizon_steps=20, horizon_epochs=10.0)
+    summary = train_recognizer(tmp_path, cfg, TrainOptions(preset="cpu", model_overrides=TINY,
+                                                           data=synthetic_data(images=images),
+                                                           landmark_map=tiny_map(), progress=False))
+    assert summary["steps"] == summary["step_budget"] == budget
+    assert summary["stopped_by"] == "horizon" and summary["reproducible"]
+    assert summary["cap_minutes"] == 30.0  # the floor: 3 minutes per 1,000 steps is less
+
+
+def test_time_cap_follows_the_step_budget_unless_given():
+    from pram.config import PramConfig
+    from pram.recognition.train import cap_minutes, horizon_steps
+    cfg = TrainConfig()
+    assert horizon_steps(cfg, 2_000) == 10_000  # the 400-image building: 30 passes already
+    assert horizon_steps(cfg, 9_960) == 41_500  # the 2,000-image building: 25 passes of batch 6
+    assert cap_minutes(cfg, 10_000) == 30.0 and cap_minutes(cfg, 41_500) == pytest.approx(124.5)
+    assert cap_minutes(dataclasses.replace(cfg, max_minutes=12.0), 41_500) == 12.0
+    # a WORK made before the cap grew recorded the old fixed default: it takes the growing one
+    assert PramConfig.from_dict({"train": {"max_minutes": 30.0}}).train.max_minutes is None
+    assert PramConfig.from_dict({"train": {"max_minutes": 45.0}}).train.max_minutes == 45.0
+
+
 def test_predicted_labels_undo_the_loss_weights():
     # r = 0.2: the loss raised the odds of 0 against a landmark by (1 - r) / r = 4
     prob = np.array([[0.6, 0.3, 0.1], [0.9, 0.05, 0.05], [0.2, 0.1, 0.7]])

@@ -246,13 +246,20 @@ class TrainConfig:
     # precision@1 0.548, recall 0.70; 4 copies 0.566-0.569, 0.72 in two runs; 17 s more extraction)
     num_augmented: int = 4
     num_validation_views: int = 40  # held-out augmented views (never trained on) for model selection
-    # A cap: a run it stops is not reproducible. Twice the horizon's time on 2 free cores, so that a
-    # machine busy enough to halve the step rate still gives the same recognizer.
-    max_minutes: float = 30.0
-    max_steps: int | None = None  # exactly this many steps; None: horizon_steps or a plateau
-    # The step budget of a default run: 7Scenes ran 9,861-10,354 steps in the 15 CPU minutes an earlier
-    # time-boxed schedule gave it (docs/benchmarks.md), so a free machine takes about as long as before.
+    # A cap: a run it stops is not reproducible. None: cap_minutes_per_1000_steps per 1,000 steps of the
+    # run's budget, at least 30 minutes: twice a step budget's time on 2 free cores (1.7-2.1 min per
+    # 1,000 steps at 100-2,000 images), so that a machine busy enough to halve the step rate still
+    # gives the same recognizer.
+    max_minutes: float | None = None
+    cap_minutes_per_1000_steps: float = 3.0
+    max_steps: int | None = None  # exactly this many steps; None: the horizon or a plateau
+    # The step budget of a default run: horizon_steps, or horizon_epochs passes over the training
+    # samples (batch_size a step) where that is more. 7Scenes ran 9,861-10,354 steps in the 15 CPU
+    # minutes an earlier time-boxed schedule gave it (docs/benchmarks.md); 10,000 steps are 30 passes
+    # over the 2,000 samples of the 400-image building (recall 0.90), 6 over the 10,000 of the
+    # 2,000-image one (0.62), so a larger place gets more steps, a small one the same 10,000.
     horizon_steps: int = 10_000
+    horizon_epochs: float = 25.0
     eval_every_steps: int = 500  # validation on the held-out views (model selection, plateau)
     # default run: this many validations in a row without a gain of plateau_min_delta in precision cut
     # the learning rate by plateau_lr_factor; the plateau after plateau_max_cuts cuts ends the run
@@ -550,6 +557,8 @@ def _migrated(d: dict[str, Any]) -> dict[str, Any]:
     train = out.get("train")
     if isinstance(train, dict) and train.get("max_steps") == 200_000:  # the old "no step limit"
         train["max_steps"] = None
+    if isinstance(train, dict) and train.get("max_minutes") == 30.0 and "cap_minutes_per_1000_steps" not in train:
+        train["max_minutes"] = None  # the old fixed default cap: now one that grows with the step budget
     return out
 
 

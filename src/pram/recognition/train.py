@@ -2,7 +2,8 @@
 
 Everything that shapes the weights is counted in steps, never in seconds, so that the same WORK and
 seed give the same recognizer on an idle or a busy machine. The learning rate warms up and follows a
-cosine over max_steps, or, without max_steps, over horizon_steps; in that default the precision on
+cosine over max_steps, or, without max_steps, over the horizon (horizon_steps, or horizon_epochs passes
+over the training samples where that is more); in that default the precision on
 the held-out views is checked every eval_every_steps, a plateau cuts the rate, and the plateau after
 the last cut ends the run. max_minutes is only a cap: a run it stops is not reproducible, and says so.
 WORK/recognizer_last.pt holds everything to resume (weights, optimizer, step, elapsed time, history);
@@ -162,6 +163,20 @@ def train_config(config: TrainConfig | None = None, max_minutes: float | None = 
     return cfg
 
 
+def horizon_steps(cfg: TrainConfig, num_samples: int) -> int:
+    """A default run's step budget for this many training samples: horizon_steps, or horizon_epochs
+    passes over them where that is more."""
+    return max(int(cfg.horizon_steps), math.ceil(cfg.horizon_epochs * num_samples / max(cfg.batch_size, 1)))
+
+
+def cap_minutes(cfg: TrainConfig, total_steps: int) -> float:
+    """The time cap of a run of total_steps: max_minutes, or cap_minutes_per_1000_steps per 1,000
+    steps, at least 30 minutes."""
+    if cfg.max_minutes is not None:
+        return float(cfg.max_minutes)
+    return max(30.0, cfg.cap_minutes_per_1000_steps * total_steps / 1000)
+
+
 def train_recognizer(work: Path | str | WorkDir, config: TrainConfig | None = None,
                      options: TrainOptions | None = None) -> dict[str, Any]:
     """Train (or resume training) the recognizer of the map in WORK. Returns a summary dict that is also
@@ -241,7 +256,7 @@ def _existing_precision(best_path: Path, map_id: str, data: TrainingData,
 
 # TrainConfig fields a run may change when it resumes a checkpoint: caps and bookkeeping, not what
 # shapes the weights
-RESUMABLE_CHANGES = ("max_minutes", "max_steps", "checkpoint_every_s")
+RESUMABLE_CHANGES = ("max_minutes", "cap_minutes_per_1000_steps", "max_steps", "checkpoint_every_s")
 
 
 def _changed_training_fields(saved: dict[str, Any] | None, cfg: TrainConfig) -> list[str]:
@@ -290,7 +305,14 @@ class TrainingRun:
         cfg = self.cfg
         if cfg.max_steps is not None:
             return cfg.max_steps
-        return cfg.finetune_steps if self.fine_tune else cfg.horizon_steps
+        if self.fine_tune:
+            return cfg.finetune_steps
+        return horizon_steps(cfg, len(self.data.train))
+
+    @property
+    def cap_minutes(self) -> float:
+        """max_minutes, or without it the cap that grows with the step budget."""
+        return cap_minutes(self.cfg, self.total_steps)
 
     def build_model(self) -> None:
         """The model from the preset (seeded), its AdamW optimizer and the seeded batch generator."""
@@ -435,7 +457,7 @@ class TrainingRun:
             from torch.nn.parallel import DistributedDataParallel
             ids = [self.device.index] if self.device.type == "cuda" and self.device.index is not None else None
             self.forward = DistributedDataParallel(self.model, device_ids=ids)
-        budget_s = cfg.max_minutes * 60
+        budget_s = self.cap_minutes * 60
         logger.info("recognizer: %s preset, %d parameters, %d training / %d validation samples",
                     self.opts.preset, self.num_parameters, len(self.data.train), len(self.data.validation))
         self.model.train()
@@ -574,7 +596,7 @@ class TrainingRun:
         state["stopped_by"] = stopped_by
         if stopped_by == "max_minutes":
             logger.warning("recognizer: stopped by the %.3g-minute cap at step %d; the same seed on another machine "
-                           "gives another model (give --max-steps for a reproducible run)", cfg.max_minutes,
+                           "gives another model (give --max-steps for a reproducible run)", self.cap_minutes,
                            state["step"])
         if not state["evals"] or state["evals"][-1]["step"] != state["step"]:
             self.t_start += self.validate()
@@ -590,6 +612,7 @@ class TrainingRun:
         summary = {"preset": self.opts.preset, "map_id": self.map_id, "steps": state["step"],
                    "train_minutes": state["elapsed_s"] / 60, "data_seconds": self.data_seconds,
                    "stopped_by": stopped_by, "reproducible": stopped_by != "max_minutes",
+                   "step_budget": self.total_steps, "cap_minutes": self.cap_minutes,
                    "parameters": self.num_parameters,
                    "recognizer_bytes": best_path.stat().st_size if best_path.exists() else 0,
                    "train_samples": len(self.data.train), "validation_samples": len(self.data.validation),
