@@ -541,6 +541,22 @@ def test_default_training_stops_on_a_plateau(tmp_path):
     assert ck["state"]["lr_cuts"] == 1 and ck["state"]["step"] == s["steps"]
 
 
+def test_no_plateau_during_the_warmup_and_validations_spread_over_a_long_run(tmp_path):
+    """A model that cannot move (learning rate 0) is flat from its first validation: the plateau is only
+    counted after the warmup (the first half here), and a 1,000-step run is validated at most 20 times
+    (every 50 steps, not the 10 asked for), so the two validations of patience end it at step 600."""
+    from test_recognition import TINY, fast_config, synthetic_data, tiny_map
+    from pram.recognition.train import TrainOptions, train_recognizer
+    torch.set_num_threads(1)
+    cfg = fast_config(lr=0.0, max_steps=None, horizon_steps=1000, warmup_fraction=0.5, eval_every_steps=10,
+                      plateau_patience=2, plateau_max_cuts=0, max_minutes=5.0)
+    s = train_recognizer(tmp_path, cfg, TrainOptions(model_overrides=TINY, data=synthetic_data(),
+                                                     landmark_map=tiny_map(), progress=False))
+    assert s["stopped_by"] == "plateau" and s["steps"] == 600
+    ck = torch.load(tmp_path / "recognizer_last.pt", weights_only=False)
+    assert [e["step"] for e in ck["state"]["evals"]] == list(range(50, 601, 50))
+
+
 def test_baseline_never_rebuilds_a_finished_pram_work(capsys, trained_work, scene):
     before = digests(trained_work)
     code, _, err = run_cli(capsys, "baseline", scene, "--out", trained_work, "--features", "xfeat")

@@ -260,9 +260,14 @@ class TrainConfig:
     # 2,000-image one (0.62), so a larger place gets more steps, a small one the same 10,000.
     horizon_steps: int = 10_000
     horizon_epochs: float = 25.0
-    eval_every_steps: int = 500  # validation on the held-out views (model selection, plateau)
+    # validation on the held-out views (model selection, plateau) every eval_every_steps, or at most
+    # max_validations times in a run where that is less often: the plateau rule's patience is then the
+    # same share of a long run as of a 10,000-step one
+    eval_every_steps: int = 500
+    max_validations: int = 20
     # default run: this many validations in a row without a gain of plateau_min_delta in precision cut
-    # the learning rate by plateau_lr_factor; the plateau after plateau_max_cuts cuts ends the run
+    # the learning rate by plateau_lr_factor; the plateau after plateau_max_cuts cuts ends the run.
+    # Validations during the warmup do not count: a model still at its priors is not at a plateau.
     plateau_patience: int = 3
     plateau_min_delta: float = 0.002
     plateau_lr_factor: float = 0.3

@@ -4,7 +4,8 @@ Everything that shapes the weights is counted in steps, never in seconds, so tha
 seed give the same recognizer on an idle or a busy machine. The learning rate warms up and follows a
 cosine over max_steps, or, without max_steps, over the horizon (horizon_steps, or horizon_epochs passes
 over the training samples where that is more); in that default the precision on
-the held-out views is checked every eval_every_steps, a plateau cuts the rate, and the plateau after
+the held-out views is checked every eval_every_steps (max_validations times in a longer run), a plateau
+after the warmup cuts the rate, and the plateau after
 the last cut ends the run. max_minutes is only a cap: a run it stops is not reproducible, and says so.
 WORK/recognizer_last.pt holds everything to resume (weights, optimizer, step, elapsed time, history);
 WORK/recognizer.pt is the best model by precision on held-out augmented reference views. It is only
@@ -310,6 +311,16 @@ class TrainingRun:
         return horizon_steps(cfg, len(self.data.train))
 
     @property
+    def warmup_steps(self) -> float:
+        return self.cfg.warmup_fraction * self.total_steps
+
+    @property
+    def eval_every(self) -> int:
+        """Steps between validations: eval_every_steps, or fewer validations in a long run."""
+        cfg = self.cfg
+        return max(int(cfg.eval_every_steps), math.ceil(self.total_steps / max(cfg.max_validations, 1)))
+
+    @property
     def cap_minutes(self) -> float:
         """max_minutes, or without it the cap that grows with the step budget."""
         return cap_minutes(self.cfg, self.total_steps)
@@ -480,7 +491,7 @@ class TrainingRun:
             bar.update(1)
             if state["step"] % 20 == 0:
                 bar.set_postfix(loss=f"{self.ema_loss:.3f}", prec=f"{self.ema_prec:.3f}", lr=f"{lr:.1e}")
-            if state["step"] % cfg.eval_every_steps == 0:
+            if state["step"] % self.eval_every == 0:
                 self.t_start += self.validate()
                 state["elapsed_s"] = time.perf_counter() - self.t_start
                 if self.plateau_stop():
@@ -564,7 +575,7 @@ class TrainingRun:
                             minutes=state["elapsed_s"] / 60, train_config=dataclasses.asdict(cfg))
         if r["precision"] > state["plateau_best"] + cfg.plateau_min_delta:
             state["plateau_best"], state["since_best"] = r["precision"], 0
-        else:
+        elif state["step"] > self.warmup_steps:
             state["since_best"] += 1
         if self.opts.on_eval is None:
             return 0.0
