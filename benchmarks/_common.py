@@ -22,6 +22,8 @@ import time
 from pathlib import Path
 from typing import Callable, Iterator
 
+from pram.memory import peak_rss_mb  # noqa: F401  (the benchmarks' children report it)
+
 
 class BenchError(Exception):
     """Bad input or a failed phase: one line for the user."""
@@ -87,18 +89,6 @@ def write_results(json_path: str | Path, script: str, argv: list[str], table_md:
     out.with_suffix(".md").write_text(f"Command: `{cmd}`  \nMachine: {record['machine']}  \nDate: {record['date']}"
                                       f"\n\n{table_md}\n{md_tail}")
     return record
-
-
-def peak_rss_mb() -> float:
-    """This process's peak resident set (VmHWM; ru_maxrss where /proc is absent), MiB."""
-    try:
-        for line in Path("/proc/self/status").read_text().splitlines():
-            if line.startswith("VmHWM:"):
-                return int(line.split()[1]) / 1024
-    except OSError:
-        pass
-    import resource
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
 def localize_child(work: str, dataset: str, engine_json: str = "{}") -> dict:

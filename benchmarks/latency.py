@@ -10,7 +10,7 @@ the same extractor on the same decoded image) and then `Localizer.localize` on t
 stages (extraction, recognition, candidate ranking, landmark-wise matching, PnP + RANSAC, refinement).
 Floor and localization alternate query by query, so a busy machine slows both alike; the ratio
 median total / median floor is the figure to compare. The first query is a warm-up and is not counted.
-The child also reports its peak RSS (resource.getrusage) and the recall of the poses it computed.
+The child also reports its peak RSS (VmHWM) and the recall of the poses it computed.
 Prints a markdown table (times are medians over the queries, in ms; p90 of the total beside its median)
 and appends it, with the command, machine and date, to --out.
 
@@ -27,7 +27,6 @@ import argparse
 import datetime
 import json
 import os
-import resource
 import subprocess
 import sys
 import tempfile
@@ -40,13 +39,11 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT / "benchmarks") not in sys.path:  # benchmarks/_common.py, also when the tests load this file
     sys.path.insert(0, str(ROOT / "benchmarks"))
 from _common import machine, one_line_errors, query_block_frames  # noqa: E402
+
+from pram.memory import peak_rss_mb  # noqa: E402
 STAGE_COLUMNS = (("decode", "decode"), ("features", "extraction"), ("recognition", "recognition"),
                  ("ranking", "ranking"), ("matching", "matching"), ("pose", "PnP+RANSAC"),
                  ("refinement", "refinement"), ("total", "total"))
-
-
-def peak_rss_mb() -> float:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # kB on Linux
 
 
 def rss_parts_mb() -> dict[str, float]:

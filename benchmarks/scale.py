@@ -113,6 +113,13 @@ def _load(path: Path) -> dict | None:
     return json.loads(path.read_text()) if path.is_file() else None
 
 
+def _phase_key(phase: str, key: dict | None) -> dict | None:
+    """What of the settings key a phase's result depends on: the map not on the training steps."""
+    if phase == "map" and isinstance(key, dict):
+        return {k: v for k, v in key.items() if k != "max_steps"}
+    return key
+
+
 def run_size(n: int, args: argparse.Namespace, settings: dict) -> dict:
     """Every phase of one size that is not in DIR/N/phases yet (or all with --rerun); the size's row."""
     d = Path(args.out) / str(n)
@@ -132,7 +139,7 @@ def run_size(n: int, args: argparse.Namespace, settings: dict) -> dict:
     stale = args.rerun or not r["reused"]  # a new building: every measurement again
     for phase in PHASES[1:]:
         saved = _load(phases / f"{phase}.json")
-        if not stale and saved and saved.get("key") == key:
+        if not stale and saved and _phase_key(phase, saved.get("key")) == _phase_key(phase, key):
             done[phase] = saved
             continue
         stale = True
@@ -188,6 +195,8 @@ def size_row(n: int, d: Path, done: dict[str, dict]) -> dict:
                         "localize": float(done["localize"].get("localization_peak_rss_mb",
                                                                done["localize"]["peak_rss_mb"])),
                         "localize_with_evaluation": float(done["localize"]["peak_rss_mb"])},
+        # `pram map`'s peak so far after each of its stages: the stage where it rises sets the peak
+        "map_peak_rss_mb_after_stage": summary.get("peak_rss_mb"),
         "phase_wall_seconds": {p: float(done[p]["wall_seconds"]) for p in PHASES if "wall_seconds" in done[p]},
         "dataset_images_per_second": done["dataset"].get("images_per_second"),
         "engine": summary.get("engine", {"engine": "local"}),

@@ -228,6 +228,9 @@ def test_scale_benchmark_end_to_end_and_resumed(tmp_path, capsys):
     assert {"0.05m_5deg", "0.25m_2deg"} <= set(row["recall"]) and row["landmarks"] >= 1
     assert set(row["peak_rss_mb"]) >= {"map", "train", "localize"} and min(row["peak_rss_mb"].values()) > 50
     assert row["seconds_per_mapping_image"] == pytest.approx(row["map_seconds"] / 40)
+    after = row["map_peak_rss_mb_after_stage"]
+    assert list(after) == ["features", "matching", "reconstruction", "landmarks"]
+    assert list(after.values()) == sorted(after.values()) and after["landmarks"] <= row["peak_rss_mb"]["map"] + 1
     assert set(row["map_seconds_per_stage"]) == {"features", "pairs", "matching", "reconstruction", "landmarks"}
     assert sum(row["map_seconds_per_stage"].values()) <= row["map_seconds"] + 1e-6
     assert 0 < row["map_bytes"] < row["hierarchical_map_bytes"] and row["ms_per_query"] > 0 < row["hm_ms_per_query"]
@@ -242,6 +245,12 @@ def test_scale_benchmark_end_to_end_and_resumed(tmp_path, capsys):
     scale.main(argv)
     assert {p: p.stat().st_mtime_ns for p in kept} == kept
     assert json.loads(js.read_text())["sizes"][0]["map_bytes"] == row["map_bytes"]
+    # other training steps: the map is kept, training and what follows it measured again
+    scale.main([*argv[:argv.index("--max-steps") + 1], "4", *argv[argv.index("--max-steps") + 2:]])
+    again = json.loads(js.read_text())["sizes"][0]
+    assert again["train_steps"] == 4 and again["map_bytes"] == row["map_bytes"]
+    map_files = [p for p in kept if p.name in ("map.json", "map.h5")]
+    assert {p: p.stat().st_mtime_ns for p in map_files} == {p: kept[p] for p in map_files}
 
 
 @pytest.mark.parametrize("argv, message", [

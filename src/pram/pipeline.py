@@ -20,6 +20,7 @@ from tqdm import tqdm
 from . import PramError
 from .config import PramConfig, preset_config
 from .datasets.layout import PosedDataset, load_datasets, read_queries_with_intrinsics
+from .memory import peak_rss_mb
 from .datasets.prepare import detect_preset
 from .engine.base import Engine
 from .evaluation.metrics import pose_errors, pose_metrics
@@ -62,6 +63,7 @@ def map_datasets(datasets: Sequence[PosedDataset], work: WorkDir | Path | str, c
     stats = build_landmark_map(work.load_scene_models(), work.features, work, cfg.landmarks,
                                cfg.features.name)
     summary["timings_s"]["landmarks"] = time.perf_counter() - t1
+    summary["peak_rss_mb"]["landmarks"] = peak_rss_mb()  # this process's peak so far, after each stage
     summary["timings_s"]["total"] = time.perf_counter() - t0
     stats["metric"] = all(s.get("metric", True) for s in summary["scenes"].values())
     write_json(work.map_stats, stats)

@@ -19,6 +19,7 @@ from ..features import matcher_name
 from ..features.base import Matcher
 from ..features.io import ExtractionStage, extract_images, read_keypoints_group
 from ..io_utils import ImageSource, atomic_dir
+from ..memory import peak_rss_mb
 from ..work import WorkDir, WorkInfo
 from .guided import GuidedPairMatcher
 from .overlap import overlap_pairs, seed_depths
@@ -203,6 +204,7 @@ def build_reference_models(datasets: Sequence[PosedDataset], work: WorkDir, cfg:
     if fsum["reextracted"] and matches_path.exists():
         _drop_matches_of(matches_path, set(fsum["reextracted"]))
     timings["features"] = time.perf_counter() - t0
+    peak = {"features": peak_rss_mb()}
 
     scene_pairs: dict[str, list[tuple[str, str]]] = {}
     pair_stats: dict[str, dict] = {}
@@ -222,6 +224,7 @@ def build_reference_models(datasets: Sequence[PosedDataset], work: WorkDir, cfg:
     msum = _merged_match_summaries(msums)
     timings["pairs"] = time.perf_counter() - t0 - msum["seconds"]  # choosing them (retrieval, overlap)
     timings["matching"] = msum["seconds"]
+    peak["matching"] = peak_rss_mb()
 
     t0 = time.perf_counter()
     summaries = {}
@@ -266,11 +269,12 @@ def build_reference_models(datasets: Sequence[PosedDataset], work: WorkDir, cfg:
             s["method"] = "triangulation (known poses)" if ds.has_mapping_poses else f"{s['mapper']} SfM"
             summaries[ds.name] = s
     timings["reconstruction"] = time.perf_counter() - t0
+    peak["reconstruction"] = peak_rss_mb()
     for final, path in ((work.features, features_path), (work.matches, matches_path)):
         if path != final:
             os.replace(path, final)
     work.save_info(WorkInfo(datasets=[str(ds.root.resolve()) for ds in datasets], scenes=[ds.name for ds in datasets],
                             features=cfg.features.name, matcher=matcher_name(cfg.features.name, cfg.matcher),
                             config=cfg.to_dict(), metric=all(s["metric"] for s in summaries.values())))
-    return {"scenes": summaries, "timings_s": timings, "features": fsum, "matching": msum,
+    return {"scenes": summaries, "timings_s": timings, "peak_rss_mb": peak, "features": fsum, "matching": msum,
             "engine": engine.describe()}
