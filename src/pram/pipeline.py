@@ -20,13 +20,13 @@ from tqdm import tqdm
 from . import PramError
 from .config import PramConfig, preset_config
 from .datasets.layout import PosedDataset, load_datasets, read_queries_with_intrinsics
-from .memory import peak_rss_mb
 from .datasets.prepare import detect_preset
 from .engine.base import Engine
 from .evaluation.metrics import pose_errors, pose_metrics
 from .geometry import Camera
 from .io_utils import read_json, write_json
 from .localization.base import LocalizationResult, median_timings
+from .memory import peak_rss_mb
 from .posefile import write_poses
 from .work import WorkDir
 
