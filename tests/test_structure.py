@@ -22,7 +22,7 @@ PKG = SRC / "pram"
 # The pipeline, lowest first: a module may import its own layer and the layers below, never one above
 # (the longest prefix names a module's layer; "pram" is the package's own __init__ only).
 LAYERS: list[tuple[str, tuple[str, ...]]] = [
-    ("base", ("pram", "pram.config", "pram.geometry", "pram.io_utils", "pram.validation", "pram.work",
+    ("base", ("pram", "pram.config", "pram.geometry", "pram.io_utils", "pram.memory", "pram.validation", "pram.work",
               "pram.posefile", "pram.engine")),
     ("data", ("pram.datasets",)),
     ("features", ("pram.features", "pram.retrieval")),
